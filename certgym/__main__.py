@@ -1,0 +1,54 @@
+"""Command line: `python -m certgym scene --env acrobot --size 100 --out scene.png`.
+
+Holds the `scene` command, which saves a PNG of a built-in environment's composed scene and
+its entity layers at a given image size and state. (Verification and training are Hydra apps
+under verify/ and train/.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from certgym.plotting import save_figure, scene_figure
+from certgym.scene.builtin import STATE_NAMES, canonical_name, make_scene
+
+# A representative state per environment (Gymnasium's state vector order).
+EXAMPLE_STATE = {
+    "cartpole": [0.6, 0.0, 0.15, 0.0],
+    "pendulum": [0.785, 0.0],
+    "acrobot": [0.82, 0.5, 0.0, 0.0],
+}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m certgym")
+    sub = parser.add_subparsers(dest="command", required=True)
+    sc = sub.add_parser("scene", help="save a PNG of a scene and its entity layers")
+    sc.add_argument("--env", required=True, help="cartpole, pendulum, acrobot (or a Gymnasium id)")
+    sc.add_argument("--size", type=int, default=100, help="image side in pixels (>= 8)")
+    sc.add_argument("--state", type=float, nargs="+", help="the state vector (default: an example)")
+    sc.add_argument(
+        "--out", default=None, help="PNG path (default: results/scene_<env>_<size>px.png)"
+    )
+    args = parser.parse_args(argv)
+    try:
+        name = canonical_name(args.env)
+        scene = make_scene(name, args.size)
+        state = args.state if args.state is not None else EXAMPLE_STATE[name]
+        if len(state) != len(STATE_NAMES[name]):
+            raise ValueError(
+                f"--state needs {len(STATE_NAMES[name])} numbers {STATE_NAMES[name]} for {name}, "
+                f"got {len(state)}"
+            )
+        out = args.out or f"results/scene_{name}_{args.size}px.png"
+        path = save_figure(scene_figure(scene, state), out)
+    except (ValueError, TypeError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"saved {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

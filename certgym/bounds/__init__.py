@@ -1,0 +1,22 @@
+"""The bound engine: boxes, LinearBounds, Intervals, the relaxation table and the ops namespace.
+
+Everything above this package (pixel bounds, blending, CROWN, dynamics, reach) is built from
+these pieces; see DESIGN §2 for the representation and `relax.py` for the relaxation recipe.
+"""
+
+from certgym.bounds import ops
+from certgym.bounds.interval import Interval
+from certgym.bounds.linear import DTYPE, Box, LinearBounds
+from certgym.bounds.relax import RELAXATIONS, Relaxation, get_relaxation, register_relaxation
+
+__all__ = [
+    "DTYPE",
+    "RELAXATIONS",
+    "Box",
+    "Interval",
+    "LinearBounds",
+    "Relaxation",
+    "get_relaxation",
+    "ops",
+    "register_relaxation",
+]

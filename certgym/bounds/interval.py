@@ -1,0 +1,126 @@
+"""Interval: elementwise `[lo, hi]` bounds with interval arithmetic (IBP).
+
+Holds `Interval`, the plain-interval counterpart of `LinearBounds`. It is what the pixel-bound
+stage evaluates pose maps and inverse transforms on, per grid cell, and what CROWN compares
+against. Arithmetic is inclusion-isotone: a narrower input never gives a wider output.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from certgym.bounds.relax import Relaxation, get_relaxation
+
+
+def _tensor(v, like: Tensor) -> Tensor:
+    return torch.as_tensor(v, dtype=like.dtype, device=like.device)
+
+
+class Interval:
+    """Elementwise bounds `lo <= v <= hi` (float64 tensors of one shape).
+
+    Example:
+        >>> import torch
+        >>> x = Interval(torch.tensor([0.0]), torch.tensor([1.0]))
+        >>> (x * x - x).lo.item(), (x * x - x).hi.item()
+        (-1.0, 1.0)
+    """
+
+    __slots__ = ("lo", "hi")
+
+    def __init__(self, lo: Tensor, hi: Tensor):
+        if lo.shape != hi.shape:
+            raise ValueError(f"Interval: lo has shape {tuple(lo.shape)}, hi {tuple(hi.shape)}")
+        self.lo, self.hi = lo, hi
+
+    @classmethod
+    def point(cls, v: Tensor) -> Interval:
+        return cls(v, v)
+
+    @property
+    def shape(self):
+        return self.lo.shape
+
+    @property
+    def mid(self) -> Tensor:
+        return 0.5 * (self.lo + self.hi)
+
+    @property
+    def width(self) -> Tensor:
+        return self.hi - self.lo
+
+    def __getitem__(self, key) -> Interval:
+        return Interval(self.lo[key], self.hi[key])
+
+    def reshape(self, *shape) -> Interval:
+        return Interval(self.lo.reshape(*shape), self.hi.reshape(*shape))
+
+    def unsqueeze(self, dim: int) -> Interval:
+        return Interval(self.lo.unsqueeze(dim), self.hi.unsqueeze(dim))
+
+    def expand(self, *shape) -> Interval:
+        return Interval(self.lo.expand(*shape), self.hi.expand(*shape))
+
+    def __neg__(self) -> Interval:
+        return Interval(-self.hi, -self.lo)
+
+    def __add__(self, other) -> Interval:
+        if isinstance(other, Interval):
+            return Interval(self.lo + other.lo, self.hi + other.hi)
+        c = _tensor(other, self.lo)
+        return Interval(self.lo + c, self.hi + c)
+
+    __radd__ = __add__
+
+    def __sub__(self, other) -> Interval:
+        return self + (-other)
+
+    def __rsub__(self, other) -> Interval:
+        return (-self) + other
+
+    def __mul__(self, other) -> Interval:
+        if isinstance(other, Interval):
+            p = torch.stack(
+                torch.broadcast_tensors(
+                    self.lo * other.lo, self.lo * other.hi, self.hi * other.lo, self.hi * other.hi
+                )
+            )
+            return Interval(p.amin(0), p.amax(0))
+        c = _tensor(other, self.lo)
+        a, b = self.lo * c, self.hi * c
+        return Interval(torch.minimum(a, b), torch.maximum(a, b))
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, other) -> Interval:
+        if isinstance(other, Interval):
+            return self * other.apply(get_relaxation("reciprocal"))
+        c = _tensor(other, self.lo)
+        if bool((c == 0).any()):
+            raise ValueError("Interval: division by the constant 0")
+        return self * (1.0 / c)
+
+    def __rtruediv__(self, other) -> Interval:
+        return self.apply(get_relaxation("reciprocal")) * other
+
+    def __pow__(self, n) -> Interval:
+        if n != 2:
+            raise ValueError(f"Interval: only the power 2 is supported, got {n!r}")
+        return self.apply(get_relaxation("square"))
+
+    def apply(self, op: Relaxation) -> Interval:
+        lo, hi = op.image(self.lo, self.hi)
+        return Interval(lo, hi)
+
+    def contains(self, v: Tensor, tol: float = 0.0) -> Tensor:
+        return (v >= self.lo - tol) & (v <= self.hi + tol)
+
+    @staticmethod
+    def stack(items, dim: int = 0) -> Interval:
+        return Interval(
+            torch.stack([i.lo for i in items], dim), torch.stack([i.hi for i in items], dim)
+        )
+
+    def __repr__(self) -> str:
+        return f"Interval(shape={tuple(self.shape)})"

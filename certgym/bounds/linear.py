@@ -1,0 +1,545 @@
+"""Boxes and LinearBounds, the one representation every stage of certgym speaks (DESIGN §2).
+
+Holds `Box` (a batch of axis-aligned boxes Z = [z_lo, z_hi], one per cell) and `LinearBounds`
+(for a tensor v of shape S, affine functions of z in Z with `lA @ z + lb <= v(z) <= uA @ z + ub`,
+together with a concrete interval `lo <= v <= hi`).
+
+The concrete interval is the interval-arithmetic (IBP) image computed alongside the linear
+part, from inputs that are themselves intersected. It costs little and gives two guarantees by
+construction: concretising never gives a wider interval than plain interval arithmetic on the
+same function, and a relaxation is always fitted on the tightest interval known. When the
+constant `lo` lies above the linear lower function everywhere in Z, the linear part is replaced
+by that constant (and likewise above), so the linear part is never dominated pointwise.
+
+The leading dimension of every tensor is the batch of cells B; `lA` has shape `S + (d,)` with
+`S = (B, ...)`. All work is vectorised and follows the device of the box.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from certgym.bounds.interval import Interval
+from certgym.bounds.relax import Relaxation, get_relaxation, mccormick
+
+DTYPE = torch.float64
+
+
+class Box:
+    """A batch of boxes `lo <= z <= hi`, shape (B, d), in float64.
+
+    Args:
+        lo, hi: array-likes of shape (d,) or (B, d).
+        names: optional names of the d variables (used in error messages and reports).
+
+    Example:
+        >>> Box([0.0, -1.0], [1.0, 1.0]).radius.tolist()
+        [[0.5, 1.0]]
+    """
+
+    __slots__ = ("lo", "hi", "names")
+
+    def __init__(self, lo, hi, names: tuple[str, ...] | None = None, device=None):
+        lo = torch.as_tensor(lo, dtype=DTYPE, device=device)
+        hi = torch.as_tensor(hi, dtype=DTYPE, device=lo.device)
+        if lo.ndim == 1:
+            lo, hi = lo[None], hi[None]
+        if lo.ndim != 2 or lo.shape != hi.shape:
+            raise ValueError(
+                f"Box: lo and hi must both have shape (d,) or (B, d); got {tuple(lo.shape)} "
+                f"and {tuple(hi.shape)}"
+            )
+        if names is not None and len(names) != lo.shape[1]:
+            raise ValueError(f"Box: {len(names)} names {names} for {lo.shape[1]} dimensions")
+        for t, which in ((lo, "lower"), (hi, "upper")):
+            bad = ~torch.isfinite(t)
+            if bool(bad.any()):
+                b, j = bad.nonzero()[0].tolist()
+                raise ValueError(
+                    f"Box: {which} bound of {self._name(names, j)} (cell {b}) is {float(t[b, j])}"
+                    "; boxes must be finite"
+                )
+        inv = lo > hi
+        if bool(inv.any()):
+            b, j = inv.nonzero()[0].tolist()
+            raise ValueError(
+                f"Box: inverted interval for {self._name(names, j)} (cell {b}): "
+                f"lo={float(lo[b, j])} > hi={float(hi[b, j])}"
+            )
+        self.lo, self.hi, self.names = lo, hi, names
+
+    @staticmethod
+    def _name(names, j):
+        return f"dimension {j} ({names[j]!r})" if names else f"dimension {j}"
+
+    @property
+    def batch(self) -> int:
+        return self.lo.shape[0]
+
+    @property
+    def dim(self) -> int:
+        return self.lo.shape[1]
+
+    @property
+    def device(self):
+        return self.lo.device
+
+    @property
+    def centre(self) -> Tensor:
+        return 0.5 * (self.lo + self.hi)
+
+    @property
+    def radius(self) -> Tensor:
+        return 0.5 * (self.hi - self.lo)
+
+    def corners(self) -> Tensor:
+        """All 2^d corners, shape (B, 2^d, d)."""
+        d = self.dim
+        bits = torch.arange(2**d, device=self.device)[:, None] >> torch.arange(
+            d, device=self.device
+        )
+        pick = (bits & 1).to(torch.bool)  # (2^d, d)
+        return torch.where(pick[None], self.hi[:, None], self.lo[:, None])
+
+    def sample(
+        self, n: int, generator: torch.Generator | None = None, corners: bool = True
+    ) -> Tensor:
+        """n points per box, shape (B, n, d): the corners first (if asked and n allows), then
+        uniform samples."""
+        pts = []
+        if corners:
+            pts.append(self.corners()[:, :n])
+        rest = n - (pts[0].shape[1] if pts else 0)
+        if rest > 0:
+            u = torch.rand(self.batch, rest, self.dim, generator=generator, dtype=DTYPE)
+            pts.append(self.lo[:, None] + u.to(self.device) * (self.hi - self.lo)[:, None])
+        return torch.cat(pts, 1)
+
+    def contains(self, z: Tensor, tol: float = 0.0) -> Tensor:
+        """Whether points z of shape (B, n, d) lie in their boxes: (B, n) booleans."""
+        return ((z >= self.lo[:, None] - tol) & (z <= self.hi[:, None] + tol)).all(-1)
+
+    def __getitem__(self, key) -> Box:
+        lo, hi = self.lo[key], self.hi[key]
+        if lo.ndim == 1:
+            lo, hi = lo[None], hi[None]
+        return Box(lo, hi, self.names)
+
+    def __repr__(self) -> str:
+        return f"Box(batch={self.batch}, dim={self.dim})"
+
+
+def _concretise(A: Tensor, b: Tensor, box: Box, upper: bool) -> Tensor:
+    """min (or max) over the box of `A @ z + b`; A has shape (B, ..., d)."""
+    B, d = box.lo.shape
+    view = (B,) + (1,) * (A.ndim - 2) + (d,)
+    c, r = box.centre.view(view), box.radius.view(view)
+    centre = (A * c).sum(-1) + b
+    spread = (A.abs() * r).sum(-1)
+    return centre + spread if upper else centre - spread
+
+
+def _at_centre(A: Tensor, b: Tensor, box: Box) -> Tensor:
+    B, d = box.lo.shape
+    return (A * box.centre.view((B,) + (1,) * (A.ndim - 2) + (d,))).sum(-1) + b
+
+
+def _const(v, like: Tensor) -> Tensor:
+    return torch.as_tensor(v, dtype=like.dtype, device=like.device)
+
+
+class LinearBounds:
+    """Affine lower and upper functions of the box variables, plus a concrete interval.
+
+    For every z in `box` (one box per cell b = 0..B-1):
+        lA[b, ...] @ z + lb[b, ...]  <=  v(z)[b, ...]  <=  uA[b, ...] @ z + ub[b, ...]
+    and lo <= v(z) <= hi.
+
+    Build them with `LinearBounds.variables(box)` (the identity z -> z), `LinearBounds.constant`,
+    or the constructor; combine them with + - * / @, indexing, `ops.sin` and friends.
+
+    Example:
+        >>> from certgym.bounds import Box, LinearBounds, ops
+        >>> z = LinearBounds.variables(Box([0.0], [0.5]))
+        >>> y = ops.sin(z[:, 0]) * z[:, 0]
+        >>> bool(y.lower() >= 0) and bool(y.upper() <= 0.25)
+        True
+    """
+
+    __slots__ = ("lA", "lb", "uA", "ub", "lo", "hi", "box")
+    __array_priority__ = 1000  # so `tensor * bounds` defers to LinearBounds.__rmul__
+
+    def __init__(self, lA, lb, uA, ub, box: Box, lo=None, hi=None):
+        d = box.dim
+        shapes = (lA.shape, uA.shape, lb.shape + (d,), ub.shape + (d,))
+        if len(set(shapes)) != 1 or lb.ndim < 1 or lb.shape[0] != box.batch:
+            raise ValueError(
+                f"LinearBounds: mismatched shapes lA {tuple(lA.shape)}, lb {tuple(lb.shape)}, "
+                f"uA {tuple(uA.shape)}, ub {tuple(ub.shape)} for a box of batch {box.batch} "
+                f"and dimension {d}; expected lA = uA = lb.shape + ({d},) and lb.shape[0] = "
+                f"{box.batch}"
+            )
+        self.lA, self.lb, self.uA, self.ub, self.box = lA, lb, uA, ub, box
+        cl = _concretise(lA, lb, box, upper=False)
+        cu = _concretise(uA, ub, box, upper=True)
+        if lo is None:
+            lo, hi = cl, cu
+        else:
+            if lo.shape != lb.shape or hi.shape != lb.shape:
+                raise ValueError(
+                    f"LinearBounds: interval of shape {tuple(lo.shape)} for bounds of shape "
+                    f"{tuple(lb.shape)}"
+                )
+            lo, hi = torch.maximum(lo, cl), torch.minimum(hi, cu)
+            # Replace a linear side that the constant dominates everywhere in the box.
+            low_dom = lo >= _concretise(lA, lb, box, upper=True)
+            up_dom = hi <= _concretise(uA, ub, box, upper=False)
+            if bool(low_dom.any()):
+                self.lA = torch.where(low_dom[..., None], 0.0, lA)
+                self.lb = torch.where(low_dom, lo, lb)
+            if bool(up_dom.any()):
+                self.uA = torch.where(up_dom[..., None], 0.0, uA)
+                self.ub = torch.where(up_dom, hi, ub)
+        self.lo, self.hi = lo, hi
+
+    # ---------------------------------------------------------------- construction
+    @classmethod
+    def variables(cls, box: Box) -> LinearBounds:
+        """The identity map z -> z, shape (B, d)."""
+        B, d = box.lo.shape
+        eye = torch.eye(d, dtype=DTYPE, device=box.device).expand(B, d, d)
+        zero = torch.zeros(B, d, dtype=DTYPE, device=box.device)
+        return cls(eye, zero, eye, zero, box, box.lo.clone(), box.hi.clone())
+
+    @classmethod
+    def constant(cls, value, box: Box) -> LinearBounds:
+        """A constant; `value` has shape (B, ...) or broadcasts to it."""
+        v = _const(value, box.lo)
+        if v.ndim == 0 or v.shape[0] != box.batch:
+            v = v.expand((box.batch,) + tuple(v.shape))
+        A = torch.zeros(v.shape + (box.dim,), dtype=DTYPE, device=box.device)
+        return cls(A, v, A, v, box, v, v)
+
+    @classmethod
+    def from_interval(cls, lo: Tensor, hi: Tensor, box: Box) -> LinearBounds:
+        A = torch.zeros(lo.shape + (box.dim,), dtype=DTYPE, device=box.device)
+        return cls(A, lo, A, hi, box, lo, hi)
+
+    # ---------------------------------------------------------------- inspection
+    @property
+    def shape(self):
+        return self.lb.shape
+
+    @property
+    def ndim(self) -> int:
+        return self.lb.ndim
+
+    def lower(self) -> Tensor:
+        """The concrete lower bound over the box (never below the IBP bound)."""
+        return self.lo
+
+    def upper(self) -> Tensor:
+        return self.hi
+
+    def interval(self) -> Interval:
+        return Interval(self.lo, self.hi)
+
+    def evaluate(self, z: Tensor) -> tuple[Tensor, Tensor]:
+        """The lower and upper bound functions at points z of shape (B, n, d).
+
+        Returns two tensors of shape (B, n, *S[1:]), clipped to the concrete interval.
+        """
+        B, d = self.box.lo.shape
+        S = self.lb.shape
+        lA = self.lA.reshape(B, -1, d)
+        uA = self.uA.reshape(B, -1, d)
+        lo_v = torch.einsum("bmd,bnd->bnm", lA, z) + self.lb.reshape(B, 1, -1)
+        up_v = torch.einsum("bmd,bnd->bnm", uA, z) + self.ub.reshape(B, 1, -1)
+        lo_v = torch.maximum(lo_v, self.lo.reshape(B, 1, -1))
+        up_v = torch.minimum(up_v, self.hi.reshape(B, 1, -1))
+        n = z.shape[1]
+        return lo_v.reshape((B, n) + S[1:]), up_v.reshape((B, n) + S[1:])
+
+    def __repr__(self) -> str:
+        return f"LinearBounds(shape={tuple(self.shape)}, dim={self.box.dim})"
+
+    # ---------------------------------------------------------------- helpers
+    def _check_box(self, other: LinearBounds) -> None:
+        if other.box is not self.box and not (
+            other.box.lo.shape == self.box.lo.shape
+            and torch.equal(other.box.lo, self.box.lo)
+            and torch.equal(other.box.hi, self.box.hi)
+        ):
+            raise ValueError("LinearBounds: operands are bounds over different boxes")
+        if other.ndim != self.ndim:
+            raise ValueError(
+                f"LinearBounds: mismatched shapes {tuple(self.shape)} and {tuple(other.shape)}"
+            )
+
+    def _broadcast_to(self, shape) -> LinearBounds:
+        if tuple(shape) == tuple(self.shape):
+            return self
+        d = (self.box.dim,)
+        return LinearBounds(
+            self.lA.expand(tuple(shape) + d),
+            self.lb.expand(shape),
+            self.uA.expand(tuple(shape) + d),
+            self.ub.expand(shape),
+            self.box,
+            self.lo.expand(shape),
+            self.hi.expand(shape),
+        )
+
+    def _shape_with(self, c: Tensor):
+        if c.ndim > self.ndim:
+            raise ValueError(
+                f"LinearBounds: constant of shape {tuple(c.shape)} does not broadcast to "
+                f"bounds of shape {tuple(self.shape)}"
+            )
+        try:
+            return torch.broadcast_shapes(self.shape, c.shape)
+        except RuntimeError:
+            raise ValueError(
+                f"LinearBounds: mismatched shapes {tuple(self.shape)} and {tuple(c.shape)}"
+            ) from None
+
+    def _scaled(self, k: Tensor, lower: bool) -> tuple[Tensor, Tensor]:
+        """(A, b) of an affine lower (or upper) bound of `k * v` for a constant tensor k."""
+        kp, kn = k.clamp(min=0), k.clamp(max=0)
+        if lower:
+            return kp[..., None] * self.lA + kn[..., None] * self.uA, kp * self.lb + kn * self.ub
+        return kp[..., None] * self.uA + kn[..., None] * self.lA, kp * self.ub + kn * self.lb
+
+    def compose(self, kl: Tensor, bl: Tensor, ku: Tensor, bu: Tensor, lo: Tensor, hi: Tensor):
+        """Bounds of g(v) from lines `kl v + bl <= g(v) <= ku v + bu` valid on [lo(v), hi(v)]
+        and a sound interval [lo, hi] of g; the composition rule of DESIGN §2."""
+        lA, lb = self._scaled(kl, lower=True)
+        uA, ub = self._scaled(ku, lower=False)
+        return LinearBounds(lA, lb + bl, uA, ub + bu, self.box, lo, hi)
+
+    # ---------------------------------------------------------------- arithmetic
+    def __neg__(self) -> LinearBounds:
+        return LinearBounds(-self.uA, -self.ub, -self.lA, -self.lb, self.box, -self.hi, -self.lo)
+
+    def __add__(self, other) -> LinearBounds:
+        if isinstance(other, LinearBounds):
+            self._check_box(other)
+            shape = torch.broadcast_shapes(self.shape, other.shape)
+            a, b = self._broadcast_to(shape), other._broadcast_to(shape)
+            return LinearBounds(
+                a.lA + b.lA,
+                a.lb + b.lb,
+                a.uA + b.uA,
+                a.ub + b.ub,
+                self.box,
+                a.lo + b.lo,
+                a.hi + b.hi,
+            )
+        if isinstance(other, Interval):
+            return self + LinearBounds.from_interval(other.lo, other.hi, self.box)
+        c = _const(other, self.lb)
+        a = self._broadcast_to(self._shape_with(c))
+        return LinearBounds(a.lA, a.lb + c, a.uA, a.ub + c, self.box, a.lo + c, a.hi + c)
+
+    __radd__ = __add__
+
+    def __sub__(self, other) -> LinearBounds:
+        return self + (-other)
+
+    def __rsub__(self, other) -> LinearBounds:
+        return (-self) + other
+
+    def __mul__(self, other) -> LinearBounds:
+        if isinstance(other, LinearBounds):
+            return self._mul_bounds(other)
+        if isinstance(other, Interval):
+            return self._mul_bounds(LinearBounds.from_interval(other.lo, other.hi, self.box))
+        c = _const(other, self.lb)
+        a = self._broadcast_to(self._shape_with(c))
+        c = c.expand(a.shape)
+        lA, lb = a._scaled(c, lower=True)
+        uA, ub = a._scaled(c, lower=False)
+        p, q = a.lo * c, a.hi * c
+        return LinearBounds(lA, lb, uA, ub, self.box, torch.minimum(p, q), torch.maximum(p, q))
+
+    __rmul__ = __mul__
+
+    def _mul_bounds(self, other: LinearBounds) -> LinearBounds:
+        """McCormick envelopes of x*y; per element the plane with the better value at the
+        box centre (largest lower, smallest upper) is kept."""
+        self._check_box(other)
+        shape = torch.broadcast_shapes(self.shape, other.shape)
+        x, y = self._broadcast_to(shape), other._broadcast_to(shape)
+        lx, ux, ly, uy = x.lo, x.hi, y.lo, y.hi
+
+        def plane(a, b, c, lower):
+            # affine bound of a*x + b*y + c with constant a, b
+            Ax, bx = x._scaled(a, lower)
+            Ay, by = y._scaled(b, lower)
+            return Ax + Ay, bx + by + c
+
+        (p1, p2), (p3, p4) = mccormick(lx, ux, ly, uy)
+        A1, b1 = plane(*p1, True)
+        A2, b2 = plane(*p2, True)
+        A3, b3 = plane(*p3, False)
+        A4, b4 = plane(*p4, False)
+        box = self.box
+        first_l = _at_centre(A1, b1, box) >= _at_centre(A2, b2, box)
+        first_u = _at_centre(A3, b3, box) <= _at_centre(A4, b4, box)
+        lA = torch.where(first_l[..., None], A1, A2)
+        lb = torch.where(first_l, b1, b2)
+        uA = torch.where(first_u[..., None], A3, A4)
+        ub = torch.where(first_u, b3, b4)
+        p = torch.stack([lx * ly, lx * uy, ux * ly, ux * uy])
+        return LinearBounds(lA, lb, uA, ub, box, p.amin(0), p.amax(0))
+
+    def __truediv__(self, other) -> LinearBounds:
+        if isinstance(other, (LinearBounds, Interval)):
+            if isinstance(other, Interval):
+                other = LinearBounds.from_interval(other.lo, other.hi, self.box)
+            return self * other.apply(get_relaxation("reciprocal"))
+        c = _const(other, self.lb)
+        if bool((c == 0).any()):
+            raise ValueError("LinearBounds: division by the constant 0")
+        return self * (1.0 / c)
+
+    def __rtruediv__(self, other) -> LinearBounds:
+        return self.apply(get_relaxation("reciprocal")) * other
+
+    def __pow__(self, n) -> LinearBounds:
+        if n != 2:
+            raise ValueError(f"LinearBounds: only the power 2 is supported, got {n!r}")
+        return self.apply(get_relaxation("square"))
+
+    def apply(self, op: Relaxation) -> LinearBounds:
+        """Bounds of op(v), with op's lines fitted on the concrete interval of v."""
+        kl, bl, ku, bu = op.lines(self.lo, self.hi)
+        lo, hi = op.image(self.lo, self.hi)
+        return self.compose(kl, bl, ku, bu, lo, hi)
+
+    def __matmul__(self, W) -> LinearBounds:
+        """`v @ W` for a constant matrix W of shape (n, m), along the last dimension of v."""
+        W = _const(W, self.lb)
+        if W.ndim != 2 or W.shape[0] != self.shape[-1]:
+            raise ValueError(
+                f"LinearBounds: cannot multiply bounds of shape {tuple(self.shape)} by a matrix "
+                f"of shape {tuple(W.shape)}"
+            )
+        Wp, Wn = W.clamp(min=0), W.clamp(max=0)
+        lA = torch.einsum("...nd,nm->...md", self.lA, Wp) + torch.einsum(
+            "...nd,nm->...md", self.uA, Wn
+        )
+        uA = torch.einsum("...nd,nm->...md", self.uA, Wp) + torch.einsum(
+            "...nd,nm->...md", self.lA, Wn
+        )
+        lb = self.lb @ Wp + self.ub @ Wn
+        ub = self.ub @ Wp + self.lb @ Wn
+        lo = self.lo @ Wp + self.hi @ Wn
+        hi = self.hi @ Wp + self.lo @ Wn
+        return LinearBounds(lA, lb, uA, ub, self.box, lo, hi)
+
+    # ---------------------------------------------------------------- shape
+    def _key(self, key):
+        return (key if isinstance(key, tuple) else (key,)) + (slice(None),)
+
+    def __getitem__(self, key) -> LinearBounds:
+        k = key if isinstance(key, tuple) else (key,)
+        if any(e is Ellipsis for e in k):
+            # x[..., i] indexes S, so the trailing variable axis must come after the ellipsis
+            ka = k + (slice(None),)
+        else:
+            ka = self._key(key)
+        lb = self.lb[key]
+        if (
+            lb.ndim == 0
+            or lb.shape[0] != self.box.batch
+            or (not isinstance(k[0], slice) and k[0] is not Ellipsis)
+        ):
+            raise ValueError(
+                f"LinearBounds: index {key!r} must keep the leading batch dimension; "
+                "index the other dimensions, for example x[:, 0]"
+            )
+        return LinearBounds(
+            self.lA[ka], lb, self.uA[ka], self.ub[key], self.box, self.lo[key], self.hi[key]
+        )
+
+    def _sdim(self, dim: int) -> int:
+        return dim if dim >= 0 else self.ndim + dim
+
+    def reshape(self, *shape) -> LinearBounds:
+        if len(shape) == 1 and isinstance(shape[0], (tuple, list)):
+            shape = tuple(shape[0])
+        lb = self.lb.reshape(*shape)
+        if lb.shape[0] != self.box.batch:
+            raise ValueError(f"LinearBounds: reshape to {shape} must keep the batch dimension")
+        d = (self.box.dim,)
+        return LinearBounds(
+            self.lA.reshape(lb.shape + d),
+            lb,
+            self.uA.reshape(lb.shape + d),
+            self.ub.reshape(lb.shape),
+            self.box,
+            self.lo.reshape(lb.shape),
+            self.hi.reshape(lb.shape),
+        )
+
+    def sum(self, dim: int) -> LinearBounds:
+        s = self._sdim(dim)
+        if s == 0:
+            raise ValueError("LinearBounds: cannot sum over the batch dimension")
+        return LinearBounds(
+            self.lA.sum(s),
+            self.lb.sum(s),
+            self.uA.sum(s),
+            self.ub.sum(s),
+            self.box,
+            self.lo.sum(s),
+            self.hi.sum(s),
+        )
+
+    def unsqueeze(self, dim: int) -> LinearBounds:
+        s = dim if dim >= 0 else self.ndim + 1 + dim
+        return LinearBounds(
+            self.lA.unsqueeze(s),
+            self.lb.unsqueeze(s),
+            self.uA.unsqueeze(s),
+            self.ub.unsqueeze(s),
+            self.box,
+            self.lo.unsqueeze(s),
+            self.hi.unsqueeze(s),
+        )
+
+    @staticmethod
+    def stack(items, dim: int = -1) -> LinearBounds:
+        return LinearBounds._join(items, dim, torch.stack, new_axis=True)
+
+    @staticmethod
+    def cat(items, dim: int = -1) -> LinearBounds:
+        return LinearBounds._join(items, dim, torch.cat, new_axis=False)
+
+    @staticmethod
+    def _join(items, dim, fn, new_axis) -> LinearBounds:
+        items = list(items)
+        first = next(i for i in items if isinstance(i, LinearBounds))
+        box = first.box
+        items = [i if isinstance(i, LinearBounds) else LinearBounds.constant(i, box) for i in items]
+        for i in items[1:]:
+            items[0]._check_box(i)
+        nd = items[0].ndim + (1 if new_axis else 0)
+        s = dim if dim >= 0 else nd + dim
+        if s == 0:
+            raise ValueError("LinearBounds: cannot stack or concatenate along the batch dimension")
+        return LinearBounds(
+            fn([i.lA for i in items], s),
+            fn([i.lb for i in items], s),
+            fn([i.uA for i in items], s),
+            fn([i.ub for i in items], s),
+            box,
+            fn([i.lo for i in items], s),
+            fn([i.hi for i in items], s),
+        )
+
+    def to_interval_bounds(self) -> LinearBounds:
+        """The same set as plain interval bounds (all slopes zero)."""
+        return LinearBounds.from_interval(self.lo, self.hi, self.box)

@@ -1,0 +1,82 @@
+"""Built-in pixel-observation environments and their Gymnasium registration.
+
+Holds `make_env` (a classic-control environment wrapped in `EntityLayerObservation` with its
+built-in scene) and `register_envs`, which `import certgym` calls to register
+`certgym/CartPole-v1`, `certgym/Pendulum-v1` and `certgym/Acrobot-v1`:
+
+    >>> import gymnasium, certgym
+    >>> env = gymnasium.make("certgym/Pendulum-v1", image_size=25)
+    >>> env.observation_space.shape
+    (1876,)
+
+The environments keep the original dynamics, rewards, terminations and time limits; only the
+observation changes (the rendered image, then the velocity components of the state).
+"""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+from gymnasium.envs.classic_control import AcrobotEnv, CartPoleEnv, PendulumEnv
+
+from certgym.scene.builtin import VELOCITIES, canonical_name, make_scene
+from certgym.wrappers import EntityLayerObservation
+
+BASE = {"cartpole": CartPoleEnv, "pendulum": PendulumEnv, "acrobot": AcrobotEnv}
+GYM_ID = {"cartpole": "CartPole-v1", "pendulum": "Pendulum-v1", "acrobot": "Acrobot-v1"}
+MAX_STEPS = {"cartpole": 500, "pendulum": 200, "acrobot": 500}
+REWARD_THRESHOLD = {"cartpole": 475.0, "pendulum": None, "acrobot": -100.0}
+# Gymnasium's own observation bounds of the velocity components.
+VELOCITY_BOUNDS = {
+    "cartpole": ((-math.inf, -math.inf), (math.inf, math.inf)),
+    "pendulum": ((-8.0,), (8.0,)),
+    "acrobot": ((-4 * math.pi, -9 * math.pi), (4 * math.pi, 9 * math.pi)),
+}
+
+
+def make_env(
+    env: str,
+    image_size: int = 25,
+    velocities: bool = True,
+    flatten: bool = True,
+    nuisance: dict | None = None,
+    randomize: bool = False,
+    render_mode: str | None = None,
+) -> EntityLayerObservation:
+    """The built-in pixel-observation environment `env` (no time limit; `gymnasium.make` on
+    the registered ids adds Gymnasium's usual wrappers and limits)."""
+    name = canonical_name(env)
+    scene = make_scene(name, image_size, nuisance)
+    vel = VELOCITIES[name] if velocities else ()
+    bounds = VELOCITY_BOUNDS[name] if velocities else None
+    return EntityLayerObservation(
+        BASE[name](),
+        scene,
+        velocities=vel,
+        velocity_bounds=bounds,
+        flatten=flatten,
+        randomize=randomize,
+        render_mode=render_mode,
+    )
+
+
+def _entry(name):
+    def entry(**kwargs):
+        return make_env(name, **kwargs)
+
+    entry.__name__ = f"make_{name}"
+    return entry
+
+
+def register_envs() -> None:
+    for name, gid in GYM_ID.items():
+        cid = f"certgym/{gid}"
+        if cid in gym.registry:
+            continue
+        gym.register(
+            id=cid,
+            entry_point=_entry(name),
+            max_episode_steps=MAX_STEPS[name],
+            reward_threshold=REWARD_THRESHOLD[name],
+        )

@@ -1,0 +1,156 @@
+"""The Gymnasium observation wrapper that makes any environment a pixel-input one.
+
+Holds `EntityLayerObservation`: it replaces an environment's observation with the entity-layer
+rendering of its true state (float32 in [0, 1]), optionally followed by velocity components of
+the state, and can randomise the scene's perception nuisance (camera shift and rotation,
+brightness, contrast) for domain randomisation. The verifier bounds exactly this function:
+`observe` is the batched form the closed-loop soundness check calls.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from certgym.bounds import DTYPE
+from certgym.scene.scene import Scene, render
+
+
+def _default_state(env: gym.Env) -> np.ndarray:
+    return np.asarray(env.unwrapped.state, dtype=np.float64)
+
+
+class EntityLayerObservation(gym.ObservationWrapper):
+    """Observe the rendered scene of the environment's state instead of its observation.
+
+    Args:
+        env: the environment to wrap. Dynamics, rewards and `env.unwrapped.state` are untouched.
+        scene: the `Scene` whose `state_names` describe the state vector.
+        velocities: names of state components appended after the image (the paper's footnote:
+            one image does not show velocity). Empty for image-only observations.
+        velocity_bounds: (low, high) per appended component, for the observation space;
+            unbounded when omitted.
+        flatten: a flat `Box` (the default, what SB3's `MlpPolicy` takes) or a channel-first
+            (3, N, N) `Box` image (needs `velocities=()`; for `CnnPolicy`).
+        randomize: sample the scene's nuisance box anew at every observation.
+        state_fn: reads the state vector from the environment; default `env.unwrapped.state`.
+        render_mode: None or "rgb_array" (then `render()` returns the last image as uint8).
+
+    Example:
+        >>> import gymnasium as gym
+        >>> from certgym.scene import make_scene
+        >>> env = EntityLayerObservation(gym.make("Pendulum-v1"), make_scene("pendulum", 16),
+        ...                              velocities=("theta_dot",))
+        >>> obs, _ = env.reset(seed=0)
+        >>> obs.shape, obs.dtype
+        ((769,), dtype('float32'))
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        scene: Scene,
+        velocities: Sequence[str] = (),
+        velocity_bounds: tuple[Sequence[float], Sequence[float]] | None = None,
+        flatten: bool = True,
+        randomize: bool = False,
+        state_fn: Callable[[gym.Env], np.ndarray] | None = None,
+        render_mode: str | None = None,
+    ):
+        if not isinstance(env, gym.Env):
+            raise TypeError(f"EntityLayerObservation: env must be a gymnasium.Env, got {env!r}")
+        if not isinstance(scene, Scene):
+            raise TypeError(f"EntityLayerObservation: scene must be a Scene, got {scene!r}")
+        super().__init__(env)
+        self.scene = scene
+        self.velocities = tuple(velocities)
+        unknown = [v for v in self.velocities if v not in scene.state_names]
+        if unknown:
+            raise ValueError(
+                f"EntityLayerObservation: velocities {unknown} are not state components of the "
+                f"scene {scene.name!r} {scene.state_names}"
+            )
+        if not flatten and self.velocities:
+            raise ValueError(
+                "EntityLayerObservation: flatten=False gives an image-only observation; pass "
+                f"velocities=() (got {self.velocities})"
+            )
+        if randomize and not scene.nuisance:
+            raise ValueError(
+                "EntityLayerObservation: randomize=True needs a scene with a nuisance box"
+            )
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(
+                "EntityLayerObservation: render_mode must be None or 'rgb_array', got "
+                f"{render_mode!r}"
+            )
+        self.flatten, self.randomize = flatten, randomize
+        self.state_fn = state_fn or _default_state
+        self._render_mode = render_mode
+        self._vel_index = [scene.state_names.index(v) for v in self.velocities]
+        N = scene.size
+        k = len(self.velocities)
+        if velocity_bounds is None:
+            vlo, vhi = np.full(k, -np.inf), np.full(k, np.inf)
+        else:
+            vlo, vhi = (np.asarray(b, dtype=np.float64).reshape(-1) for b in velocity_bounds)
+            if vlo.shape != (k,) or vhi.shape != (k,):
+                raise ValueError(
+                    f"EntityLayerObservation: velocity_bounds need {k} values each, got "
+                    f"{vlo.shape[0]} and {vhi.shape[0]}"
+                )
+        if flatten:
+            low = np.concatenate([np.zeros(3 * N * N), vlo]).astype(np.float32)
+            high = np.concatenate([np.ones(3 * N * N), vhi]).astype(np.float32)
+            self.observation_space = spaces.Box(low, high, dtype=np.float32)
+        else:
+            self.observation_space = spaces.Box(0.0, 1.0, (3, N, N), dtype=np.float32)
+        self.last_nuisance: np.ndarray | None = None
+        self._last_image: np.ndarray | None = None
+
+    @property
+    def render_mode(self):
+        return self._render_mode
+
+    def sample_nuisance(self, n: int = 1) -> np.ndarray:
+        """n draws from the scene's nuisance box, shape (n, n_w)."""
+        lo = np.array([self.scene.nuisance[k][0] for k in self.scene.nuisance_names])
+        hi = np.array([self.scene.nuisance[k][1] for k in self.scene.nuisance_names])
+        return lo + self.np_random.random((n, len(lo))) * (hi - lo)
+
+    def observe(self, states, nuisance=None) -> np.ndarray:
+        """Observations of a batch of states (B, n_x) (and nuisance values (B, n_w)), exactly as
+        the wrapper would return them: shape (B, *observation_space.shape), float32."""
+        states = torch.as_tensor(np.asarray(states, dtype=np.float64), dtype=DTYPE)
+        if states.ndim == 1:
+            states = states[None]
+        img = render(self.scene, states, nuisance, dtype=torch.float32).image
+        if not self.flatten:
+            return img.numpy()
+        parts = [img.reshape(img.shape[0], -1)]
+        if self._vel_index:
+            parts.append(states[:, self._vel_index].to(torch.float32))
+        return torch.cat(parts, 1).numpy()
+
+    def observation(self, observation):
+        state = self.state_fn(self.env)
+        nuisance = None
+        if self.randomize:
+            nuisance = self.sample_nuisance(1)
+            self.last_nuisance = nuisance[0]
+        obs = self.observe(state[None], nuisance)[0]
+        if self._render_mode is not None:
+            N = self.scene.size
+            self._last_image = obs[: 3 * N * N].reshape(3, N, N)
+        return obs
+
+    def render(self):
+        if self._render_mode != "rgb_array":
+            return None
+        if self._last_image is None:
+            return None
+        return (np.clip(self._last_image.transpose(1, 2, 0), 0, 1) * 255).round().astype(np.uint8)

@@ -1,0 +1,164 @@
+"""EntityLayerObservation and the registered pixel environments."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import certgym  # noqa: F401  (registers the environments)
+from certgym import EntityLayerObservation, make_env, make_scene, render
+from certgym.bounds import DTYPE
+
+IDS = ["certgym/CartPole-v1", "certgym/Pendulum-v1", "certgym/Acrobot-v1"]
+
+
+class FakeEnv(gym.Env):
+    """A tiny environment whose step and reset are injected."""
+
+    def __init__(self, step=None, reset=None, n=2):
+        self.observation_space = spaces.Box(-1, 1, (n,))
+        self.action_space = spaces.Discrete(2)
+        self.state = np.zeros(n)
+        self._step = step or (lambda s, a: s + 0.1 * (a - 0.5))
+        self._reset = reset or (lambda rng: rng.uniform(-0.1, 0.1, n))
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.state = self._reset(self.np_random)
+        return self.state.astype(np.float32), {}
+
+    def step(self, action):
+        self.state = self._step(self.state, action)
+        return self.state.astype(np.float32), 1.0, False, False, {}
+
+
+@pytest.mark.parametrize("gid", IDS)
+@pytest.mark.parametrize("size", [10, 100])
+def test_env_checkers_pass(gid, size):
+    env = gym.make(gid, image_size=size)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        gym_check_env(env, skip_render_check=True)
+        sb3_check_env(env)
+    assert env.observation_space.dtype == np.float32
+
+
+@pytest.mark.parametrize("gid", IDS)
+def test_observation_is_the_render_of_the_state(gid):
+    env = gym.make(gid, image_size=25)
+    obs, _ = env.reset(seed=3)
+    wrapper = env.get_wrapper_attr("scene")
+    names = env.get_wrapper_attr("velocities")
+    for _ in range(20):
+        state = np.asarray(env.unwrapped.state, dtype=np.float64)
+        img = render(wrapper, torch.as_tensor(state, dtype=DTYPE)[None], dtype=torch.float32).image
+        vel = [state[wrapper.state_names.index(v)] for v in names]
+        expected = np.concatenate([img.numpy().reshape(-1), np.asarray(vel, dtype=np.float32)])
+        assert np.array_equal(obs, expected)
+        obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            obs, _ = env.reset()
+
+
+@pytest.mark.parametrize("name", ["cartpole", "pendulum", "acrobot"])
+def test_dynamics_and_rewards_are_the_original_ones(name):
+    ours = gym.make(f"certgym/{certgym.envs.GYM_ID[name]}", image_size=10)
+    theirs = gym.make(certgym.envs.GYM_ID[name])
+    ours.reset(seed=7)
+    theirs.reset(seed=7)
+    ours.action_space.seed(1)
+    for _ in range(60):
+        a = ours.action_space.sample()
+        _, r1, t1, u1, _ = ours.step(a)
+        _, r2, t2, u2, _ = theirs.step(a)
+        assert r1 == r2 and t1 == t2 and u1 == u2
+        assert np.array_equal(ours.unwrapped.state, theirs.unwrapped.state)
+        if t1 or u1:
+            break
+    assert ours.spec.max_episode_steps == theirs.spec.max_episode_steps
+
+
+def test_velocities_flatten_and_image_mode():
+    env = make_env("acrobot", image_size=12)
+    assert env.observation_space.shape == (3 * 144 + 2,)
+    assert env.observation_space.high[-1] == np.float32(9 * np.pi)
+    img_env = make_env("acrobot", image_size=12, velocities=False, flatten=False)
+    obs, _ = img_env.reset(seed=0)
+    assert obs.shape == (3, 12, 12) and img_env.observation_space.contains(obs)
+
+
+def test_domain_randomisation_samples_the_nuisance_box():
+    box = {"camera_dx": (-1.0, 1.0), "brightness": (-0.1, 0.1)}
+    env = make_env("pendulum", image_size=16, nuisance=box, randomize=True)
+    env.reset(seed=0)
+    seen = []
+    for _ in range(30):
+        env.step(env.action_space.sample())
+        seen.append(env.last_nuisance.copy())
+    seen = np.array(seen)
+    assert seen.shape == (30, 2)
+    assert (seen[:, 0] >= -1).all() and (seen[:, 0] <= 1).all() and seen[:, 0].std() > 0.1
+    assert (np.abs(seen[:, 1]) <= 0.1).all()
+    # the observation is the render with that nuisance
+    state = env.unwrapped.state
+    obs = env.observation(None)
+    expected = env.observe(state[None], env.last_nuisance[None])[0]
+    assert np.array_equal(obs, expected)
+
+
+def test_render_mode_returns_the_image():
+    env = make_env("cartpole", image_size=20, render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (20, 20, 3) and frame.dtype == np.uint8
+    assert frame.min() < 50  # the black cart is there
+
+
+def test_user_wrapped_environment():
+    """A user's environment with a user's scene: the README's example."""
+    from certgym import Entity, Pose, Scene
+    from certgym.scene import Canvas
+
+    dot = Canvas(3, 3).disc(1.0, 1.0, 1.2, (0.0, 0.0, 1.0)).sprite()
+    scene = Scene(
+        16,
+        ("p", "q"),
+        [Entity("dot", dot, (1.0, 1.0), lambda p: Pose(tx=8.0 + 6.0 * p, ty=8.0), inputs=("p",))],
+    )
+    env = EntityLayerObservation(FakeEnv(), scene, velocities=("q",))
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (3 * 256 + 1,)
+    assert obs[-1] == np.float32(env.unwrapped.state[1])
+    obs2, *_ = env.step(1)
+    assert not np.array_equal(obs, obs2)
+
+
+def test_wrapper_bad_input_is_named():
+    scene = make_scene("pendulum", 10)
+    with pytest.raises(
+        ValueError, match=r"EntityLayerObservation: velocities \['omega'\] are not state"
+    ):
+        EntityLayerObservation(FakeEnv(), scene, velocities=("omega",))
+    with pytest.raises(ValueError, match="flatten=False gives an image-only observation"):
+        EntityLayerObservation(FakeEnv(), scene, velocities=("theta_dot",), flatten=False)
+    with pytest.raises(ValueError, match="randomize=True needs a scene with a nuisance box"):
+        EntityLayerObservation(FakeEnv(), scene, randomize=True)
+    with pytest.raises(TypeError, match="scene must be a Scene"):
+        EntityLayerObservation(FakeEnv(), "pendulum")
+    with pytest.raises(ValueError, match="render_mode must be None or 'rgb_array', got 'human'"):
+        EntityLayerObservation(FakeEnv(), scene, render_mode="human")
+    with pytest.raises(ValueError, match="velocity_bounds need 1 values each"):
+        EntityLayerObservation(
+            FakeEnv(), scene, velocities=("theta_dot",), velocity_bounds=([0, 1], [1, 2])
+        )
+    with pytest.raises(ValueError, match="unknown environment 'pong'"):
+        make_env("pong")
+    with pytest.raises(gym.error.Error):
+        gym.make("certgym/Pong-v1")
