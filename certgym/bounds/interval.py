@@ -81,12 +81,11 @@ class Interval:
 
     def __mul__(self, other) -> Interval:
         if isinstance(other, Interval):
-            p = torch.stack(
-                torch.broadcast_tensors(
-                    self.lo * other.lo, self.lo * other.hi, self.hi * other.lo, self.hi * other.hi
-                )
-            )
-            return Interval(p.amin(0), p.amax(0))
+            a, b = self.lo * other.lo, self.lo * other.hi
+            c, d = self.hi * other.lo, self.hi * other.hi
+            lo = torch.minimum(torch.minimum(a, b), torch.minimum(c, d))
+            hi = torch.maximum(torch.maximum(a, b), torch.maximum(c, d))
+            return Interval(lo, hi)
         c = _tensor(other, self.lo)
         a, b = self.lo * c, self.hi * c
         return Interval(torch.minimum(a, b), torch.maximum(a, b))

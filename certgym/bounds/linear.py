@@ -130,19 +130,26 @@ class Box:
         return f"Box(batch={self.batch}, dim={self.dim})"
 
 
+def _dot(A: Tensor, v: Tensor) -> Tensor:
+    """`A @ v` per cell: A (B, ..., d), v (B, d) -> (B, ...). (A batched matmul: reducing a
+    tiny last axis with `sum` is an order of magnitude slower.)"""
+    B, d = v.shape
+    return torch.bmm(A.reshape(B, -1, d), v.view(B, d, 1)).view(A.shape[:-1])
+
+
+def _centre_spread(A: Tensor, b: Tensor, box: Box) -> tuple[Tensor, Tensor]:
+    """The affine function `A @ z + b` at the box centre, and its half-range over the box."""
+    return _dot(A, box.centre) + b, _dot(A.abs(), box.radius)
+
+
 def _concretise(A: Tensor, b: Tensor, box: Box, upper: bool) -> Tensor:
     """min (or max) over the box of `A @ z + b`; A has shape (B, ..., d)."""
-    B, d = box.lo.shape
-    view = (B,) + (1,) * (A.ndim - 2) + (d,)
-    c, r = box.centre.view(view), box.radius.view(view)
-    centre = (A * c).sum(-1) + b
-    spread = (A.abs() * r).sum(-1)
-    return centre + spread if upper else centre - spread
+    c, s = _centre_spread(A, b, box)
+    return c + s if upper else c - s
 
 
 def _at_centre(A: Tensor, b: Tensor, box: Box) -> Tensor:
-    B, d = box.lo.shape
-    return (A * box.centre.view((B,) + (1,) * (A.ndim - 2) + (d,))).sum(-1) + b
+    return _dot(A, box.centre) + b
 
 
 def _const(v, like: Tensor) -> Tensor:
@@ -181,8 +188,9 @@ class LinearBounds:
                 f"{box.batch}"
             )
         self.lA, self.lb, self.uA, self.ub, self.box = lA, lb, uA, ub, box
-        cl = _concretise(lA, lb, box, upper=False)
-        cu = _concretise(uA, ub, box, upper=True)
+        lc, ls = _centre_spread(lA, lb, box)
+        uc, us = _centre_spread(uA, ub, box)
+        cl, cu = lc - ls, uc + us
         if lo is None:
             lo, hi = cl, cu
         else:
@@ -193,8 +201,8 @@ class LinearBounds:
                 )
             lo, hi = torch.maximum(lo, cl), torch.minimum(hi, cu)
             # Replace a linear side that the constant dominates everywhere in the box.
-            low_dom = lo >= _concretise(lA, lb, box, upper=True)
-            up_dom = hi <= _concretise(uA, ub, box, upper=False)
+            low_dom = lo >= lc + ls
+            up_dom = hi <= uc - us
             if bool(low_dom.any()):
                 self.lA = torch.where(low_dom[..., None], 0.0, lA)
                 self.lb = torch.where(low_dom, lo, lb)
@@ -391,8 +399,8 @@ class LinearBounds:
         lb = torch.where(first_l, b1, b2)
         uA = torch.where(first_u[..., None], A3, A4)
         ub = torch.where(first_u, b3, b4)
-        p = torch.stack([lx * ly, lx * uy, ux * ly, ux * uy])
-        return LinearBounds(lA, lb, uA, ub, box, p.amin(0), p.amax(0))
+        iv = Interval(lx, ux) * Interval(ly, uy)
+        return LinearBounds(lA, lb, uA, ub, box, iv.lo, iv.hi)
 
     def __truediv__(self, other) -> LinearBounds:
         if isinstance(other, (LinearBounds, Interval)):

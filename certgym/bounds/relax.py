@@ -99,15 +99,20 @@ class PointSlope(Relaxation):
 
     def _extremes(self, k: Tensor, l: Tensor, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """min and max of h(v) = f(v) - k v over [l, u], and a rounding pad for both."""
-        pts = [l, u] + [_clamp_into(p, l, u) for p in self.critical(k, l, u)]
-        p = torch.stack(torch.broadcast_tensors(*pts))
-        fv = self._f(p)
-        h = fv - k * p
-        hmin, hmax = h.amin(0), h.amax(0)
+        hmin = hmax = scale = None
+        for p in [l, u] + [_clamp_into(p, l, u) for p in self.critical(k, l, u)]:
+            fv = self._f(p)
+            kp = k * p
+            h = fv - kp
+            mag = fv.abs() + kp.abs()
+            if hmin is None:
+                hmin, hmax, scale = h, h, mag
+            else:
+                hmin, hmax = torch.minimum(hmin, h), torch.maximum(hmax, h)
+                scale = torch.maximum(scale, mag)
         # float64 rounding of f, of k*v and of the difference, plus the O(delta^2) effect of a
         # critical point located to within a few ulps (h is flat there).
-        scale = fv.abs().amax(0) + (k * p).abs().amax(0) + 1e-300
-        return hmin, hmax, 8.0 * _EPS * scale
+        return hmin, hmax, 8.0 * _EPS * scale + 1e-300
 
     def image(self, l: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
         self.check(l, u)
@@ -116,13 +121,14 @@ class PointSlope(Relaxation):
         hi = (hmax + pad).clamp(max=self.fmax)
         return lo, hi
 
-    def candidate_slopes(self, l: Tensor, u: Tensor) -> Tensor:
+    def candidate_slopes(self, l: Tensor, u: Tensor) -> list[Tensor]:
+        """Chord, tangents at both ends and the middle, and zero."""
         mid = 0.5 * (l + u)
         w = u - l
         narrow = w <= 1e-9 * (1.0 + torch.maximum(l.abs(), u.abs()))
         chord = (self._f(u) - self._f(l)) / torch.where(narrow, torch.ones_like(w), w)
         chord = torch.where(narrow, self.df(mid), chord)
-        return torch.stack([chord, self.df(l), self.df(mid), self.df(u), torch.zeros_like(l)])
+        return [chord, self.df(mid), self.df(l), self.df(u), torch.zeros_like(l)]
 
     def lines(self, l: Tensor, u: Tensor, slopes=None):
         self.check(l, u)
@@ -131,15 +137,21 @@ class PointSlope(Relaxation):
             lmin, _, lpad = self._extremes(kl, l, u)
             _, umax, upad = self._extremes(ku, l, u)
             return kl, lmin - lpad, ku, umax + upad
-        k = self.candidate_slopes(l, u)  # (K, *shape)
-        lk, uk = l.expand_as(k), u.expand_as(k)
-        hmin, hmax, pad = self._extremes(k, lk, uk)
-        bl, bu = hmin - pad, hmax + pad
         mid = 0.5 * (l + u)
-        il = (k * mid + bl).argmax(0, keepdim=True)
-        iu = (k * mid + bu).argmin(0, keepdim=True)
-        pick = lambda t, i: t.gather(0, i).squeeze(0)  # noqa: E731
-        return pick(k, il), pick(bl, il), pick(k, iu), pick(bu, iu)
+        best = None
+        for k in self.candidate_slopes(l, u):
+            hmin, hmax, pad = self._extremes(k, l, u)
+            bl, bu = hmin - pad, hmax + pad
+            if best is None:
+                kl, ku, bbl, bbu = k, k, bl, bu
+                best = (k * mid + bl, k * mid + bu)
+                continue
+            vl, vu = k * mid + bl, k * mid + bu
+            take_l, take_u = vl > best[0], vu < best[1]
+            kl, bbl = torch.where(take_l, k, kl), torch.where(take_l, bl, bbl)
+            ku, bbu = torch.where(take_u, k, ku), torch.where(take_u, bu, bbu)
+            best = (torch.maximum(best[0], vl), torch.minimum(best[1], vu))
+        return kl, bbl, ku, bbu
 
 
 class Float32Rounding(Relaxation):
