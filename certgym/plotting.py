@@ -63,3 +63,50 @@ def save_figure(fig, path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _ink(alpha: np.ndarray, colour: np.ndarray) -> np.ndarray:
+    """An alpha map drawn in the entity's colour on white, (N, N, 3)."""
+    return np.clip(1.0 - alpha[..., None] * (1.0 - colour[None, None]), 0.0, 1.0)
+
+
+def observation_bounds_figure(bounds, z, title: str | None = None):
+    """The paper's observation-set figure: for each entity and for the blended scene, the upper
+    (top row) and lower (bottom row) bound images evaluated at the box variables z (d,), beside
+    the true render at z. Entity layers are drawn as their alpha bounds in the entity's colour.
+    """
+    scene = bounds.scene
+    zz = torch.as_tensor(z, dtype=torch.float64).reshape(1, 1, -1).expand(bounds.box.batch, 1, -1)
+    lo, hi = bounds.evaluate(zz)
+    ns = len(scene.state_names)
+    nu = zz[0, :, ns:] if scene.nuisance_names else None
+    true = render(scene, zz[0, :, :ns], nu).image[0].numpy().transpose(1, 2, 0)
+    names = list(bounds.entities)
+    cols = len(names) + 2
+    fig, axes = plt.subplots(2, cols, figsize=(2.5 * cols, 5.3), squeeze=False)
+    for c, name in enumerate(names):
+        e = scene.entity(name)
+        s = e.sprite.numpy()
+        colour = (s[:3].sum((1, 2)) / max(s[3].sum(), 1e-12)).clip(0, 1)
+        elo, ehi = bounds.entity_evaluate(name, zz)
+        axes[0, c].imshow(_ink(ehi[0, 0, 3].clamp(0, 1).numpy(), colour), interpolation="nearest")
+        axes[1, c].imshow(_ink(elo[0, 0, 3].clamp(0, 1).numpy(), colour), interpolation="nearest")
+        axes[0, c].set_title(f"{name}: upper")
+        axes[1, c].set_title(f"{name}: lower")
+    b = len(names)
+    axes[0, b].imshow(hi[0, 0].clamp(0, 1).numpy().transpose(1, 2, 0), interpolation="nearest")
+    axes[1, b].imshow(lo[0, 0].clamp(0, 1).numpy().transpose(1, 2, 0), interpolation="nearest")
+    axes[0, b].set_title("blended: upper")
+    axes[1, b].set_title("blended: lower")
+    axes[0, b + 1].imshow(np.clip(true, 0, 1), interpolation="nearest")
+    axes[0, b + 1].set_title("render at z")
+    width = (hi - lo)[0, 0].numpy().max(0)
+    im = axes[1, b + 1].imshow(width, cmap="magma", vmin=0, vmax=max(float(width.max()), 1e-6))
+    axes[1, b + 1].set_title("upper - lower (max over RGB)")
+    fig.colorbar(im, ax=axes[1, b + 1], fraction=0.046)
+    for ax in axes.flat:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle(title or f"{scene.name} at {scene.size} px, mode {bounds.mode}")
+    fig.tight_layout()
+    return fig

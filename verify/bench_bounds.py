@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from certgym.bounds import DTYPE, Box, Interval, LinearBounds, ops
+from certgym.bounds import DTYPE, Box, LinearBounds, ops
 from certgym.utils import machine_info, timed
 
 N = 1_000_000
@@ -25,7 +25,10 @@ OPS = {
     "mul (McCormick)": (lambda a, b: a * b, lambda a, b: a * b),
     "div": (lambda a, b: a / (ops.square(b) + 1.0), lambda a, b: a / (b * b + 1.0)),
     "square": (lambda a, b: ops.square(a), lambda a, b: torch.square(a)),
-    "reciprocal": (lambda a, b: ops.reciprocal(ops.square(a) + 0.5), lambda a, b: 1.0 / (a * a + 0.5)),
+    "reciprocal": (
+        lambda a, b: ops.reciprocal(ops.square(a) + 0.5),
+        lambda a, b: 1.0 / (a * a + 0.5),
+    ),
     "sin": (lambda a, b: ops.sin(a), lambda a, b: torch.sin(a)),
     "cos": (lambda a, b: ops.cos(a), lambda a, b: torch.cos(a)),
     "tanh": (lambda a, b: ops.tanh(a), lambda a, b: torch.tanh(a)),
@@ -59,8 +62,10 @@ def main(argv=None) -> None:
         t_ibp = timed(lambda b=bounded: b(ix, iy))
         t_torch = timed(lambda p=plain: p(tx, ty))
         rows.append((name, t_lin, t_ibp, t_torch))
-        print(f"{name:16s} linear {t_lin / N * 1e9:8.1f} ns  interval {t_ibp / N * 1e9:8.1f} ns  "
-              f"torch {t_torch / N * 1e9:6.2f} ns")
+        print(
+            f"{name:16s} linear {t_lin / N * 1e9:8.1f} ns  interval {t_ibp / N * 1e9:8.1f} ns  "
+            f"torch {t_torch / N * 1e9:6.2f} ns"
+        )
     lines = [
         "# Bound-engine throughput",
         "",
@@ -74,7 +79,9 @@ def main(argv=None) -> None:
         "|---|---|---|---|---|",
     ]
     for name, a, b, c in rows:
-        lines.append(f"| {name} | {a / N * 1e9:.1f} | {b / N * 1e9:.1f} | {c / N * 1e9:.2f} | {a / c:.0f}x |")
+        lines.append(
+            f"| {name} | {a / N * 1e9:.1f} | {b / N * 1e9:.1f} | {c / N * 1e9:.2f} | {a / c:.0f}x |"
+        )
     lines += ["", "Reproduce: `python verify/bench_bounds.py`."]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text("\n".join(lines) + "\n")

@@ -1,0 +1,627 @@
+"""Bounds on a whole rendered observation: per-entity bounds blended by alpha compositing.
+
+Holds `observation_bounds` (the entry point, with its modes), `ImageBounds` (sparse bounds on
+an image: the pixels that can change, bounded; the rest exact) and `ObservationBounds` (the same
+for the flat observation vector the policy reads, velocities appended).
+
+Modes, selectable so that benchmarks compare them on the same inputs:
+- `state` (default): each entity's pixels are bounded directly in the state (and nuisance)
+  variables it depends on, then blended with McCormick products (DESIGN §3.2-3.3).
+- `paper`: each entity's pixels are bounded in its transformation parameters mu (angle,
+  translation, scale) over the interval hull of mu(box), then composed with linear bounds on
+  mu(z), as the paper does.
+- `joint`: the composited pixel is bounded directly on cells over all the scene's variables,
+  so blending adds no product slack; it pays when the scene depends on few variables.
+- `ibp`: plain interval bounds (one cell, the whole box); the baseline the others must beat.
+
+Compositing (premultiplied): `Y <- Y (1 - alpha_i) + C_i` back to front from the background
+and the leading static layers; brightness and contrast then give
+`Y <- clamp(contrast * Y + brightness, 0, 1)`. With `deployed=True` the bounds also cover the
+float32 observation the wrapper returns: the exact pixels are the float32 values and every
+bounded pixel is widened by one float32 rounding per compositing step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from certgym.bounds import DTYPE, Box, Interval, LinearBounds, ops
+from certgym.perception.pixels import (
+    CellIntervals,
+    Footprint,
+    Grid,
+    cell_ranges,
+    choose_grid,
+    fit_lines,
+    footprint,
+    footprint_intervals,
+)
+from certgym.scene.scene import NUISANCE, Scene
+from certgym.scene.transforms import Pose
+
+MODES = ("state", "paper", "joint", "ibp")
+_F32 = 2.0**-24
+
+
+class Layer:
+    """One entity's layer bounds: `index` (B, P) and `bounds` (LinearBounds (B, P, 4)), fitted
+    on first use when the blend did not need them."""
+
+    def __init__(
+        self,
+        index: Tensor,
+        bounds: LinearBounds | None = None,
+        cells: CellIntervals | None = None,
+        box: Box | None = None,
+    ):
+        self.index, self._bounds, self._cells, self._box = index, bounds, cells, box
+
+    @property
+    def bounds(self) -> LinearBounds:
+        if self._bounds is None:
+            self._bounds = _lines(self._cells, self._box)
+        return self._bounds
+
+
+@dataclass
+class ImageBounds:
+    """Bounds on a batch of rendered images, sparse over pixels.
+
+    `index` (B, P): flat pixel indices (N*N marks padding); `bounds`: LinearBounds (B, P, 3) of
+    those pixels' RGB; every other pixel equals `base` (B, 3, N*N) exactly. `entities` keeps
+    each entity's own `Layer` (RGBA bounds on its pixels).
+    """
+
+    scene: Scene
+    box: Box
+    base: Tensor
+    index: Tensor
+    bounds: LinearBounds
+    mode: str
+    entities: dict[str, Layer] = field(default_factory=dict)
+
+    def evaluate(self, z: Tensor) -> tuple[Tensor, Tensor]:
+        """Lower and upper images at points z (B, n, d): two (B, n, 3, N, N) tensors."""
+        return _dense_eval(self.base, self.index, self.bounds, z, self.scene.size, 3)
+
+    def entity_evaluate(self, name: str, z: Tensor) -> tuple[Tensor, Tensor]:
+        """Lower and upper RGBA layers of one entity at points z: (B, n, 4, N, N) each."""
+        layer = self.entities[name]
+        idx, lb = layer.index, layer.bounds
+        base = torch.zeros(self.box.batch, 4, self.scene.size**2, dtype=DTYPE, device=z.device)
+        return _dense_eval(base, idx, lb, z, self.scene.size, 4)
+
+    def interval(self) -> tuple[Tensor, Tensor]:
+        """Concrete lower and upper images over each box: (B, 3, N, N) each."""
+        B, N = self.box.batch, self.scene.size
+        lo, hi = self.base.clone(), self.base.clone()
+        _scatter_pixels(lo, self.index, self.bounds.lower())
+        _scatter_pixels(hi, self.index, self.bounds.upper())
+        return lo.view(B, 3, N, N), hi.view(B, 3, N, N)
+
+
+def _scatter_pixels(img: Tensor, index: Tensor, vals: Tensor) -> None:
+    """img (B, C, NN) <- vals (B, P, C) at pixel indices (B, P); padding (N*N) is dropped."""
+    B, C, NN = img.shape
+    ok = index < NN
+    safe = torch.where(ok, index, 0)
+    cur = img.gather(2, safe[:, None].expand(B, C, -1))
+    new = torch.where(ok[:, None], vals.transpose(1, 2), cur)
+    img.scatter_(2, safe[:, None].expand(B, C, -1), new)
+
+
+def _dense_eval(base, index, lb: LinearBounds, z, N, C):
+    B, n = z.shape[:2]
+    lo_p, hi_p = lb.evaluate(z)  # (B, n, P, C)
+    lo = base[:, None].expand(B, n, C, N * N).clone()
+    hi = lo.clone()
+    ok = index < N * N
+    safe = torch.where(ok, index, 0)[:, None, None].expand(B, n, C, -1)
+    for img, v in ((lo, lo_p), (hi, hi_p)):
+        cur = img.gather(3, safe)
+        img.scatter_(3, safe, torch.where(ok[:, None, None], v.transpose(2, 3), cur))
+    return lo.view(B, n, C, N, N), hi.view(B, n, C, N, N)
+
+
+@dataclass
+class ObservationBounds:
+    """Bounds on a flat observation of F features, sparse: features `index` (B, K) (F marks
+    padding) are bounded by `bounds` (LinearBounds (B, K)); all others equal `base` (B, F)."""
+
+    base: Tensor
+    index: Tensor
+    bounds: LinearBounds
+
+    @property
+    def features(self) -> int:
+        return self.base.shape[1]
+
+    def dense(self) -> LinearBounds:
+        """The same bounds over all F features, (B, F)."""
+        B, F = self.base.shape
+        d = self.bounds.box.dim
+        b = self.bounds
+
+        def put(vals, fill):  # fill (B, F, ...) <- vals (B, K, ...) at index; padding -> sink
+            full = torch.cat([fill, torch.zeros_like(fill[:, :1])], 1)
+            idx = self.index.reshape(self.index.shape + (1,) * (vals.ndim - 2)).expand_as(vals)
+            return full.scatter(1, idx, vals)[:, :F]
+
+        zA = torch.zeros(B, F, d, dtype=DTYPE, device=self.base.device)
+        return LinearBounds(
+            put(b.lA, zA),
+            put(b.lb, self.base),
+            put(b.uA, zA),
+            put(b.ub, self.base),
+            b.box,
+            put(b.lo, self.base),
+            put(b.hi, self.base),
+        )
+
+
+# ------------------------------------------------------------------------------------ checks
+
+
+def _check_box(scene: Scene, box: Box) -> None:
+    if not isinstance(box, Box):
+        raise TypeError(
+            f"observation_bounds: box must be a certgym.bounds.Box, got {type(box).__name__}"
+        )
+    if box.batch == 0:
+        raise ValueError("observation_bounds: the box is empty (no cells)")
+    names = scene.variables
+    if box.names is not None and tuple(box.names) != names:
+        unknown = [n for n in box.names if n not in names]
+        raise ValueError(
+            f"observation_bounds: box over {tuple(box.names)} but scene {scene.name!r} has "
+            f"variables {names}" + (f"; unknown: {unknown}" if unknown else "")
+        )
+    if box.dim != len(names):
+        raise ValueError(
+            f"observation_bounds: box has {box.dim} dimensions but scene {scene.name!r} has "
+            f"{len(names)} variables {names}"
+        )
+
+
+# ------------------------------------------------------------------------------------ entities
+
+
+def _values(scene: Scene, box: Box, grid: Grid) -> dict:
+    """Interval of every scene variable on every grid cell, (B, Q); ungridded ones span the
+    whole box."""
+    B, Q = grid.centres.shape[:2]
+    out = {}
+    ivs = dict(zip(grid.dims, grid.intervals(), strict=True))
+    for j, name in enumerate(scene.variables):
+        if j in ivs:
+            out[name] = ivs[j]
+        else:
+            out[name] = Interval(
+                box.lo[:, j : j + 1].expand(B, Q), box.hi[:, j : j + 1].expand(B, Q)
+            )
+    return out
+
+
+def _box_values(scene: Scene, box: Box) -> dict:
+    return {
+        n: Interval(box.lo[:, j : j + 1], box.hi[:, j : j + 1])
+        for j, n in enumerate(scene.variables)
+    }
+
+
+def _entity_footprint(scene: Scene, i: int, box: Box, cells: int) -> Footprint:
+    """Entity i's footprint on a grid over the variables it depends on (mode `state`), or on
+    the whole box as one cell (cells=1, mode `ibp`)."""
+    names = scene.entity_inputs(i)
+    dims = tuple(scene.variables.index(n) for n in names)
+    counts = choose_grid(scene, i, box, dims, cells) if cells > 1 else (1,) * len(dims)
+    grid = Grid.over(box, dims, counts)
+    cell_pose = scene.world_pose(
+        i, {k: v.unsqueeze(1) for k, v in _values(scene, box, grid).items()}
+    )
+    box_pose = scene.world_pose(i, _box_values(scene, box))
+    return footprint(scene.entities[i], scene.size, grid, cell_pose, box_pose)
+
+
+def _entity_state(scene: Scene, i: int, box: Box, cells: int) -> tuple[Tensor, LinearBounds]:
+    fp = _entity_footprint(scene, i, box, cells)
+    lo, hi = cell_ranges(scene.entities[i], fp)
+    return fp.index, _lines(CellIntervals(fp.index, lo, hi, fp.grid), box)
+
+
+def _lines(ci: CellIntervals, box: Box) -> LinearBounds:
+    lA, lb, uA, ub = fit_lines(ci, box.dim)
+    return LinearBounds(lA, lb, uA, ub, box, ci.lo.amin(2), ci.hi.amax(2))
+
+
+_MU = ("angle", "tx", "ty", "scale")
+
+
+def _entity_paper(scene: Scene, i: int, box: Box, cells: int) -> tuple[Tensor, LinearBounds]:
+    """The paper's route: pixel bounds in the transformation parameters mu over the interval
+    hull of mu(box), composed with linear bounds of mu(z)."""
+    e = scene.entities[i]
+    mu_box = scene.world_pose(i, _box_values(scene, box))  # Interval fields (B, 1)
+    z = LinearBounds.variables(box)
+    mu_lin = scene.world_pose(i, {n: z[:, j] for j, n in enumerate(scene.variables)})
+    fields = [f for f in _MU if isinstance(getattr(mu_box, f), Interval)]
+    B = box.batch
+    lo = (
+        torch.stack([getattr(mu_box, f).lo.reshape(B) for f in fields], 1)
+        if fields
+        else torch.zeros(B, 0, dtype=DTYPE)
+    )
+    hi = (
+        torch.stack([getattr(mu_box, f).hi.reshape(B) for f in fields], 1)
+        if fields
+        else torch.zeros(B, 0, dtype=DTYPE)
+    )
+    mbox = Box(lo, hi, device=box.device)
+    # cells shared out by the pixel displacement each parameter causes across its range
+    x0, y0, x1, y1 = e.support()
+    reach = max(abs(x0 - e.pivot[0]), abs(x1 - e.pivot[0])) + max(
+        abs(y0 - e.pivot[1]), abs(y1 - e.pivot[1])
+    )
+    w = (hi - lo).amax(0)
+    disp = [float(w[k]) * (reach if f in ("angle", "scale") else 1.0) for k, f in enumerate(fields)]
+    counts = [1] * len(fields)
+    while fields:
+        k = max(range(len(fields)), key=lambda j: disp[j] / counts[j])
+        rest = 1
+        for j, c in enumerate(counts):
+            rest *= c if j != k else 1
+        if disp[k] / counts[k] < 0.05 or rest * (counts[k] + 1) > cells:
+            break
+        counts[k] += 1
+    grid = Grid.over(mbox, tuple(range(len(fields))), tuple(counts))
+    ivs = grid.intervals()
+    cell_pose = Pose(
+        **{
+            f: (ivs[fields.index(f)].unsqueeze(1) if f in fields else getattr(mu_box, f))
+            for f in _MU
+        }
+    )
+    box_pose = Pose(**{f: getattr(mu_box, f) for f in _MU})
+    ci = footprint_intervals(e, scene.size, grid, cell_pose, box_pose)
+    lA, lb, uA, ub = fit_lines(ci, len(fields))  # affine in mu
+    # substitute the linear bounds of mu(z): a.mu >= a+ . lower(mu) + a- . upper(mu)
+    d = box.dim
+    P, C = lb.shape[1], lb.shape[2]
+    LA = torch.zeros(B, P, C, d, dtype=DTYPE, device=box.device)
+    UA = torch.zeros_like(LA)
+    LB, UB = lb.clone(), ub.clone()
+    for k, f in enumerate(fields):
+        m = getattr(mu_lin, f)
+        mlA, mlb, muA, mub = (
+            m.lA[:, None, None],
+            m.lb[:, None, None],
+            m.uA[:, None, None],
+            m.ub[:, None, None],
+        )
+        al, au = lA[..., k], uA[..., k]
+        LA = LA + al.clamp(min=0)[..., None] * mlA + al.clamp(max=0)[..., None] * muA
+        LB = LB + al.clamp(min=0) * mlb + al.clamp(max=0) * mub
+        UA = UA + au.clamp(min=0)[..., None] * muA + au.clamp(max=0)[..., None] * mlA
+        UB = UB + au.clamp(min=0) * mub + au.clamp(max=0) * mlb
+    return ci.index, LinearBounds(LA, LB, UA, UB, box, ci.lo.amin(2), ci.hi.amax(2))
+
+
+# ------------------------------------------------------------------------------------ blending
+
+
+def _union(indices: list[Tensor], B: int, NN: int, device) -> tuple[Tensor, Tensor]:
+    """Union of per-entity pixel lists per box: (index (B, P), dense position map (B, NN + 1))."""
+    mask = torch.zeros(B, NN + 1, dtype=torch.bool, device=device)
+    for idx in indices:
+        mask.scatter_(1, idx.clamp(max=NN), True)
+    mask[:, NN] = False
+    count = mask.sum(1)
+    P = int(count.max()) if B else 0
+    order = torch.argsort((~mask[:, :NN]).to(torch.int8), dim=1, stable=True)[:, :P]
+    valid = torch.arange(P, device=device)[None] < count[:, None]
+    index = torch.where(valid, order, NN)
+    pos = torch.full((B, NN + 1), P, dtype=torch.long, device=device)
+    pos.scatter_(1, index, torch.arange(P, device=device).expand(B, P).contiguous())
+    pos[:, NN] = P
+    return index, pos
+
+
+def _gather_into(lb: LinearBounds, idx: Tensor, pos: Tensor, P: int, box: Box) -> LinearBounds:
+    """An entity's bounds (B, P_e, C) moved to union positions (B, P, C); absent pixels are
+    exactly 0."""
+    B, Pe, C = lb.lb.shape
+    d = box.dim
+    where = pos.gather(1, idx.clamp(max=pos.shape[1] - 1))  # (B, P_e), P for padding
+
+    def move(t, extra):
+        out = torch.zeros((B, P + 1, C) + extra, dtype=DTYPE, device=t.device)
+        out.scatter_(1, where.reshape((B, Pe) + (1,) * (1 + len(extra))).expand_as(t), t)
+        return out[:, :P]
+
+    return LinearBounds(
+        move(lb.lA, (d,)),
+        move(lb.lb, ()),
+        move(lb.uA, (d,)),
+        move(lb.ub, ()),
+        box,
+        move(lb.lo, ()),
+        move(lb.hi, ()),
+    )
+
+
+def _pixels_of(base: Tensor, index: Tensor) -> Tensor:
+    """base (B, C, NN) at pixel indices (B, P) -> (B, P, C) (padding reads pixel 0)."""
+    NN = base.shape[2]
+    safe = torch.where(index < NN, index, 0)
+    return base.gather(2, safe[:, None].expand(-1, base.shape[1], -1)).transpose(1, 2)
+
+
+def _brightness_contrast(scene: Scene, box: Box, base: Tensor, index: Tensor, Y: LinearBounds):
+    """clamp(contrast * Y + brightness, 0, 1): every pixel becomes a bounded one."""
+    B, _, NN = base.shape
+    z = LinearBounds.variables(box)
+    vars_ = scene.variables
+    full_index = torch.arange(NN, device=base.device).expand(B, NN).contiguous()
+    pos = torch.full((B, NN + 1), NN, dtype=torch.long, device=base.device)
+    pos[:, :NN] = torch.arange(NN, device=base.device)
+    dense = LinearBounds.constant(base.transpose(1, 2), box)  # (B, NN, 3)
+    if Y is not None:
+        moved = _gather_into(Y, index, pos, NN, box)
+        hit = torch.zeros(B, NN, dtype=torch.bool, device=base.device)
+        hit.scatter_(1, index.clamp(max=NN - 1), index < NN)
+        keep = hit[:, :, None].expand(B, NN, 3)
+
+        def pick(a, b):
+            return torch.where(keep[..., None] if a.ndim == 4 else keep, a, b)
+
+        dense = LinearBounds(
+            pick(moved.lA, dense.lA),
+            pick(moved.lb, dense.lb),
+            pick(moved.uA, dense.uA),
+            pick(moved.ub, dense.ub),
+            box,
+            pick(moved.lo, dense.lo),
+            pick(moved.hi, dense.hi),
+        )
+    c = z[:, vars_.index("contrast")] if "contrast" in vars_ else NUISANCE["contrast"]
+    b = z[:, vars_.index("brightness")] if "brightness" in vars_ else NUISANCE["brightness"]
+    if isinstance(c, LinearBounds):
+        c = c.reshape(B, 1, 1)
+    if isinstance(b, LinearBounds):
+        b = b.reshape(B, 1, 1)
+    out = ops.clamp(dense * c + b, 0.0, 1.0)
+    return full_index, out
+
+
+def _composite(scene, box, base, first, results) -> tuple[Tensor, LinearBounds | None]:
+    B, _, NN = base.shape
+    if not results:
+        return torch.full((B, 0), NN, dtype=torch.long, device=base.device), None
+    index, pos = _union([idx for idx, _ in results], B, NN, base.device)
+    P = index.shape[1]
+    Y = LinearBounds.constant(_pixels_of(base, index), box)  # (B, P, 3)
+    for idx, lb in results:
+        layer = _gather_into(lb, idx, pos, P, box)  # (B, P, 4)
+        alpha = layer[:, :, 3:4]
+        Y = _in_unit(Y * (1.0 - alpha) + layer[:, :, 0:3])
+    return index, Y
+
+
+def _take(Y: LinearBounds, where: Tensor) -> LinearBounds:
+    """Y (B, P, C) at positions `where` (B, M); position P (padding) reads position 0."""
+    P = Y.shape[1]
+    w = where.clamp(max=max(P - 1, 0))
+
+    def g(t):
+        return t.gather(1, w.reshape(w.shape + (1,) * (t.ndim - 2)).expand(w.shape + t.shape[2:]))
+
+    return LinearBounds(g(Y.lA), g(Y.lb), g(Y.uA), g(Y.ub), Y.box, g(Y.lo), g(Y.hi))
+
+
+def _put(Y: LinearBounds, where: Tensor, new: LinearBounds) -> LinearBounds:
+    """Y with positions `where` (B, M) replaced by `new` (B, M, C); position P is dropped."""
+    P = Y.shape[1]
+
+    def s(t, v):
+        full = torch.cat([t, torch.zeros_like(t[:, :1])], 1)
+        idx = where.reshape(where.shape + (1,) * (v.ndim - 2)).expand_as(v)
+        return full.scatter(1, idx, v)[:, :P]
+
+    return LinearBounds(
+        s(Y.lA, new.lA),
+        s(Y.lb, new.lb),
+        s(Y.uA, new.uA),
+        s(Y.ub, new.ub),
+        Y.box,
+        s(Y.lo, new.lo),
+        s(Y.hi, new.hi),
+    )
+
+
+def _select(mask: Tensor, a: LinearBounds, b: LinearBounds) -> LinearBounds:
+    """Per pixel (mask (B, M)), a where True else b."""
+    m3, m4 = mask[:, :, None], mask[:, :, None, None]
+    return LinearBounds(
+        torch.where(m4, a.lA, b.lA),
+        torch.where(m3, a.lb, b.lb),
+        torch.where(m4, a.uA, b.uA),
+        torch.where(m3, a.ub, b.ub),
+        a.box,
+        torch.where(m3, a.lo, b.lo),
+        torch.where(m3, a.hi, b.hi),
+    )
+
+
+def _in_unit(Y: LinearBounds) -> LinearBounds:
+    """Every composited pixel lies in [0, 1]: Y (1 - a) + C <= (1 - a) + a when Y <= 1, C <= a."""
+    return LinearBounds(Y.lA, Y.lb, Y.uA, Y.ub, Y.box, Y.lo.clamp(min=0.0), Y.hi.clamp(max=1.0))
+
+
+def _composite_state(scene, box, base, first, cells):
+    """Mode `state`: each entity on its own grid. Where the image beneath an entity is still
+    exact (a known colour u), the composited pixel u (1 - alpha) + C is bounded directly from
+    the same cells, which keeps the correlation between alpha and colour; elsewhere the
+    entity's channel bounds are blended with McCormick products."""
+    B, _, NN = base.shape
+    dyn = list(range(first, len(scene.entities)))
+    fps = [_entity_footprint(scene, i, box, cells) for i in dyn]
+    entities = {}
+    if not fps:
+        return torch.full((B, 0), NN, dtype=torch.long, device=base.device), None, entities
+    index, pos = _union([fp.index for fp in fps], B, NN, base.device)
+    Y = LinearBounds.constant(_pixels_of(base, index), box)  # (B, P, 3)
+    for i, fp in zip(dyn, fps, strict=True):
+        e = scene.entities[i]
+        where = pos.gather(1, fp.index)  # (B, P_e); P for padding
+        under = _take(Y, where)
+        exact = ((under.hi - under.lo) == 0).all(-1)
+        lo, hi, clo, chi = cell_ranges(e, fp, under.lo)
+        layer = Layer(fp.index, cells=CellIntervals(fp.index, lo, hi, fp.grid), box=box)
+        entities[e.name] = layer
+        new = _lines(CellIntervals(fp.index, clo, chi, fp.grid), box)
+        if not bool(exact.all()):
+            lb = layer.bounds
+            new = _select(exact, new, under * (1.0 - lb[:, :, 3:4]) + lb[:, :, 0:3])
+        Y = _put(Y, where, _in_unit(new))
+    return index, Y, entities
+
+
+def _joint(scene: Scene, box: Box, base: Tensor, first: int, cells: int):
+    """Bound the composited pixel directly on cells over all the variables the layers use."""
+    B, _, NN = base.shape
+    dyn = list(range(first, len(scene.entities)))
+    names = sorted({n for i in dyn for n in scene.entity_inputs(i)}, key=scene.variables.index)
+    dims = tuple(scene.variables.index(n) for n in names)
+    # share the cells out by the largest displacement any entity sees for each variable
+    counts = [1] * len(dims)
+    if dims:
+        per = [choose_grid(scene, i, box, dims, cells) for i in dyn]
+        counts = [max(p[k] for p in per) for k in range(len(dims))]
+        while _prod(counts) > cells:
+            k = max(range(len(dims)), key=lambda j: counts[j])
+            counts[k] = max(1, counts[k] // 2)
+    grid = Grid.over(box, dims, tuple(counts))
+    values = {k: v.unsqueeze(1) for k, v in _values(scene, box, grid).items()}
+    bvals = _box_values(scene, box)
+    own = []
+    for i in dyn:
+        e = scene.entities[i]
+        bp = scene.world_pose(i, bvals)
+        cp = scene.world_pose(i, values)
+        own.append(footprint_intervals(e, scene.size, grid, cp, bp).index)
+    index, _ = _union(own, B, NN, base.device)
+    Q = grid.size
+    ylo = _pixels_of(base, index)[:, :, None].expand(-1, -1, Q, -1)  # (B, P, Q, 3)
+    yhi = ylo
+    entities = {}
+    for i in dyn:
+        e = scene.entities[i]
+        cp = scene.world_pose(i, values)
+        ci = footprint_intervals(e, scene.size, grid, cp, None, index=index)
+        entities[e.name] = Layer(index, cells=ci, box=box)
+        a = Interval(ci.lo[..., 3:4], ci.hi[..., 3:4])
+        col = Interval(ci.lo[..., :3], ci.hi[..., :3])
+        y = Interval(ylo, yhi) * (1.0 - a) + col
+        ylo, yhi = y.lo.clamp(0.0, 1.0), y.hi.clamp(0.0, 1.0)
+    return index, _lines(CellIntervals(index, ylo, yhi, grid), box), entities
+
+
+def _prod(xs):
+    p = 1
+    for x in xs:
+        p *= x
+    return p
+
+
+def observation_bounds(
+    scene: Scene, box: Box, mode: str = "state", cells: int = 32, deployed: bool = False
+) -> ImageBounds:
+    """Sound bounds on the rendered image of every z in each box.
+
+    Args:
+        scene: the scene (its nuisance box, if any, is part of the variables).
+        box: a `Box` over `scene.variables` (the state, then the active nuisance), batch B.
+        mode: "state" (default), "paper", "joint" or "ibp" (see the module docstring).
+        cells: about how many grid cells each entity (or the joint scene) is cut into.
+        deployed: also cover the float32 rounding of the wrapper's observation.
+
+    Returns:
+        ImageBounds whose `evaluate(z)` gives lower and upper images at points of the box.
+
+    Example:
+        >>> from certgym.scene import make_scene
+        >>> import math
+        >>> scene = make_scene("pendulum", 10)
+        >>> b = observation_bounds(scene, Box([math.radians(40), 0.0], [math.radians(45), 0.0]))
+        >>> tuple(b.bounds.shape[2:])
+        (3,)
+    """
+    if mode not in MODES:
+        raise ValueError(f"observation_bounds: unknown mode {mode!r}; choose one of {MODES}")
+    if isinstance(cells, bool) or not isinstance(cells, int) or cells < 1:
+        raise ValueError(f"observation_bounds: cells must be a positive integer, got {cells!r}")
+    _check_box(scene, box)
+    B = box.batch
+    NN = scene.size**2
+    first = scene._static_count()
+    base = (scene._static_image() if first else scene.background.view(3, 1).expand(3, NN)).to(
+        box.device
+    )
+    base = base[None].expand(B, 3, NN).clone()
+    entities: dict = {}
+    if mode == "joint":
+        index, Y, entities = _joint(scene, box, base, first, cells)
+    elif mode == "state":
+        index, Y, entities = _composite_state(scene, box, base, first, cells)
+    else:
+        results = []
+        for i in range(first, len(scene.entities)):
+            if mode == "paper":
+                r = _entity_paper(scene, i, box, cells)
+            else:
+                r = _entity_state(scene, i, box, cells if mode == "state" else 1)
+            entities[scene.entities[i].name] = Layer(r[0], r[1])
+            results.append(r)
+        index, Y = _composite(scene, box, base, first, results)
+    if "brightness" in scene.nuisance or "contrast" in scene.nuisance:
+        index, Y = _brightness_contrast(scene, box, base, index, Y)
+    if Y is None:
+        Y = LinearBounds.constant(torch.zeros(B, 0, 3, dtype=DTYPE, device=box.device), box)
+    if deployed:
+        # the wrapper stores the image in float32: exact pixels are rounded once, and each
+        # compositing step (and brightness/contrast) rounds a value in [0, 1] by <= 2^-24
+        base = base.to(torch.float32).to(DTYPE)
+        pad = (len(scene.entities) + 2) * _F32
+        Y = LinearBounds(Y.lA, Y.lb - pad, Y.uA, Y.ub + pad, box, Y.lo - pad, Y.hi + pad)
+    return ImageBounds(scene, box, base, index, Y, mode, entities)
+
+
+def flat_observation(
+    img: ImageBounds, velocities: tuple[str, ...] = (), deployed: bool = True
+) -> ObservationBounds:
+    """The flat observation vector `[image (3 N N), velocities]` that the wrapper returns, as
+    ObservationBounds: image pixel (p, channel c) is feature c N^2 + p; each velocity is the
+    identity map of its state variable (widened by its float32 rounding when deployed)."""
+    scene, box = img.scene, img.box
+    B, NN = box.batch, scene.size**2
+    F = 3 * NN + len(velocities)
+    base = torch.zeros(B, F, dtype=DTYPE, device=box.device)
+    base[:, : 3 * NN] = img.base.reshape(B, 3 * NN)
+    ch = torch.arange(3, device=box.device) * NN
+    pix = img.index[:, :, None] + ch  # (B, P, 3)
+    pix = torch.where(img.index[:, :, None] < NN, pix, F)
+    parts = [img.bounds.reshape(B, -1)]
+    idx = [pix.reshape(B, -1)]
+    if velocities:
+        z = LinearBounds.variables(box)
+        cols = [scene.variables.index(v) for v in velocities]
+        v = z[:, cols]
+        if deployed:
+            pad = _F32 * torch.maximum(v.lo.abs(), v.hi.abs())
+            v = LinearBounds(v.lA, v.lb - pad, v.uA, v.ub + pad, box, v.lo - pad, v.hi + pad)
+        parts.append(v)
+        idx.append(torch.arange(3 * NN, F, device=box.device).expand(B, len(velocities)))
+    return ObservationBounds(base, torch.cat(idx, 1), LinearBounds.cat(parts, 1))

@@ -1,0 +1,396 @@
+"""Pixel-wise linear bounds of one entity's layer over a box (the paper's DeepG step, §3.2).
+
+Holds `Grid` (a uniform grid of small cells over some variables of every box in a batch),
+`choose_grid` (how many cells each variable gets), `footprint_intervals` (for every pixel the
+entity can reach, the sound interval of each RGBA channel on every cell), `bilinear_range`
+(the exact range of the bilinear interpolant over a rectangle of sprite coordinates) and
+`fit_lines` (sound affine lower and upper functions from per-cell intervals).
+
+The recipe, vectorised over boxes, pixels, cells and channels:
+
+1. Cover the entity's variables with a grid of cells Q.
+2. On each cell, interval arithmetic through the pose map and the inverse transform gives a
+   rectangle of sprite coordinates; the bilinear interpolant takes its extremes over a rectangle
+   at the rectangle's corners, where its edges cross texel-centre lines, and at texel centres
+   inside it, so evaluating it on that small lattice gives the exact range [m_Q, M_Q].
+3. Pick a slope a (least squares through the cells, and variants), then take the offset
+   b = min_Q (m_Q - max_{z in Q} a.z). That line is below the pixel on every cell, hence on the
+   whole box, for ANY slope; the candidate with the largest mean over the box is kept.
+4. Only pixels whose rectangles meet the sprite can be non-zero; every other pixel is exactly 0.
+
+No solver is involved (DeepG solves an LP per pixel and then runs Lipschitz optimisation to
+shift it); the guarantee is the same.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from certgym.bounds import DTYPE, Box, Interval
+from certgym.scene.scene import Entity, Scene, bilinear
+from certgym.scene.transforms import Pose, apply, inverse_map
+
+_RECT_PAD = 1e-10  # sprite-coordinate widening of every rectangle, for float rounding
+_K_MAX = 8  # lattice points per axis; wider rectangles fall back to the sprite's range
+
+
+@dataclass
+class Grid:
+    """Cells over `dims` (indices into the box's variables) of every box in a batch.
+
+    `centres` (B, Q, m) and `radius` (B, m): cell q of box b is centres[b, q] ± radius[b].
+    `counts` is the number of cells per variable (the same for every box).
+    """
+
+    dims: tuple[int, ...]
+    counts: tuple[int, ...]
+    centres: Tensor
+    radius: Tensor
+
+    @property
+    def size(self) -> int:
+        return self.centres.shape[1]
+
+    @classmethod
+    def over(cls, box: Box, dims: tuple[int, ...], counts: tuple[int, ...]) -> Grid:
+        B = box.batch
+        lo, hi = box.lo[:, list(dims)], box.hi[:, list(dims)]
+        if not dims:
+            return cls(
+                (),
+                (),
+                torch.zeros(B, 1, 0, dtype=DTYPE, device=box.device),
+                torch.zeros(B, 0, dtype=DTYPE, device=box.device),
+            )
+        axes = []
+        for j, n in enumerate(counts):
+            t = (torch.arange(n, dtype=DTYPE, device=box.device) + 0.5) / n  # (n,)
+            axes.append(lo[:, j : j + 1] + t[None] * (hi - lo)[:, j : j + 1])  # (B, n)
+        mesh = torch.stack(
+            [
+                a.reshape((B,) + (1,) * j + (-1,) + (1,) * (len(axes) - j - 1)).expand(
+                    (B,) + tuple(counts)
+                )
+                for j, a in enumerate(axes)
+            ],
+            -1,
+        )
+        n_total = math.prod(counts)
+        radius = 0.5 * (hi - lo) / torch.tensor(counts, dtype=DTYPE, device=box.device)
+        return cls(tuple(dims), tuple(counts), mesh.reshape(B, n_total, len(dims)), radius)
+
+    def intervals(self) -> list[Interval]:
+        """One Interval (B, Q) per gridded variable."""
+        return [
+            Interval(
+                self.centres[..., j] - self.radius[:, j : j + 1],
+                self.centres[..., j] + self.radius[:, j : j + 1],
+            )
+            for j in range(len(self.dims))
+        ]
+
+
+def choose_grid(
+    scene: Scene, i: int, box: Box, dims: tuple[int, ...], target: int
+) -> tuple[int, ...]:
+    """Cells per variable for entity i: about `target` cells in all, shared out so that each
+    cell moves the sprite by a similar number of pixels (the displacement of its support
+    corners when that variable alone sweeps its range, measured at the box centre)."""
+    if not dims:
+        return ()
+    disp = []
+    e = scene.entities[i]
+    x0, y0, x1, y1 = e.support()
+    cx = torch.tensor([x0, x1, x1, x0, 0.5 * (x0 + x1)], dtype=DTYPE, device=box.device)
+    cy = torch.tensor([y0, y0, y1, y1, 0.5 * (y0 + y1)], dtype=DTYPE, device=box.device)
+    centre = box.centre
+    for j in dims:
+        pts = []
+        for end in (box.lo[:, j], box.hi[:, j]):
+            z = centre.clone()
+            z[:, j] = end
+            vals = {k: z[:, m : m + 1] for m, k in enumerate(scene.variables)}
+            pose = scene.world_pose(i, vals)
+            pose = Pose(*(torch.as_tensor(getattr(pose, f), dtype=DTYPE) for f in Pose.FIELDS))
+            pts.append(apply(pose, e.pivot, (cx[None], cy[None])))
+        d = torch.sqrt((pts[0][0] - pts[1][0]) ** 2 + (pts[0][1] - pts[1][1]) ** 2)
+        disp.append(float(d.max()))
+    counts = [1] * len(dims)
+    # Refine the variable whose cells move the sprite most (doubling, else by one), until the
+    # budget is spent or every cell moves it by less than a twentieth of a pixel.
+    while True:
+        j = max(range(len(dims)), key=lambda k: disp[k] / counts[k])
+        if disp[j] / counts[j] < 0.05:
+            break
+        rest = math.prod(counts) // counts[j]
+        grown = next((n for n in (2 * counts[j], counts[j] + 1) if rest * n <= target), None)
+        if grown is None:
+            break
+        counts[j] = grown
+    return tuple(counts)
+
+
+def bilinear_range(
+    entity: Entity, x0: Tensor, x1: Tensor, y0: Tensor, y1: Tensor, under: Tensor | None = None
+):
+    """Exact [min, max] of the entity's bilinear interpolant over sprite rectangles
+    [x0, x1] x [y0, y1]; returns two tensors of shape (*x0.shape, 4).
+
+    Within a texel square the interpolant is bilinear, so over a rectangle its extremes lie on
+    the lattice {x0, texel-centre lines crossing (x0, x1), x1} x {the same in y}. Rectangles
+    spanning more than _K_MAX - 1 texels get the sprite's global range instead (sound, loose).
+
+    With `under` (*x0.shape, 3), the exact range of the layer composited over that constant
+    colour, `under (1 - alpha) + C`, is returned too (a linear combination of the channels, so
+    also bilinear per texel square): then four tensors.
+    """
+    fx0 = torch.floor(x0)
+    fy0 = torch.floor(y0)
+    span_x = (x1 - fx0).amax() if x0.numel() else torch.tensor(0.0)
+    span_y = (y1 - fy0).amax() if y0.numel() else torch.tensor(0.0)
+    Kx = int(min(math.ceil(float(span_x)) + 1, _K_MAX))
+    Ky = int(min(math.ceil(float(span_y)) + 1, _K_MAX))
+    ax = torch.arange(max(Kx, 1), dtype=DTYPE, device=x0.device)
+    ay = torch.arange(max(Ky, 1), dtype=DTYPE, device=x0.device)
+    xs = torch.minimum(torch.maximum(fx0[..., None] + ax, x0[..., None]), x1[..., None])  # (S, Kx)
+    ys = torch.minimum(torch.maximum(fy0[..., None] + ay, y0[..., None]), y1[..., None])  # (S, Ky)
+    X = xs[..., :, None].expand(xs.shape + (ys.shape[-1],))
+    Y = ys[..., None, :].expand(ys.shape[:-1] + (xs.shape[-1], ys.shape[-1]))
+    v = bilinear(entity, X, Y)  # (4, S, Kx, Ky)
+    lo = v.amin((-2, -1)).movedim(0, -1)
+    hi = v.amax((-2, -1)).movedim(0, -1)
+    wide = ((x1 - fx0) > _K_MAX - 1) | ((y1 - fy0) > _K_MAX - 1)
+    any_wide = bool(wide.any())
+    if any_wide:
+        s = entity.sprite.to(x0.device)
+        glo = torch.minimum(s.amin((1, 2)), torch.zeros(4, dtype=DTYPE, device=x0.device))
+        ghi = s.amax((1, 2))
+        lo = torch.where(wide[..., None], glo, lo)
+        hi = torch.where(wide[..., None], ghi, hi)
+    if under is None:
+        return lo, hi
+    u = under.movedim(-1, 0)[..., None, None]  # (3, S, 1, 1)
+    comp = u * (1.0 - v[3:4]) + v[:3]  # (3, S, Kx, Ky)
+    clo = comp.amin((-2, -1)).movedim(0, -1)
+    chi = comp.amax((-2, -1)).movedim(0, -1)
+    if any_wide:  # interval arithmetic on the global channel ranges
+        a = Interval(lo[..., 3:4], hi[..., 3:4])
+        c = Interval(under, under) * (1.0 - a) + Interval(lo[..., :3], hi[..., :3])
+        # a layer over a colour in [0, 1] stays in [0, 1]
+        clo = torch.where(wide[..., None], c.lo.clamp(min=0.0), clo)
+        chi = torch.where(wide[..., None], c.hi.clamp(max=1.0), chi)
+    return lo, hi, clo, chi
+
+
+def _source_rect(pose: Pose, e: Entity, px: Tensor, py: Tensor) -> tuple[Interval, Interval]:
+    """Interval rectangle of sprite points seen by pixel centres (px, py) under a pose whose
+    fields are Intervals or numbers."""
+    qx, qy = inverse_map(pose, e.pivot, (px, py))
+    qx = qx if isinstance(qx, Interval) else Interval.point(torch.as_tensor(qx, dtype=DTYPE))
+    qy = qy if isinstance(qy, Interval) else Interval.point(torch.as_tensor(qy, dtype=DTYPE))
+    return qx, qy
+
+
+def _window(pose: Pose, e: Entity, N: int, B: int, device) -> tuple[Tensor, Tensor, Tensor]:
+    """Pixels (B, M) whose centres may see the sprite under an interval pose of shape (B, 1):
+    the bounding box of the support corners' image. Returns flat indices (NN for pixels off
+    the window of a smaller box) and the pixel centres."""
+    x0, y0, x1, y1 = e.support()
+    cx = torch.tensor([x0, x1, x1, x0], dtype=DTYPE, device=device)[None]
+    cy = torch.tensor([y0, y0, y1, y1], dtype=DTYPE, device=device)[None]
+    X, Y = apply(pose, e.pivot, (cx, cy))
+    X = (
+        X
+        if isinstance(X, Interval)
+        else Interval.point(torch.as_tensor(X, dtype=DTYPE).expand(B, 4))
+    )
+    Y = (
+        Y
+        if isinstance(Y, Interval)
+        else Interval.point(torch.as_tensor(Y, dtype=DTYPE).expand(B, 4))
+    )
+    xlo, xhi = X.lo.expand(B, 4).amin(1), X.hi.expand(B, 4).amax(1)
+    ylo, yhi = Y.lo.expand(B, 4).amin(1), Y.hi.expand(B, 4).amax(1)
+    j0 = torch.ceil(xlo - 0.5 - 1e-6).clamp(0, N).long()
+    j1 = torch.floor(xhi - 0.5 + 1e-6).clamp(-1, N - 1).long()
+    i0 = torch.ceil(ylo - 0.5 - 1e-6).clamp(0, N).long()
+    i1 = torch.floor(yhi - 0.5 + 1e-6).clamp(-1, N - 1).long()
+    W = int((j1 - j0 + 1).clamp(min=0).max()) if B else 0
+    H = int((i1 - i0 + 1).clamp(min=0).max()) if B else 0
+    jj = j0[:, None] + torch.arange(W, device=device)[None]
+    ii = i0[:, None] + torch.arange(H, device=device)[None]
+    ok = (jj[:, None, :] <= j1[:, None, None]) & (ii[:, :, None] <= i1[:, None, None])
+    idx = torch.where(ok, ii[:, :, None] * N + jj[:, None, :], N * N).reshape(B, H * W)
+    px = (jj.to(DTYPE) + 0.5)[:, None, :].expand(B, H, W).reshape(B, H * W)
+    py = (ii.to(DTYPE) + 0.5)[:, :, None].expand(B, H, W).reshape(B, H * W)
+    return idx, px, py
+
+
+def _compact(keep: Tensor, idx: Tensor, *tensors: Tensor):
+    """Move each row's kept entries to the front and cut every row to the longest count.
+
+    `keep` is (B, M); `idx` (B, M) and `tensors` (B, M, ...) are gathered alike. Slots past a
+    row's count get the largest integer as index, which callers treat as padding.
+    """
+    B, M = keep.shape
+    count = keep.sum(1)
+    P = int(count.max()) if B and M else 0
+    order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :P]
+    valid = torch.arange(P, device=keep.device)[None] < count[:, None]
+    out = []
+    for t in (idx,) + tensors:
+        out.append(
+            t.gather(1, order.reshape((B, P) + (1,) * (t.ndim - 2)).expand((B, P) + t.shape[2:]))
+        )
+    big = torch.iinfo(out[0].dtype).max
+    out[0] = torch.where(valid, out[0], big)
+    return valid, out
+
+
+@dataclass
+class CellIntervals:
+    """Per-pixel, per-cell channel intervals of one layer: `index` (B, P) flat pixel indices
+    (N*N marks padding), `lo`/`hi` (B, P, Q, C) with the grid they were computed on."""
+
+    index: Tensor
+    lo: Tensor
+    hi: Tensor
+    grid: Grid
+
+
+@dataclass
+class Footprint:
+    """The pixels an entity can reach over a grid of cells, and the sprite rectangle each
+    pixel sees on each cell: `index` (B, P) (N*N marks padding), `rect` four (B, P, Q)
+    tensors x0, x1, y0, y1."""
+
+    index: Tensor
+    rect: tuple[Tensor, Tensor, Tensor, Tensor]
+    grid: Grid
+
+
+def footprint(
+    entity: Entity,
+    N: int,
+    grid: Grid,
+    cell_pose: Pose,
+    box_pose: Pose | None,
+    index: Tensor | None = None,
+) -> Footprint:
+    """The pixels entity's layer can reach, with their per-cell sprite rectangles.
+
+    `cell_pose` has Interval (or number) fields of shape (B, 1, Q): the pose over each cell.
+    `box_pose` has fields of shape (B, 1): the pose over the whole box, used to find the window
+    of pixels the sprite may cover; pixels whose rectangle misses the sprite on every cell are
+    dropped. Pass `index` (B, P) instead to use given pixels.
+    """
+    NN = N * N
+    B, Q = grid.centres.shape[:2]
+    device = grid.centres.device
+    if index is None:
+        idx, px, py = _window(box_pose, entity, N, B, device)
+    else:
+        idx = index
+        px = (idx % N).to(DTYPE) + 0.5
+        py = torch.div(idx, N, rounding_mode="floor").to(DTYPE) + 0.5
+    qx, qy = _source_rect(cell_pose, entity, px[:, :, None], py[:, :, None])  # (B, M, Q)
+    shape = (B, px.shape[1], Q)
+    x0, x1 = (qx.lo - _RECT_PAD).expand(shape), (qx.hi + _RECT_PAD).expand(shape)
+    y0, y1 = (qy.lo - _RECT_PAD).expand(shape), (qy.hi + _RECT_PAD).expand(shape)
+    sx0, sy0, sx1, sy1 = entity.support()
+    if index is None:
+        meets = (x1 > sx0) & (x0 < sx1) & (y1 > sy0) & (y0 < sy1)  # (B, M, Q)
+        keep = meets.any(2) & (idx < NN)
+        _, (idx, x0, x1, y0, y1) = _compact(keep, idx, x0, x1, y0, y1)
+        idx = torch.where(idx >= NN, NN, idx)
+    # padding slots look far outside the sprite, so they are exactly 0
+    off = (idx >= NN)[:, :, None]
+    far = torch.tensor(sx0 - 10.0, dtype=DTYPE, device=device)
+    x0, x1, y0, y1 = (torch.where(off, far, t) for t in (x0, x1, y0, y1))
+    return Footprint(idx, (x0, x1, y0, y1), grid)
+
+
+def cell_ranges(entity: Entity, fp: Footprint, under: Tensor | None = None):
+    """Exact channel ranges of the layer on every (pixel, cell) of a footprint: (B, P, Q, 4)
+    lower and upper; with `under` (B, P, 3) also those of the layer over that colour."""
+    B, P, Q = fp.rect[0].shape
+    if under is not None:
+        under = under[:, :, None].expand(B, P, Q, 3)
+    return bilinear_range(entity, *fp.rect, under=under)
+
+
+def footprint_intervals(
+    entity: Entity,
+    N: int,
+    grid: Grid,
+    cell_pose: Pose,
+    box_pose: Pose | None,
+    index: Tensor | None = None,
+) -> CellIntervals:
+    """`footprint` and `cell_ranges` in one: the layer's channel intervals on every cell."""
+    fp = footprint(entity, N, grid, cell_pose, box_pose, index)
+    lo, hi = cell_ranges(entity, fp)
+    return CellIntervals(fp.index, lo, hi, grid)
+
+
+def fit_lines(cells: CellIntervals, d: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Sound affine bounds in the box variables from per-cell intervals.
+
+    Returns (lA, lb, uA, ub) with lA of shape (B, P, C, d). For every z in a cell q:
+    lA @ z + lb <= m_q <= value <= M_q <= uA @ z + ub.
+    """
+    grid = cells.grid
+    m, M = cells.lo, cells.hi  # (B, P, Q, C)
+    B, P, Q, C = m.shape
+    dims = list(grid.dims)
+    if not dims:
+        z = torch.zeros(B, P, C, d, dtype=DTYPE, device=m.device)
+        return z, m.amin(2), z.clone(), M.amax(2)
+    c = grid.centres  # (B, Q, k)
+    r = grid.radius  # (B, k)
+    cbox = c.mean(1)  # (B, k): the box centre
+    X = torch.cat([c - cbox[:, None], torch.ones(B, Q, 1, dtype=DTYPE, device=m.device)], -1)
+    pinv = torch.linalg.pinv(X)  # (B, k + 1, Q)
+
+    def slope(y):  # least-squares slopes through the cells, (B, P, C, k)
+        return torch.einsum("bjq,bpqc->bpcj", pinv[:, :-1], y)
+
+    mid = 0.5 * (m + M)
+    zero = torch.zeros(B, P, C, len(dims), dtype=DTYPE, device=m.device)
+    cand_low = [slope(mid), slope(m), zero]
+    cand_up = [slope(mid), slope(M), zero]
+
+    def offset(a, vals, lower):
+        # b = min_q (m_q - max_{z in q} a.z)  (lower)   or   max_q (M_q - min_{z in q} a.z)
+        az = torch.einsum("bpcj,bqj->bpqc", a, c)  # a.c_q
+        reach = (a.abs() * r[:, None, None]).sum(-1)  # max over a cell of |a.(z - c_q)|
+        pad = 8 * 2.0**-52 * (1.0 + (a.abs() * (c.abs().amax(1) + r)[:, None, None]).sum(-1))
+        if lower:
+            return (vals - az).amin(2) - reach - pad
+        return (vals - az).amax(2) + reach + pad
+
+    def best(cands, vals, lower):
+        out_a, out_b, out_v = None, None, None
+        for a in cands:
+            b = offset(a, vals, lower)
+            v = (a * cbox[:, None, None]).sum(-1) + b  # mean over the box
+            if out_a is None:
+                out_a, out_b, out_v = a, b, v
+                continue
+            take = v > out_v if lower else v < out_v
+            out_a = torch.where(take[..., None], a, out_a)
+            out_b = torch.where(take, b, out_b)
+            out_v = torch.where(take, v, out_v)
+        return out_a, out_b
+
+    la, lb = best(cand_low, m, True)
+    ua, ub = best(cand_up, M, False)
+    lA = torch.zeros(B, P, C, d, dtype=DTYPE, device=m.device)
+    uA = torch.zeros_like(lA)
+    lA[..., dims] = la
+    uA[..., dims] = ua
+    return lA, lb, uA, ub

@@ -1,0 +1,202 @@
+"""Observation bounds are sound, and never looser than interval bounds, on every built-in scene.
+
+For each environment, image size and box (the benchmark boxes, a wide one and a degenerate
+one), at least 2000 sampled variables plus every corner of the box are rendered with the
+renderer the wrapper uses, and every pixel must lie within the bounds evaluated at the same
+variables (tol 1e-9). The same holds with perception nuisance switched on, for every mode, and
+for the float32 observation the wrapper returns against the `deployed` bounds.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from helpers import TOL
+
+from certgym.bounds import DTYPE, Box
+from certgym.envs import make_env
+from certgym.perception import MODES, flat_observation, observation_bounds
+from certgym.scene import make_scene, render
+
+d2r = math.radians
+
+BOXES = {
+    "pendulum": {
+        "paper": ([d2r(40), 0.0], [d2r(45), 0.0]),
+        "wide": ([-math.pi, -2.0], [math.pi, 2.0]),
+        "point": ([0.3, 1.0], [0.3, 1.0]),
+    },
+    "acrobot": {
+        "paper": ([d2r(45), d2r(10), 0.0, 0.0], [d2r(50), d2r(13), 0.0, 0.0]),
+        "wide": ([0.0, -1.5, -1.0, -1.0], [2 * math.pi, 1.5, 1.0, 1.0]),
+        "point": ([1.0, -0.5, 0.0, 0.0], [1.0, -0.5, 0.0, 0.0]),
+    },
+    "cartpole": {
+        "paper": ([-0.1, 0.0, d2r(-3), 0.0], [0.1, 0.0, d2r(3), 0.0]),
+        "wide": ([-2.4, -1.0, -0.6, -1.0], [2.4, 1.0, 0.6, 1.0]),
+        "point": ([0.5, 0.0, 0.1, 0.0], [0.5, 0.0, 0.1, 0.0]),
+    },
+}
+NUISANCE = {
+    "camera_dx": (-1.5, 1.5),
+    "camera_dy": (-1.0, 1.0),
+    "camera_rot": (-0.03, 0.03),
+    "brightness": (-0.05, 0.05),
+    "contrast": (0.9, 1.1),
+}
+N_SAMPLES = 2000
+
+
+def _points(box: Box, n: int, seed: int) -> torch.Tensor:
+    return box.sample(n + 2**box.dim, generator=torch.Generator().manual_seed(seed), corners=True)
+
+
+def _assert_sound(bounds, scene, z, deployed=False, chunk=400):
+    """Every pixel of the render at z (1, n, d) lies within the bounds at z."""
+    ns = len(scene.state_names)
+    worst = -math.inf
+    for k in range(0, z.shape[1], chunk):
+        zz = z[:, k : k + chunk]
+        nu = zz[0, :, ns:] if scene.nuisance_names else None
+        img = render(scene, zz[0, :, :ns], nu, dtype=torch.float32 if deployed else DTYPE).image.to(
+            DTYPE
+        )
+        lo, hi = bounds.evaluate(zz)
+        worst = max(worst, (lo[0] - img).max().item(), (img - hi[0]).max().item())
+    tol = 0.0 if deployed else TOL
+    assert worst <= tol, f"a pixel escapes its bounds by {worst:.3e}"
+
+
+def _full_box(scene, lo, hi, nuisance):
+    names = scene.variables
+    nlo = [nuisance[k][0] for k in scene.nuisance_names]
+    nhi = [nuisance[k][1] for k in scene.nuisance_names]
+    return Box(lo + nlo, hi + nhi, names=names)
+
+
+@pytest.mark.parametrize("size", [10, 25, 50])
+@pytest.mark.parametrize("env", sorted(BOXES))
+@pytest.mark.parametrize("which", ["paper", "wide", "point"])
+def test_state_mode_sound(env, size, which):
+    scene = make_scene(env, size)
+    lo, hi = BOXES[env][which]
+    box = Box(lo, hi, names=scene.variables)
+    bounds = observation_bounds(scene, box)
+    _assert_sound(bounds, scene, _points(box, N_SAMPLES, size))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env", sorted(BOXES))
+@pytest.mark.parametrize("which", ["paper", "wide"])
+def test_state_mode_sound_100px(env, which):
+    scene = make_scene(env, 100)
+    lo, hi = BOXES[env][which]
+    box = Box(lo, hi)
+    _assert_sound(observation_bounds(scene, box), scene, _points(box, N_SAMPLES, 100))
+
+
+@pytest.mark.parametrize("env", sorted(BOXES))
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("size", [10, 25])
+def test_every_mode_sound_with_nuisance(env, mode, size):
+    scene = make_scene(env, size, nuisance=NUISANCE)
+    lo, hi = BOXES[env]["paper"]
+    box = _full_box(scene, lo, hi, NUISANCE)
+    bounds = observation_bounds(scene, box, mode=mode, cells=16)
+    _assert_sound(bounds, scene, _points(box, N_SAMPLES, 7))
+
+
+@pytest.mark.parametrize("env", sorted(BOXES))
+@pytest.mark.parametrize("mode", ["paper", "joint", "ibp"])
+def test_other_modes_sound_without_nuisance(env, mode):
+    scene = make_scene(env, 25)
+    for which in ("paper", "wide"):
+        lo, hi = BOXES[env][which]
+        box = Box(lo, hi)
+        _assert_sound(observation_bounds(scene, box, mode=mode), scene, _points(box, N_SAMPLES, 3))
+
+
+@pytest.mark.parametrize("env", sorted(BOXES))
+def test_batched_cells_sound_and_match_single_boxes(env):
+    """A batch of boxes is one call; each box's bounds equal those computed alone."""
+    scene = make_scene(env, 16)
+    lo, hi = (torch.tensor(v, dtype=DTYPE) for v in BOXES[env]["paper"])
+    shift = torch.zeros(3, lo.shape[0], dtype=DTYPE)
+    shift[:, 0] = torch.tensor([-0.3, 0.0, 0.4])
+    box = Box(lo + shift, hi + shift)
+    both = observation_bounds(scene, box)
+    z = box.sample(600, generator=torch.Generator().manual_seed(0))
+    blo, bhi = both.evaluate(z)
+    for b in range(3):
+        one = observation_bounds(scene, box[b])
+        olo, ohi = one.evaluate(z[b : b + 1])
+        assert torch.allclose(olo[0], blo[b], atol=1e-12) and torch.allclose(
+            ohi[0], bhi[b], atol=1e-12
+        )
+        img = render(scene, z[b]).image
+        assert (blo[b] - img).max() <= TOL and (img - bhi[b]).max() <= TOL
+
+
+@pytest.mark.parametrize("env", sorted(BOXES))
+def test_deployed_bounds_cover_the_float32_observation(env):
+    """The wrapper's own float32 observation vector lies within the flat deployed bounds."""
+    scene = make_scene(env, 20, nuisance={"camera_dx": (-1, 1), "brightness": (-0.05, 0.05)})
+    lo, hi = BOXES[env]["paper"]
+    box = _full_box(scene, lo, [h + 0.5 for h in hi], scene.nuisance)
+    img = observation_bounds(scene, box, deployed=True)
+    _assert_sound(img, scene, _points(box, 1000, 5), deployed=True)
+    wrapped = make_env(env, image_size=20, nuisance=scene.nuisance)
+    flat = flat_observation(img, wrapped.velocities).dense()
+    z = _points(box, 1000, 6)
+    ns = len(scene.state_names)
+    obs = torch.as_tensor(wrapped.observe(z[0, :, :ns].numpy(), z[0, :, ns:].numpy()), dtype=DTYPE)
+    flo, fhi = flat.evaluate(z)
+    assert (flo[0] - obs).max() <= 0 and (obs - fhi[0]).max() <= 0
+
+
+@pytest.mark.parametrize("env", sorted(BOXES))
+@pytest.mark.parametrize("mode", ["state", "paper", "joint"])
+def test_never_looser_than_ibp_on_any_pixel(env, mode):
+    scene = make_scene(env, 25)
+    for which in ("paper", "wide"):
+        lo, hi = BOXES[env][which]
+        box = Box(lo, hi)
+        z = _points(box, 300, 11)
+        blo, bhi = observation_bounds(scene, box, mode=mode).evaluate(z)
+        ilo, ihi = observation_bounds(scene, box, mode="ibp").evaluate(z)
+        assert ((bhi - blo) - (ihi - ilo)).max() <= 1e-12
+        if which == "paper":  # and on a small box the linear bounds do real work
+            assert (bhi - blo).mean() < 0.9 * (ihi - ilo).mean()
+
+
+def test_entity_layers_are_sound():
+    scene = make_scene("acrobot", 30)
+    box = Box(*BOXES["acrobot"]["paper"])
+    bounds = observation_bounds(scene, box)
+    z = _points(box, 500, 2)
+    out = render(scene, z[0], layers=True).layers  # (n, E, 4, N, N)
+    for k, e in enumerate(scene.entities):
+        lo, hi = bounds.entity_evaluate(e.name, z)
+        assert (lo[0] - out[:, k]).max() <= TOL and (out[:, k] - hi[0]).max() <= TOL
+
+
+def test_bad_boxes_are_named():
+    scene = make_scene("pendulum", 10)
+    with pytest.raises(ValueError, match="inverted interval"):
+        observation_bounds(scene, Box([0.5, 0.0], [0.4, 0.0]))
+    with pytest.raises(ValueError, match="the box is empty"):
+        observation_bounds(scene, Box(torch.zeros(0, 2), torch.zeros(0, 2)))
+    with pytest.raises(ValueError, match=r"box over \('theta', 'omega'\).*unknown: \['omega'\]"):
+        observation_bounds(scene, Box([0.0, 0.0], [0.1, 0.0], names=("theta", "omega")))
+    with pytest.raises(
+        ValueError, match=r"box has 3 dimensions but scene 'Pendulum-v1' has 2 variables"
+    ):
+        observation_bounds(scene, Box([0.0, 0.0, 0.0], [0.1, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="unknown mode 'exact'"):
+        observation_bounds(scene, Box([0.0, 0.0], [0.1, 0.0]), mode="exact")
+    with pytest.raises(ValueError, match="cells must be a positive integer, got 0"):
+        observation_bounds(scene, Box([0.0, 0.0], [0.1, 0.0]), cells=0)
+    with pytest.raises(TypeError, match="box must be a certgym.bounds.Box"):
+        observation_bounds(scene, [[0.0, 0.0], [0.1, 0.0]])

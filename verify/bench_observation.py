@@ -1,0 +1,152 @@
+"""Observation-bound runtime and tightness at 10, 25, 50 and 100 px, beside the paper's Table.
+
+    python verify/bench_observation.py     # writes results/observation_runtime.{json,md}
+                                           # and results/observation_bounds_<env>_100px.png
+
+Boxes (velocities fixed): Pendulum theta in [40, 45] deg; Acrobot theta1 in [45, 50] deg and
+theta2 in [10, 13] deg (the paper's example); CartPole x in [-0.1, 0.1] and theta in [-3, 3]
+deg. For each environment and size, one step's observation bounds are timed (best of
+--repeat runs after a warm-up) in the default `state` mode and, in the same run, in the
+paper's `mu` route (`paper`), in `joint` mode and as plain interval bounds (`ibp`).
+
+`mean_width` is the mean over pixels (and RGB) of upper minus lower, evaluated at sampled
+states of the box; `sampled_range` is the mean over pixels of max - min over those samples.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import torch
+
+from certgym.bounds import Box
+from certgym.perception import observation_bounds
+from certgym.plotting import observation_bounds_figure, save_figure
+from certgym.scene import make_scene, render
+from certgym.utils import machine_info, progress, timed
+
+d2r = math.radians
+SIZES = (10, 25, 50, 100)
+BOXES = {
+    "Pendulum": ("pendulum", [d2r(40), 0.0], [d2r(45), 0.0]),
+    "CartPole": ("cartpole", [-0.1, 0.0, d2r(-3), 0.0], [0.1, 0.0, d2r(3), 0.0]),
+    "Acrobot": ("acrobot", [d2r(45), d2r(10), 0.0, 0.0], [d2r(50), d2r(13), 0.0, 0.0]),
+}
+PAPER_SECONDS = {  # the paper's Table (i9 CPU with an RTX 4090), seconds per observation bound
+    "Pendulum": {10: 0.12, 25: 0.36, 50: 1.13, 100: 4.32},
+    "CartPole": {10: 2.48, 25: 4.83, 50: 5.96, 100: 17.28},
+    "Acrobot": {10: 2.34, 25: 4.92, 50: 6.03, 100: 26.20},
+}
+MODES = ("state", "paper", "joint", "ibp")
+
+
+def measure(scene, box, mode, z, repeat):
+    seconds = timed(lambda: observation_bounds(scene, box, mode=mode), repeat=repeat)
+    b = observation_bounds(scene, box, mode=mode)
+    widths = []
+    for k in range(0, z.shape[1], 250):
+        lo, hi = b.evaluate(z[:, k : k + 250])
+        widths.append((hi - lo).mean().item())
+    return seconds, sum(widths) / len(widths)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--samples", type=int, default=1000)
+    parser.add_argument("--out", default="results")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    table: dict = {}
+    jobs = [(env, size) for env in BOXES for size in SIZES]
+    for env, size in progress(jobs, desc="observation bounds"):
+        name, lo, hi = BOXES[env]
+        scene = make_scene(name, size)
+        box = Box(lo, hi)
+        z = box.sample(args.samples, generator=torch.Generator().manual_seed(0))
+        img = render(scene, z[0]).image
+        sampled = (img.amax(0) - img.amin(0)).mean().item()
+        row = {}
+        for mode in MODES:
+            s, w = measure(scene, box, mode, z, args.repeat)
+            row[mode] = {"seconds": s, "mean_width": w}
+        table.setdefault(env, {})[str(size)] = {
+            "seconds": row["state"]["seconds"],
+            "mean_width": row["state"]["mean_width"],
+            "sampled_range": sampled,
+            "mode": "state",
+            "paper_seconds_table": PAPER_SECONDS[env][size],
+            "speedup_vs_paper_table": PAPER_SECONDS[env][size] / row["state"]["seconds"],
+            "modes": row,
+        }
+        print(
+            f"{env:9s} {size:3d}px  state {row['state']['seconds']:.4f}s  width "
+            + "  ".join(f"{m} {row[m]['mean_width']:.5f}" for m in MODES)
+            + f"  sampled {sampled:.5f}"
+        )
+    (out / "observation_runtime.json").write_text(json.dumps(table, indent=2) + "\n")
+
+    head = " | ".join(f"{s} px" for s in SIZES)
+    lines = [
+        "# Observation bounds: runtime and tightness",
+        "",
+        "One step's pixel-wise linear bounds on the whole observation (every entity, blended), for",
+        "the paper's boxes (velocities fixed). Seconds are best of "
+        f"{args.repeat} runs after a warm-up; widths",
+        f"are evaluated at {args.samples} sampled states of the box. Reproduce: "
+        "`python verify/bench_observation.py`.",
+        "",
+        f"Machine: {machine_info()}. The paper's figures are from an i9 CPU with an RTX 4090.",
+        "",
+        "## Seconds per observation bound: certgym (`state` mode) / the paper's Table",
+        "",
+        f"| env | {head} |",
+        "|---|" + "---|" * len(SIZES),
+    ]
+    for env in BOXES:
+        cells = []
+        for s in SIZES:
+            r = table[env][str(s)]
+            speedup = r["speedup_vs_paper_table"]
+            cells.append(f"{r['seconds']:.4f} / {r['paper_seconds_table']:.2f} ({speedup:.0f}x)")
+        lines.append(f"| {env} | " + " | ".join(cells) + " |")
+    ok = all(table[env]["100"]["speedup_vs_paper_table"] >= 100 for env in BOXES)
+    lines += [
+        "",
+        f"Goal (at 100 px, at least 100x faster than the paper in the default mode): "
+        f"{'met' if ok else 'NOT met'} on this machine.",
+        "",
+        "## Tightness and the other modes (same run)",
+        "",
+        "Mean width = mean over pixels of upper - lower at sampled states; the sampled range is",
+        "the mean over pixels of max - min of the true render over the same samples.",
+        "",
+        "| env | px | state: s / width | paper (mu): s / width | joint: s / width "
+        "| IBP: s / width | sampled range |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for env in BOXES:
+        for s in SIZES:
+            r = table[env][str(s)]
+            m = r["modes"]
+            cells = " | ".join(f"{m[k]['seconds']:.4f} / {m[k]['mean_width']:.5f}" for k in MODES)
+            lines.append(f"| {env} | {s} | {cells} | {r['sampled_range']:.5f} |")
+    (out / "observation_runtime.md").write_text("\n".join(lines) + "\n")
+
+    for env in ("Acrobot", "CartPole"):
+        name, lo, hi = BOXES[env]
+        scene = make_scene(name, 100)
+        box = Box(lo, hi)
+        b = observation_bounds(scene, box)
+        z = box.centre[0]
+        fig = observation_bounds_figure(b, z, title=f"{env} at 100 px: bounds at the box centre")
+        save_figure(fig, out / f"observation_bounds_{name}_100px.png")
+    print(f"wrote {out / 'observation_runtime.json'}, {out / 'observation_runtime.md'} and figures")
+
+
+if __name__ == "__main__":
+    main()
