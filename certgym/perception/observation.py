@@ -252,12 +252,12 @@ def _entity_paper(scene: Scene, i: int, box: Box, cells: int) -> tuple[Tensor, L
     lo = (
         torch.stack([getattr(mu_box, f).lo.reshape(B) for f in fields], 1)
         if fields
-        else torch.zeros(B, 0, dtype=DTYPE)
+        else torch.zeros(B, 0, dtype=DTYPE, device=box.device)
     )
     hi = (
         torch.stack([getattr(mu_box, f).hi.reshape(B) for f in fields], 1)
         if fields
-        else torch.zeros(B, 0, dtype=DTYPE)
+        else torch.zeros(B, 0, dtype=DTYPE, device=box.device)
     )
     mbox = Box(lo, hi, device=box.device)
     # cells shared out by the pixel displacement each parameter causes across its range

@@ -108,7 +108,7 @@ def bilinear(entity: Entity, qx: Tensor, qy: Tensor) -> Tensor:
         [(2.0 * qx.reshape(-1) + 1.0) / W - 1.0, (2.0 * qy.reshape(-1) + 1.0) / H - 1.0], -1
     )
     out = F.grid_sample(
-        entity.sprite[None].to(qx.dtype),
+        entity.sprite[None].to(device=qx.device, dtype=qx.dtype),
         g.view(1, 1, -1, 2),
         mode="bilinear",
         padding_mode="zeros",

@@ -1,0 +1,33 @@
+"""Policy bounds: CROWN through actors from linear observation bounds, and SB3 extraction.
+
+`extract_actor(model)` gives the plain torch module `model.predict(deterministic=True)`
+computes; `Network(module, input_shape)` prepares it; `crown(net, obs_bounds, C)` bounds its
+outputs as LinearBounds in the box variables.
+"""
+
+from certgym.policy.crown import (
+    LAYERS,
+    Affine,
+    Clamp,
+    CrownConfig,
+    Network,
+    crown,
+    ibp,
+    register_layer,
+)
+from certgym.policy.sb3 import NET_ARCH, action_kind, extract_actor, policy_kwargs
+
+__all__ = [
+    "LAYERS",
+    "NET_ARCH",
+    "Affine",
+    "Clamp",
+    "CrownConfig",
+    "Network",
+    "action_kind",
+    "crown",
+    "extract_actor",
+    "ibp",
+    "policy_kwargs",
+    "register_layer",
+]

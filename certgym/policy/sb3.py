@@ -1,0 +1,110 @@
+"""Stable-Baselines3 actors as plain torch modules, and the paper's network preset.
+
+Holds `extract_actor` (the module that computes exactly what
+`model.predict(obs, deterministic=True)` computes), `action_kind`, and `NET_ARCH` presets
+(`policy_kwargs(preset)`), including `paper6`, the six-layer fully connected actor of the
+paper's experiments.
+
+What `predict(deterministic=True)` does for an `ActorCriticPolicy` (SB3 >= 2): preprocess the
+observation (`obs.float()`, divided by 255 for uint8 image spaces when `normalize_images`),
+apply the actor's features extractor (`Flatten` for `MlpPolicy`, `NatureCNN` for
+`CnnPolicy`), `mlp_extractor.policy_net`, `action_net`, then take the distribution's mode:
+the mean for Box actions, clipped to the action bounds (`np.clip`); the argmax of the logits
+for Discrete actions. The extracted module ends with the clip for Box actions and with the
+logits for Discrete ones.
+"""
+
+from __future__ import annotations
+
+import copy
+
+from gymnasium import spaces
+from stable_baselines3.common.preprocessing import is_image_space
+from stable_baselines3.common.torch_layers import FlattenExtractor, NatureCNN
+from torch import nn
+
+from certgym.policy.crown import Affine, Clamp
+
+NET_ARCH = {
+    # The paper's controller: a six-layer fully connected network (five hidden layers of 64
+    # and the action layer).
+    "paper6": {"net_arch": {"pi": [64, 64, 64, 64, 64], "vf": [64, 64]}, "activation_fn": nn.ReLU},
+    # SB3's default MlpPolicy actor.
+    "sb3": {"net_arch": {"pi": [64, 64], "vf": [64, 64]}, "activation_fn": nn.Tanh},
+    # A small actor for tests and quick runs.
+    "tiny": {"net_arch": {"pi": [16], "vf": [16]}, "activation_fn": nn.Tanh},
+}
+
+
+def policy_kwargs(preset: str, activation: str | None = None) -> dict:
+    """SB3 `policy_kwargs` of a named preset (optionally with another activation: "relu",
+    "tanh", "sigmoid", "leaky_relu")."""
+    if preset not in NET_ARCH:
+        raise ValueError(f"unknown network preset {preset!r}; choose one of {sorted(NET_ARCH)}")
+    kw = copy.deepcopy(NET_ARCH[preset])
+    if activation is not None:
+        acts = {"relu": nn.ReLU, "tanh": nn.Tanh, "sigmoid": nn.Sigmoid, "leaky_relu": nn.LeakyReLU}
+        if activation not in acts:
+            raise ValueError(f"unknown activation {activation!r}; choose one of {sorted(acts)}")
+        kw["activation_fn"] = acts[activation]
+    return kw
+
+
+def action_kind(model) -> str:
+    """ "box" or "discrete"."""
+    space = model.action_space
+    if isinstance(space, spaces.Box):
+        return "box"
+    if isinstance(space, spaces.Discrete):
+        return "discrete"
+    raise ValueError(f"extract_actor: unsupported action space {space}")
+
+
+def extract_actor(model) -> nn.Sequential:
+    """The actor of an SB3 PPO/A2C model as a plain `nn.Sequential`.
+
+    For Box actions its output is the action `predict(obs, deterministic=True)` returns; for
+    Discrete actions it is the logits, whose argmax is that action. Weights are copies (float32,
+    as in the model); CROWN converts them to float64.
+
+    Example:
+        >>> import gymnasium as gym
+        >>> from stable_baselines3 import PPO
+        >>> model = PPO("MlpPolicy", gym.make("CartPole-v1"), policy_kwargs=policy_kwargs("tiny"))
+        >>> actor = extract_actor(model)
+        >>> actor(torch.zeros(1, 4)).shape
+        torch.Size([1, 2])
+    """
+    policy = getattr(model, "policy", model)
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    if not isinstance(policy, ActorCriticPolicy):
+        raise ValueError(
+            "extract_actor: expected an actor-critic policy (PPO, A2C), got "
+            f"{type(policy).__name__}"
+        )
+    if isinstance(policy.observation_space, spaces.Dict):
+        raise ValueError("extract_actor: Dict observations (MultiInputPolicy) are not supported")
+    if policy.squash_output:
+        raise ValueError("extract_actor: squash_output=True (tanh-squashed gSDE) is not supported")
+    layers: list[nn.Module] = []
+    if policy.normalize_images and is_image_space(policy.observation_space):
+        layers.append(Affine(1.0 / 255.0, 0.0))
+    fe = policy.pi_features_extractor
+    if isinstance(fe, FlattenExtractor):
+        layers.append(nn.Flatten())
+    elif isinstance(fe, NatureCNN):
+        layers += list(fe.cnn) + list(fe.linear)
+    else:
+        raise ValueError(
+            f"extract_actor: unsupported features extractor {type(fe).__name__}; supported are "
+            "FlattenExtractor (MlpPolicy) and NatureCNN (CnnPolicy)"
+        )
+    layers += list(policy.mlp_extractor.policy_net)
+    layers.append(policy.action_net)
+    if action_kind(model) == "box":
+        layers.append(Clamp(policy.action_space.low, policy.action_space.high))
+    actor = nn.Sequential(*copy.deepcopy(layers)).eval()
+    for p in actor.parameters():
+        p.requires_grad_(False)
+    return actor

@@ -1,0 +1,213 @@
+"""CROWN from linear input bounds: soundness on random networks, tightness, and bad input."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from helpers import TOL, random_affine, random_box, sample_box, sample_inside
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from torch import nn
+
+from certgym.bounds import DTYPE, Box, LinearBounds
+from certgym.perception import ObservationBounds
+from certgym.policy import Affine, Clamp, CrownConfig, Network, crown, ibp, register_layer
+
+ACTS = {"relu": nn.ReLU, "tanh": nn.Tanh, "sigmoid": nn.Sigmoid, "leaky": lambda: nn.LeakyReLU(0.1)}
+
+
+def mlp(n_in, widths, act, seed, n_out=3, scale=1.0):
+    torch.manual_seed(seed)
+    layers, d = [], n_in
+    for w in widths:
+        layers += [nn.Linear(d, w), ACTS[act]()]
+        d = w
+    layers.append(nn.Linear(d, n_out))
+    net = nn.Sequential(*layers)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.mul_(scale)
+    return net
+
+
+def cnn(seed):
+    torch.manual_seed(seed)
+    return nn.Sequential(
+        nn.Conv2d(2, 4, 3, stride=2, padding=1),
+        nn.ReLU(),
+        nn.Conv2d(4, 3, 3, stride=1),
+        nn.Tanh(),
+        nn.Flatten(),
+        nn.Linear(3 * 2 * 2, 5),
+        nn.ReLU(),
+        nn.Linear(5, 2),
+    )
+
+
+def _check_sound(module, x: LinearBounds, box: Box, g, C=None, config=None, n=1000):
+    net = Network(module, tuple(x.shape[1:]))
+    out = crown(net, x, C=C, config=config)
+    z = sample_box(box, n, g)
+    v = sample_inside(x, z, g)  # (B, n, *input)
+    B = v.shape[0]
+    y = net(v.reshape((B * v.shape[1],) + tuple(x.shape[1:]))).reshape(B, v.shape[1], -1)
+    if C is not None:
+        y = y @ torch.as_tensor(C, dtype=DTYPE).T
+    lo, hi = out.evaluate(z)
+    assert (lo - TOL - y).max() <= 0 and (y - hi - TOL).max() <= 0, "CROWN bound violated"
+    assert (out.lower()[:, None] - TOL - y).max() <= 0 and (
+        y - out.upper()[:, None] - TOL
+    ).max() <= 0
+    return net, out
+
+
+case = st.fixed_dictionaries(
+    {
+        "d": st.integers(1, 6),
+        "depth": st.integers(1, 5),  # hidden layers: 2 to 6 linear layers in all
+        "act": st.sampled_from(sorted(ACTS)),
+        "width": st.floats(0.0, 2.0),
+        "scale": st.floats(0.3, 2.0),
+        "seed": st.integers(0, 2**31 - 1),
+    }
+)
+
+
+@settings(max_examples=40, deadline=None)
+@given(c=case)
+def test_crown_sound_on_random_mlps(c):
+    g = torch.Generator().manual_seed(c["seed"])
+    box = random_box(c["d"], g, c["width"])
+    x = random_affine(box, 12, g, scale=0.7)
+    module = mlp(12, [10] * c["depth"], c["act"], c["seed"], scale=c["scale"])
+    _check_sound(module, x, box, g)
+
+
+@settings(max_examples=15, deadline=None)
+@given(c=case)
+def test_alpha_crown_sound_and_never_looser(c):
+    g = torch.Generator().manual_seed(c["seed"])
+    box = random_box(c["d"], g, c["width"])
+    x = random_affine(box, 8, g, scale=0.7)
+    module = mlp(8, [8] * c["depth"], c["act"], c["seed"], scale=c["scale"])
+    net, plain = _check_sound(module, x, box, g)
+    _, alpha = _check_sound(module, x, box, g, config=CrownConfig(alpha=True, alpha_steps=15))
+    assert (alpha.lower() >= plain.lower() - 1e-12).all() and (
+        alpha.upper() <= plain.upper() + 1e-12
+    ).all()
+
+
+@settings(max_examples=15, deadline=None)
+@given(d=st.integers(1, 6), width=st.floats(0.0, 1.5), seed=st.integers(0, 2**31 - 1))
+def test_crown_sound_through_conv2d(d, width, seed):
+    g = torch.Generator().manual_seed(seed)
+    box = random_box(d, g, width)
+    x = random_affine(box, 2 * 7 * 7, g, scale=0.5).reshape(box.batch, 2, 7, 7)
+    _check_sound(cnn(seed), x, box, g, n=600)
+
+
+@settings(max_examples=25, deadline=None)
+@given(c=case)
+def test_crown_never_looser_than_ibp(c):
+    g = torch.Generator().manual_seed(c["seed"])
+    box = random_box(c["d"], g, c["width"] + 0.5)
+    x = random_affine(box, 10, g)
+    net = Network(mlp(10, [12] * c["depth"], c["act"], c["seed"], scale=c["scale"]), (10,))
+    out = crown(net, x)
+    lo, hi = ibp(net, x)[-1]
+    assert (out.lower() >= lo - 1e-12).all() and (out.upper() <= hi + 1e-12).all()
+
+
+def test_logit_differences_from_a_specification_matrix():
+    """Bounds on e_0 - e_1 directly are sound and tighter than the difference of bounds."""
+    g = torch.Generator().manual_seed(0)
+    box = random_box(3, g, 1.0, batch=8)
+    x = random_affine(box, 10, g)
+    module = mlp(10, [16, 16], "relu", 0)
+    C = torch.tensor([[1.0, -1.0, 0.0], [0.0, 1.0, -1.0]], dtype=DTYPE)
+    _, diff = _check_sound(module, x, box, g, C=C)
+    out = crown(Network(module, (10,)), x)
+    naive_lo = out.lower()[:, 0] - out.upper()[:, 1]
+    assert (diff.lower()[:, 0] >= naive_lo - 1e-12).all()
+    assert (diff.lower()[:, 0] > naive_lo + 1e-9).any()
+
+
+def test_sparse_observation_input_matches_dense():
+    """The fused sparse input (only bounded features touch the first layer) gives the same
+    bounds as the dense input."""
+    g = torch.Generator().manual_seed(1)
+    box = random_box(2, g, 0.8, batch=3)
+    B, F, K = 3, 40, 7
+    base = torch.rand(B, F, generator=g, dtype=DTYPE)
+    index = torch.stack([torch.randperm(F, generator=g)[:K] for _ in range(B)])
+    index[0, -1] = F  # a padding slot
+    xb = random_affine(box, K, g, scale=0.3)
+    sparse = ObservationBounds(base, index, xb)
+    module = nn.Sequential(nn.Flatten(), *mlp(F, [12, 12], "tanh", 3))
+    net = Network(module, (F,))
+    a = crown(net, sparse)
+    b = crown(net, sparse.dense())
+    assert torch.allclose(a.lA, b.lA, atol=1e-12) and torch.allclose(a.lb, b.lb, atol=1e-12)
+    assert torch.allclose(a.uA, b.uA, atol=1e-12) and torch.allclose(a.ub, b.ub, atol=1e-12)
+    z = sample_box(box, 500, g)
+    dense = sparse.dense()
+    y = net(sample_inside(dense, z, g).reshape(-1, F)).reshape(B, z.shape[1], -1)
+    lo, hi = a.evaluate(z)
+    assert (lo - TOL - y).max() <= 0 and (y - hi - TOL).max() <= 0
+
+
+def test_clamp_affine_identity_layers_sound():
+    g = torch.Generator().manual_seed(2)
+    box = random_box(4, g, 2.0)
+    x = random_affine(box, 6, g)
+    module = nn.Sequential(
+        Affine(0.5, 0.1),
+        nn.Identity(),
+        nn.Linear(6, 4),
+        nn.Hardtanh(-0.5, 0.5),
+        nn.Linear(4, 2),
+        Clamp([-1.0, -0.25], [1.0, 0.375]),
+    )
+    _, out = _check_sound(module, x, box, g)
+    assert (out.upper()[:, 1] <= 0.375).all() and (out.lower()[:, 1] >= -0.25).all()
+
+
+def test_degenerate_and_wide_boxes():
+    g = torch.Generator().manual_seed(3)
+    for width in (0.0, 50.0):
+        box = random_box(3, g, width)
+        x = random_affine(box, 6, g)
+        _check_sound(mlp(6, [8, 8, 8], "tanh", 4), x, box, g)
+
+
+def test_unsupported_layer_names_the_registry():
+    class Swish(nn.Module):
+        def forward(self, x):
+            return x * torch.sigmoid(x)
+
+    with pytest.raises(ValueError, match=r"Unsupported layer for CROWN: Swish\(\).*register_layer"):
+        Network(nn.Sequential(nn.Linear(3, 3), Swish()), (3,))
+    with pytest.raises(ValueError, match="Linear layer .* receives an input of shape"):
+        Network(nn.Sequential(nn.Linear(4, 3)), (3,))
+    box = Box([0.0], [1.0])
+    with pytest.raises(
+        ValueError, match=r"input bounds of shape \(2,\) for a network input of shape \(3,\)"
+    ):
+        crown(Network(nn.Linear(3, 1), (3,)), LinearBounds.variables(Box([0.0, 0.0], [1.0, 1.0])))
+    with pytest.raises(TypeError, match="input must be ObservationBounds or LinearBounds"):
+        crown(Network(nn.Linear(1, 1), (1,)), box)
+
+
+def test_register_layer_extends_crown():
+    class Half(nn.Module):
+        def forward(self, x):
+            return 0.5 * x
+
+    register_layer(Half, lambda m, shape: Network(Affine(0.5, 0.0), shape).ops[0])
+    g = torch.Generator().manual_seed(5)
+    box = random_box(2, g, 1.0)
+    x = random_affine(box, 3, g)
+    _check_sound(nn.Sequential(Half(), nn.Linear(3, 2)), x, box, g)
+    assert math.isfinite(1.0)

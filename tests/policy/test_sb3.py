@@ -1,0 +1,157 @@
+"""extract_actor computes exactly what SB3's predict(deterministic=True) computes, and CROWN
+on it, fed by real observation bounds, is sound."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+from stable_baselines3 import PPO
+from torch import nn
+
+from certgym.bounds import DTYPE, Box
+from certgym.envs import make_env
+from certgym.perception import flat_observation, observation_bounds
+from certgym.policy import Network, crown, extract_actor, policy_kwargs
+
+warnings.filterwarnings("ignore", category=UserWarning)
+
+
+def _model(env, policy="MlpPolicy", preset="tiny", **kw):
+    return PPO(
+        policy, env, policy_kwargs={**policy_kwargs(preset), **kw}, device="cpu", seed=0, n_steps=64
+    )
+
+
+def _random_obs(env, n, seed=0):
+    rng = np.random.default_rng(seed)
+    space = env.observation_space
+    lo = np.where(np.isfinite(space.low), space.low, -3.0)
+    hi = np.where(np.isfinite(space.high), space.high, 3.0)
+    return (lo + rng.random((n,) + space.shape) * (hi - lo)).astype(space.dtype)
+
+
+@pytest.mark.parametrize("name", ["pendulum", "cartpole", "acrobot"])
+def test_mlp_actor_equals_predict(name):
+    env = make_env(name, image_size=12)
+    model = _model(env, preset="sb3")
+    # perturb the weights so that the test is not about a fresh initialisation
+    with torch.no_grad():
+        for p in model.policy.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    actor = extract_actor(model)
+    obs = _random_obs(env, 256)
+    action, _ = model.predict(obs, deterministic=True)
+    out = actor(torch.as_tensor(obs))
+    if isinstance(env.action_space, spaces.Box):
+        assert np.array_equal(out.numpy(), action)
+        assert (np.abs(action) <= 2.0).all() and (np.abs(action) == 2.0).any()  # the clip is in
+    else:
+        assert np.array_equal(out.argmax(-1).numpy(), action)
+
+
+@pytest.mark.parametrize("name", ["pendulum", "cartpole"])
+def test_cnn_actor_equals_predict(name):
+    env = make_env(name, image_size=36, velocities=False, flatten=False)
+    model = PPO(
+        "CnnPolicy",
+        env,
+        policy_kwargs={
+            "normalize_images": False,
+            "features_extractor_kwargs": {"features_dim": 32},
+        },
+        device="cpu",
+        seed=0,
+        n_steps=64,
+    )
+    actor = extract_actor(model)
+    obs = _random_obs(env, 32)
+    action, _ = model.predict(obs, deterministic=True)
+    out = actor(torch.as_tensor(obs))
+    if isinstance(env.action_space, spaces.Box):
+        assert np.allclose(out.numpy(), action, atol=1e-6)
+    else:
+        assert np.array_equal(out.argmax(-1).numpy(), action)
+    # and CROWN accepts it
+    net = Network(actor, env.observation_space.shape)
+    assert net(torch.as_tensor(obs)).shape[0] == 32
+
+
+class UInt8Images(gym.Env):
+    """A uint8 image environment: SB3 divides these by 255, so the extracted actor must too."""
+
+    observation_space = spaces.Box(0, 255, (3, 36, 36), dtype=np.uint8)
+    action_space = spaces.Discrete(3)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+def test_uint8_image_normalisation_is_extracted():
+    model = PPO(
+        "CnnPolicy",
+        UInt8Images(),
+        device="cpu",
+        seed=0,
+        n_steps=64,
+        policy_kwargs={"features_extractor_kwargs": {"features_dim": 16}},
+    )
+    actor = extract_actor(model)
+    obs = np.stack([UInt8Images.observation_space.sample() for _ in range(16)])
+    action, _ = model.predict(obs, deterministic=True)
+    assert np.array_equal(actor(torch.as_tensor(obs).float()).argmax(-1).numpy(), action)
+
+
+def test_paper_preset_is_six_linear_layers():
+    env = make_env("pendulum", image_size=10)
+    actor = extract_actor(_model(env, preset="paper6"))
+    assert sum(isinstance(m, nn.Linear) for m in actor) == 6
+    with pytest.raises(ValueError, match="unknown network preset 'huge'"):
+        policy_kwargs("huge")
+
+
+@pytest.mark.parametrize("name", ["pendulum", "cartpole", "acrobot"])
+def test_crown_on_sb3_policy_with_observation_bounds_is_sound(name):
+    env = make_env(name, image_size=16)
+    model = _model(env, preset="sb3")
+    with torch.no_grad():
+        for p in model.policy.parameters():
+            p.mul_(3.0)  # a sharper policy than a fresh one
+    actor = extract_actor(model)
+    net = Network(actor, env.observation_space.shape)
+    scene = env.scene
+    n = len(scene.state_names)
+    lo = torch.zeros(n, dtype=DTYPE)
+    hi = torch.zeros(n, dtype=DTYPE)
+    lo[0], hi[0] = 0.1, 0.1 + math.radians(4)
+    lo[n - 1], hi[n - 1] = -0.3, 0.3  # a velocity
+    box = Box(lo, hi)
+    obs_b = flat_observation(observation_bounds(scene, box, deployed=True), env.velocities)
+    out = crown(net, obs_b)
+    z = box.sample(1500, generator=torch.Generator().manual_seed(0))
+    obs = env.observe(z[0].numpy())
+    y = actor(torch.as_tensor(obs)).to(DTYPE)
+    L, U = out.evaluate(z)
+    # the float32 actor differs from the real-valued one by float32 rounding (~1e-6)
+    assert (L[0] - 1e-5 - y).max() <= 0 and (y - U[0] - 1e-5).max() <= 0
+    yd = net(torch.as_tensor(obs, dtype=DTYPE))  # the real-valued (float64) network: tol 1e-9
+    assert (L[0] - 1e-9 - yd).max() <= 0 and (yd - U[0] - 1e-9).max() <= 0
+
+
+def test_unsupported_models_are_named():
+    env = make_env("pendulum", image_size=10)
+    with pytest.raises(ValueError, match="expected an actor-critic policy"):
+        extract_actor(object())
+    model = _model(env)
+    model.policy._squash_output = True  # what use_sde=True, squash_output=True sets
+    with pytest.raises(ValueError, match="squash_output"):
+        extract_actor(model)
