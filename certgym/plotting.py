@@ -110,3 +110,54 @@ def observation_bounds_figure(bounds, z, title: str | None = None):
     fig.suptitle(title or f"{scene.name} at {scene.size} px, mode {bounds.mode}")
     fig.tight_layout()
     return fig
+
+
+def _pairs(n: int) -> list[tuple[int, int]]:
+    """State dimensions shown together: (0, 1), (2, 3), ... (a lone last one pairs with 0)."""
+    pairs = [(k, k + 1) for k in range(0, n - 1, 2)]
+    if n % 2:
+        pairs.append((n - 1, 0) if n > 1 else (0, 0))
+    return pairs
+
+
+def reach_figure(result, title: str | None = None):
+    """The paper's reachable-set figure: for pairs of state variables, the box of every step
+    (coloured by step) over the sampled closed-loop states; then the slackness per step."""
+    names = result.state_names
+    boxes, samples = result.boxes, result.samples
+    T = result.horizon
+    pairs = _pairs(len(names))
+    fig, axes = plt.subplots(
+        1, len(pairs) + 1, figsize=(4.6 * (len(pairs) + 1), 4.2), squeeze=False
+    )
+    cmap = plt.get_cmap("viridis")
+    for ax, (i, j) in zip(axes[0], pairs, strict=False):
+        for t in range(T + 1):
+            c = cmap(t / max(T, 1))
+            ax.scatter(samples[t, :, i], samples[t, :, j], s=2, color=c, alpha=0.35, linewidths=0)
+            (x0, x1), (y0, y1) = boxes[t, i], boxes[t, j]
+            ax.add_patch(
+                matplotlib.patches.Rectangle(
+                    (x0, y0), x1 - x0, y1 - y0, fill=False, edgecolor=c, lw=1.2
+                )
+            )
+        ax.set_xlabel(names[i])
+        ax.set_ylabel(names[j])
+        ax.autoscale()
+    sm = matplotlib.cm.ScalarMappable(cmap=cmap, norm=matplotlib.colors.Normalize(0, T))
+    fig.colorbar(sm, ax=axes[0, len(pairs) - 1], label="step")
+    ax = axes[0, -1]
+    steps = np.arange(T + 1)
+    ax.plot(steps, result.slackness_upper, "o-", label="upper slackness")
+    ax.plot(steps, result.slackness_lower, "s-", label="lower slackness")
+    ax.set_xlabel("step")
+    ax.set_ylabel("slackness (sum over state variables)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.suptitle(
+        title
+        or f"{result.env} at {result.image_size} px: {result.horizon}-step reachable boxes "
+        f"({result.escapes} of {result.n_samples} sampled trajectories escape)"
+    )
+    fig.tight_layout()
+    return fig

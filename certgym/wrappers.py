@@ -136,6 +136,15 @@ class EntityLayerObservation(gym.ObservationWrapper):
             parts.append(states[:, self._vel_index].to(torch.float32))
         return torch.cat(parts, 1).numpy()
 
+    def reference_observation(self) -> np.ndarray:
+        """The observation of the empty scene: background and static layers, zero velocities
+        (what `certgym.policy.CenteredExtractor` subtracts)."""
+        N = self.scene.size
+        img = self.scene._static_image().to(torch.float32).reshape(3, N, N).numpy()
+        if not self.flatten:
+            return img
+        return np.concatenate([img.reshape(-1), np.zeros(len(self.velocities), dtype=np.float32)])
+
     def observation(self, observation):
         state = self.state_fn(self.env)
         nuisance = None

@@ -104,26 +104,29 @@ class ImageBounds:
 
 
 def _scatter_pixels(img: Tensor, index: Tensor, vals: Tensor) -> None:
-    """img (B, C, NN) <- vals (B, P, C) at pixel indices (B, P); padding (N*N) is dropped."""
+    """img (B, C, NN) <- vals (B, P, C) at pixel indices (B, P); padding (index N*N) lands in
+    a sink column that is dropped, so it can never overwrite a real pixel."""
     B, C, NN = img.shape
-    ok = index < NN
-    safe = torch.where(ok, index, 0)
-    cur = img.gather(2, safe[:, None].expand(B, C, -1))
-    new = torch.where(ok[:, None], vals.transpose(1, 2), cur)
-    img.scatter_(2, safe[:, None].expand(B, C, -1), new)
+    full = torch.cat([img, torch.zeros_like(img[:, :, :1])], 2)
+    full.scatter_(2, index[:, None].expand(B, C, -1), vals.transpose(1, 2))
+    img.copy_(full[:, :, :NN])
 
 
 def _dense_eval(base, index, lb: LinearBounds, z, N, C):
     B, n = z.shape[:2]
+    NN = N * N
     lo_p, hi_p = lb.evaluate(z)  # (B, n, P, C)
-    lo = base[:, None].expand(B, n, C, N * N).clone()
-    hi = lo.clone()
-    ok = index < N * N
-    safe = torch.where(ok, index, 0)[:, None, None].expand(B, n, C, -1)
-    for img, v in ((lo, lo_p), (hi, hi_p)):
-        cur = img.gather(3, safe)
-        img.scatter_(3, safe, torch.where(ok[:, None, None], v.transpose(2, 3), cur))
-    return lo.view(B, n, C, N, N), hi.view(B, n, C, N, N)
+    idx = index[:, None, None].expand(B, n, C, -1)
+    out = []
+    for v in (lo_p, hi_p):
+        full = (
+            torch.cat([base, torch.zeros_like(base[:, :, :1])], 2)[:, None]
+            .expand(B, n, C, NN + 1)
+            .clone()
+        )
+        full.scatter_(3, idx, v.transpose(2, 3))  # padding goes to the sink column NN
+        out.append(full[..., :NN].reshape(B, n, C, N, N))
+    return out[0], out[1]
 
 
 @dataclass
@@ -370,9 +373,9 @@ def _brightness_contrast(scene: Scene, box: Box, base: Tensor, index: Tensor, Y:
     dense = LinearBounds.constant(base.transpose(1, 2), box)  # (B, NN, 3)
     if Y is not None:
         moved = _gather_into(Y, index, pos, NN, box)
-        hit = torch.zeros(B, NN, dtype=torch.bool, device=base.device)
-        hit.scatter_(1, index.clamp(max=NN - 1), index < NN)
-        keep = hit[:, :, None].expand(B, NN, 3)
+        hit = torch.zeros(B, NN + 1, dtype=torch.bool, device=base.device)
+        hit.scatter_(1, index, True)  # padding marks the sink column NN, then dropped
+        keep = hit[:, :NN, None].expand(B, NN, 3)
 
         def pick(a, b):
             return torch.where(keep[..., None] if a.ndim == 4 else keep, a, b)

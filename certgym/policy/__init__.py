@@ -15,19 +15,30 @@ from certgym.policy.crown import (
     ibp,
     register_layer,
 )
-from certgym.policy.sb3 import NET_ARCH, action_kind, extract_actor, policy_kwargs
+from certgym.policy.sb3 import (
+    NET_ARCH,
+    CenteredExtractor,
+    action_kind,
+    centering,
+    extract_actor,
+    policy_kwargs,
+    ship_model,
+)
 
 __all__ = [
     "LAYERS",
     "NET_ARCH",
     "Affine",
+    "CenteredExtractor",
     "Clamp",
     "CrownConfig",
     "Network",
     "action_kind",
+    "centering",
     "crown",
     "extract_actor",
     "ibp",
     "policy_kwargs",
     "register_layer",
+    "ship_model",
 ]

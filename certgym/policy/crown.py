@@ -383,24 +383,37 @@ class _Input:
         self.fused = 0  # number of leading ops fused into the input
         if self.sparse is not None:
             k = 0
-            while k < len(net.ops) and isinstance(net.ops[k], (FlattenOp, IdentityOp)):
+            while k < len(net.ops) and isinstance(net.ops[k], (FlattenOp, IdentityOp, AffineOp)):
                 k += 1
             if k < len(net.ops) and isinstance(net.ops[k], LinearOp):
-                self._fuse(net.ops[k])
+                self._fuse(net.ops[:k], net.ops[k])
                 self.fused = k + 1
             else:
                 self.dense = x.dense()
 
-    def _fuse(self, op: LinearOp):
+    def _fuse(self, pre: list[Op], op: LinearOp):
+        """Fold leading flatten/identity/elementwise-affine ops into the first Linear, then keep
+        only the bounded features' columns: W (s x + t) + b = (W diag s) x + (W t + b)."""
         x = self.sparse
         B, F_ = x.base.shape
+        s = torch.ones(F_, dtype=DTYPE, device=x.base.device)
+        t = torch.zeros(F_, dtype=DTYPE, device=x.base.device)
+        for p in pre:
+            if isinstance(p, AffineOp):
+                ps = p.s.expand(p.in_shape).reshape(-1)
+                pt = p.t.expand(p.in_shape).reshape(-1)
+                s, t = s * ps, t * ps + pt
+        W = op.W * s
+        b = op.W @ t + (op.b if op.b is not None else 0.0)
         ok = x.index < F_
         safe = torch.where(ok, x.index, 0)
-        Wa = op.W.t()[safe]  # (B, K, h)
+        Wa = W.t()[safe]  # (B, K, h)
         self.Wa = torch.where(ok[..., None], Wa, 0.0).transpose(1, 2)  # (B, h, K)
-        base = x.base.clone()
-        base.scatter_(1, safe, torch.where(ok, 0.0, base.gather(1, safe)))
-        self.wb = base @ op.W.t() + (op.b if op.b is not None else 0.0)  # (B, h)
+        # the bounded features' values come from their bounds, not from `base`; padding
+        # (index F) zeroes a sink column, never a real feature
+        base = torch.cat([x.base, torch.zeros_like(x.base[:, :1])], 1)
+        base.scatter_(1, x.index, 0.0)
+        self.wb = base[:, :F_] @ W.t() + b  # (B, h)
         self.xb = x.bounds  # LinearBounds (B, K)
 
     def substitute(self, lam: Tensor) -> tuple[Tensor, Tensor]:

@@ -18,12 +18,59 @@ from __future__ import annotations
 
 import copy
 
+import numpy as np
+import torch
 from gymnasium import spaces
 from stable_baselines3.common.preprocessing import is_image_space
-from stable_baselines3.common.torch_layers import FlattenExtractor, NatureCNN
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor, NatureCNN
 from torch import nn
 
 from certgym.policy.crown import Affine, Clamp
+
+
+class CenteredExtractor(BaseFeaturesExtractor):
+    """Flatten the observation, subtract a constant reference observation (the empty scene,
+    zero velocities) and multiply by a constant scale (1 for pixels, 1 / bound for velocities).
+
+    Why: most pixels show the background, a constant 1.0 (white) for Gymnasium's scenes. With
+    Adam every such input's weight moves by about the learning rate at every step, all in the
+    same direction, so the first layer's pre-activations jump by lr x (number of background
+    pixels) per update and PPO does not learn. Subtracting the empty scene makes those inputs 0;
+    scaling brings velocities of up to 9 pi rad/s to the pixels' range. The layer is an exact
+    affine map, which CROWN bounds without loss.
+    """
+
+    def __init__(self, observation_space: spaces.Box, reference, scale=None):
+        super().__init__(observation_space, features_dim=int(np.prod(observation_space.shape)))
+        ref = torch.as_tensor(np.asarray(reference, dtype=np.float32)).reshape(-1)
+        sc = (
+            torch.ones_like(ref)
+            if scale is None
+            else torch.as_tensor(np.asarray(scale, dtype=np.float32)).reshape(-1)
+        )
+        if ref.numel() != self.features_dim or sc.numel() != self.features_dim:
+            raise ValueError(
+                f"CenteredExtractor: reference and scale need {self.features_dim} values, got "
+                f"{ref.numel()} and {sc.numel()}"
+            )
+        self.register_buffer("reference", ref)
+        self.register_buffer("scale", sc)
+
+    def forward(self, observations: torch.Tensor) -> torch.Tensor:
+        return (observations.flatten(1) - self.reference) * self.scale
+
+
+def centering(env) -> dict:
+    """`reference` and `scale` for `CenteredExtractor` from an `EntityLayerObservation`: the
+    empty scene, and 1 / (the velocity bound) for velocities with finite bounds."""
+    ref = env.reference_observation().reshape(-1)
+    scale = np.ones_like(ref)
+    k = len(env.velocities)
+    if k:
+        hi = env.observation_space.high.reshape(-1)[-k:]
+        scale[-k:] = np.where(np.isfinite(hi), 1.0 / hi, 1.0)
+    return {"reference": ref, "scale": scale.astype(np.float32)}
+
 
 NET_ARCH = {
     # The paper's controller: a six-layer fully connected network (five hidden layers of 64
@@ -36,9 +83,10 @@ NET_ARCH = {
 }
 
 
-def policy_kwargs(preset: str, activation: str | None = None) -> dict:
+def policy_kwargs(preset: str, activation: str | None = None, center=None) -> dict:
     """SB3 `policy_kwargs` of a named preset (optionally with another activation: "relu",
-    "tanh", "sigmoid", "leaky_relu")."""
+    "tanh", "sigmoid", "leaky_relu"). `center` (an `EntityLayerObservation`, or a dict from
+    `centering`) puts a `CenteredExtractor` in front, which pixel inputs need to train well."""
     if preset not in NET_ARCH:
         raise ValueError(f"unknown network preset {preset!r}; choose one of {sorted(NET_ARCH)}")
     kw = copy.deepcopy(NET_ARCH[preset])
@@ -47,6 +95,9 @@ def policy_kwargs(preset: str, activation: str | None = None) -> dict:
         if activation not in acts:
             raise ValueError(f"unknown activation {activation!r}; choose one of {sorted(acts)}")
         kw["activation_fn"] = acts[activation]
+    if center is not None:
+        kw["features_extractor_class"] = CenteredExtractor
+        kw["features_extractor_kwargs"] = center if isinstance(center, dict) else centering(center)
     return kw
 
 
@@ -93,12 +144,15 @@ def extract_actor(model) -> nn.Sequential:
     fe = policy.pi_features_extractor
     if isinstance(fe, FlattenExtractor):
         layers.append(nn.Flatten())
+    elif isinstance(fe, CenteredExtractor):
+        sc = fe.scale.detach().clone()
+        layers += [nn.Flatten(), Affine(sc, -fe.reference.detach().clone() * sc)]
     elif isinstance(fe, NatureCNN):
         layers += list(fe.cnn) + list(fe.linear)
     else:
         raise ValueError(
             f"extract_actor: unsupported features extractor {type(fe).__name__}; supported are "
-            "FlattenExtractor (MlpPolicy) and NatureCNN (CnnPolicy)"
+            "FlattenExtractor (MlpPolicy), CenteredExtractor and NatureCNN (CnnPolicy)"
         )
     layers += list(policy.mlp_extractor.policy_net)
     layers.append(policy.action_net)
@@ -108,3 +162,22 @@ def extract_actor(model) -> nn.Sequential:
     for p in actor.parameters():
         p.requires_grad_(False)
     return actor
+
+
+def ship_model(model, path) -> None:
+    """Save `model` for shipping: the actor as trained; the critic's weights and the
+    optimizer's state are zeroed (neither enters `predict`), so the zip stays small and still
+    loads with `PPO.load`. Modifies `model`."""
+    policy = model.policy
+    with torch.no_grad():
+        for p in policy.mlp_extractor.value_net.parameters():
+            p.zero_()
+        for p in policy.value_net.parameters():
+            p.zero_()
+        if not policy.share_features_extractor:
+            for p in policy.vf_features_extractor.parameters():
+                p.zero_()
+    policy.optimizer = policy.optimizer_class(
+        policy.parameters(), lr=1e-4, **policy.optimizer_kwargs
+    )
+    model.save(path)

@@ -200,3 +200,23 @@ def test_bad_boxes_are_named():
         observation_bounds(scene, Box([0.0, 0.0], [0.1, 0.0]), cells=0)
     with pytest.raises(TypeError, match="box must be a certgym.bounds.Box"):
         observation_bounds(scene, [[0.0, 0.0], [0.1, 0.0]])
+
+
+def test_padding_never_overwrites_pixel_zero():
+    """Boxes of one batch reach different numbers of pixels, so shorter rows are padded; a
+    padded slot must not clobber pixel 0 when pixel 0 is a bounded one."""
+    from certgym.perception.observation import _dense_eval, _scatter_pixels
+
+    B, C, N = 2, 3, 4
+    box = Box(torch.zeros(B, 1), torch.ones(B, 1))
+    base = torch.full((B, C, N * N), 0.5, dtype=DTYPE)
+    index = torch.tensor([[0, 5, N * N], [0, 3, 7]])
+    vals = torch.arange(B * 3 * C, dtype=DTYPE).reshape(B, 3, C)
+    from certgym.bounds import LinearBounds
+
+    lb = LinearBounds.from_interval(vals, vals, box)
+    lo, _ = _dense_eval(base, index, lb, box.sample(1), N, C)
+    assert (lo[:, 0, :, 0, 0] == vals[:, 0]).all()
+    img = base.clone()
+    _scatter_pixels(img, index, vals)
+    assert (img[:, :, 0] == vals[:, 0]).all() and (img[0, :, 5] == vals[0, 1]).all()

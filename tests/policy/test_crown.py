@@ -141,8 +141,9 @@ def test_sparse_observation_input_matches_dense():
     box = random_box(2, g, 0.8, batch=3)
     B, F, K = 3, 40, 7
     base = torch.rand(B, F, generator=g, dtype=DTYPE)
-    index = torch.stack([torch.randperm(F, generator=g)[:K] for _ in range(B)])
-    index[0, -1] = F  # a padding slot
+    index = torch.stack([torch.randperm(F - 1, generator=g)[:K] + 1 for _ in range(B)])
+    index[0, 0] = 0  # feature 0 is bounded in a row that also has padding...
+    index[0, -1] = F  # ...a padding slot, which must not touch feature 0
     xb = random_affine(box, K, g, scale=0.3)
     sparse = ObservationBounds(base, index, xb)
     module = nn.Sequential(nn.Flatten(), *mlp(F, [12, 12], "tanh", 3))

@@ -1,0 +1,308 @@
+"""The work behind the Hydra apps `verify/verify.py` and `train/train.py`.
+
+Holds `verify` (load a shipped or given SB3 policy, check it fits the environment, run the
+reachability analysis and write reach.json, reach.png and samples.npz) and `train` (PPO on a
+pixel environment, with the checks a user needs). Both take a composed Hydra config and a run
+directory, so tests call them through `hydra.compose` and the scripts stay thin. Bad input
+raises `AppError` before anything is written.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+
+from certgym.scene.builtin import STATE_NAMES, canonical_name
+
+
+class AppError(Exception):
+    """A configuration or input problem, reported in one line."""
+
+
+def _abs(path: str) -> Path:
+    try:
+        from hydra.utils import to_absolute_path
+
+        return Path(to_absolute_path(path))
+    except ValueError:  # outside a Hydra run
+        return Path(path).resolve()
+
+
+def _write_atomic(path: Path, write) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def _box_from(cfg_box, names) -> np.ndarray:
+    box = (
+        OmegaConf.to_container(cfg_box, resolve=True)
+        if isinstance(cfg_box, DictConfig)
+        else cfg_box
+    )
+    if not isinstance(box, dict):
+        raise AppError(f"initial_box must map each state variable {names} to [lo, hi], got {box!r}")
+    missing = [n for n in names if n not in box]
+    unknown = [n for n in box if n not in names]
+    if missing or unknown:
+        raise AppError(f"initial_box needs {list(names)}: missing {missing}, unknown {unknown}")
+    out = np.empty((len(names), 2))
+    for k, n in enumerate(names):
+        v = box[n]
+        if not isinstance(v, (list, tuple)) or len(v) != 2:
+            raise AppError(f"initial_box.{n} must be [lo, hi], got {v!r}")
+        lo, hi = float(v[0]), float(v[1])
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise AppError(f"initial_box.{n} must be finite, got {v!r}")
+        if lo > hi:
+            raise AppError(f"initial_box.{n} is inverted: lo={lo} > hi={hi}")
+        out[k] = lo, hi
+    return out
+
+
+def _load_policy(path: Path, expected_shape, env_name: str, size: int):
+    from stable_baselines3 import PPO
+
+    if not path.exists():
+        shipped = sorted(p.name for p in path.parent.glob("*.zip")) if path.parent.exists() else []
+        hint = f"; shipped policies in {path.parent}: {shipped}" if shipped else ""
+        raise AppError(f"policy file not found: {path}{hint}")
+    try:
+        model = PPO.load(path, device="cpu")
+    except Exception as err:  # noqa: BLE001 (any load failure is the user's file)
+        raise AppError(f"cannot load {path} as a Stable-Baselines3 PPO model: {err}") from err
+    got = tuple(model.observation_space.shape)
+    if got != tuple(expected_shape):
+        raise AppError(
+            f"policy {path} takes observations of shape {got}, but {env_name} at {size} px gives "
+            f"{tuple(expected_shape)}; was it trained at another image size?"
+        )
+    return model
+
+
+def _summary(result, names) -> str:
+    head = "step | " + " | ".join(f"{n:^23s}" for n in names) + " | slack+   slack-"
+    lines = [head, "-" * len(head)]
+    for t in range(result.horizon + 1):
+        cells = " | ".join(f"[{b[0]:+9.4f}, {b[1]:+9.4f}]" for b in result.boxes[t])
+        lines.append(
+            f"{t:4d} | {cells} | {result.slackness_upper[t]:7.4f}  {result.slackness_lower[t]:7.4f}"
+        )
+    lines.append("")
+    lines.append(
+        f"escapes: {result.escapes} of {result.n_samples} sampled trajectories (must be 0)"
+    )
+    for p in result.properties:
+        extra = (
+            f" (counterexample at step {p['counterexample']['step']})"
+            if p["status"] == "violated"
+            else ""
+        )
+        lines.append(f"property {p['variable']} in {p['bounds']}: {p['status']}{extra}")
+    t = result.timings_s
+    lines.append(
+        f"time: {t['per_step']:.3f} s per step (observation {t['observation']:.2f} s, policy "
+        f"{t['policy']:.2f} s, dynamics {t['dynamics']:.2f} s in all); sampling "
+        f"{t['sampling']:.2f} s"
+    )
+    return "\n".join(lines)
+
+
+def verify(cfg: DictConfig, run_dir: Path):
+    """Reachability of the configured policy; writes reach.json, reach.png and samples.npz in
+    `run_dir` and returns the ReachResult."""
+    from certgym.envs import make_env
+    from certgym.plotting import reach_figure
+    from certgym.reach import ReachConfig, reach
+    from certgym.scene.builtin import make_scene
+
+    # CHECKS (nothing is written until they all pass)
+    try:
+        name = canonical_name(cfg.env.name)
+    except ValueError as err:
+        raise AppError(str(err)) from err
+    horizon = cfg.horizon
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        raise AppError(f"horizon must be an integer >= 1, got {horizon!r}")
+    size = cfg.image_size
+    if isinstance(size, bool) or not isinstance(size, int) or size < 8:
+        raise AppError(f"image_size must be an integer >= 8, got {size!r}")
+    names = STATE_NAMES[name]
+    box = _box_from(cfg.initial_box, names)
+    nuisance = OmegaConf.to_container(cfg.nuisance, resolve=True) if cfg.nuisance else None
+    props = OmegaConf.to_container(cfg.properties, resolve=True) if cfg.properties else {}
+    v = cfg.verify
+    try:
+        rcfg = ReachConfig(
+            mode=v.mode,
+            partitions=int(v.partitions),
+            partition=v.partition,
+            observation_mode=v.observation_mode,
+            cells=int(v.cells),
+            alpha=bool(v.alpha_crown),
+            n_samples=int(v.n_samples),
+            seed=int(v.seed),
+            float32_margin=float(v.float32_margin),
+        )
+        env = make_env(name, image_size=size, nuisance=nuisance)
+        scene = make_scene(name, size, nuisance)
+    except (ValueError, TypeError) as err:
+        raise AppError(str(err)) from err
+    if cfg.policy.path is None:
+        raise AppError("policy.path is not set")
+    path = _abs(str(cfg.policy.path))
+    model = _load_policy(path, env.observation_space.shape, name, size)
+
+    # RUN
+    try:
+        result = reach(
+            model,
+            scene,
+            horizon,
+            box,
+            config=rcfg,
+            properties=props,
+            env=env,
+            policy_path=str(path),
+        )
+    except ValueError as err:
+        raise AppError(str(err)) from err
+
+    # OUTPUT
+    run_dir.mkdir(parents=True, exist_ok=True)
+    record = result.to_json()
+    record["config"] = OmegaConf.to_container(cfg, resolve=True)
+    record["initial_box_source"] = "conf/env/" + name + ".yaml (initial_box), overridable"
+    _write_atomic(
+        run_dir / "reach.json", lambda p: p.write_text(json.dumps(record, indent=2) + "\n")
+    )
+
+    def savez(p):
+        with open(p, "wb") as f:
+            np.savez_compressed(f, samples=result.samples)
+
+    def savefig(p):
+        with open(p, "wb") as f:
+            fig.savefig(f, dpi=110, format="png")
+
+    _write_atomic(run_dir / "samples.npz", savez)
+    fig = reach_figure(result)
+    _write_atomic(run_dir / "reach.png", savefig)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    print(_summary(result, names))
+    print(f"wrote {run_dir / 'reach.json'}, {run_dir / 'reach.png'}")
+    return result
+
+
+def train(cfg: DictConfig, run_dir: Path) -> dict:
+    """PPO on the configured pixel environment; writes model.zip and train.json in `run_dir`
+    (and a shipped copy at `train.out`). Returns the train.json record."""
+    import gymnasium as gym
+    from gymnasium.wrappers import TimeLimit
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from certgym.callbacks import ProgressCallback
+    from certgym.envs import GYM_ID, MAX_STEPS, make_env
+    from certgym.policy import policy_kwargs, ship_model
+
+    # CONFIG
+    try:
+        name = canonical_name(cfg.env.name)
+    except ValueError as err:
+        raise AppError(str(err)) from err
+    size = cfg.image_size
+    if isinstance(size, bool) or not isinstance(size, int) or size < 8:
+        raise AppError(f"image_size must be an integer >= 8, got {size!r}")
+    nuisance = OmegaConf.to_container(cfg.env.nuisance, resolve=True) if cfg.env.nuisance else None
+    ppo = OmegaConf.to_container(cfg.env.ppo, resolve=True)
+    n_envs = int(ppo.pop("n_envs"))
+    total = int(cfg.train.total_timesteps)
+    if total < 1:
+        raise AppError(f"train.total_timesteps must be positive, got {total}")
+    randomize = bool(cfg.train.randomize)
+    if randomize and not nuisance:
+        raise AppError("train.randomize=true needs a nuisance box (env.nuisance)")
+
+    # SET-UP
+    def factory(rank):
+        def make():
+            env = make_env(name, image_size=size, nuisance=nuisance, randomize=randomize)
+            env.reset(seed=int(cfg.seed) + rank)
+            return Monitor(TimeLimit(env, MAX_STEPS[name]))
+
+        return make
+
+    venv = DummyVecEnv([factory(i) for i in range(n_envs)])
+    ppo["batch_size"] = min(int(ppo.get("batch_size", 64)), n_envs * int(ppo.get("n_steps", 2048)))
+    try:
+        center = make_env(name, image_size=size, nuisance=nuisance)
+        activation = cfg.policy.activation or cfg.env.get("activation")
+        kwargs = policy_kwargs(cfg.policy.preset, activation, center=center)
+    except ValueError as err:
+        raise AppError(str(err)) from err
+    run_dir.mkdir(parents=True, exist_ok=True)
+    model = PPO(
+        "MlpPolicy",
+        venv,
+        seed=int(cfg.seed),
+        device=cfg.device,
+        verbose=0,
+        policy_kwargs=kwargs,
+        tensorboard_log=str(run_dir / "tb") if cfg.train.tensorboard else None,
+        **ppo,
+    )
+    print(
+        f"training {name} at {size} px for {total} steps ({cfg.policy.preset} actor)",
+        file=sys.stderr,
+    )
+
+    # LOOP
+    model.learn(total_timesteps=total, callback=ProgressCallback(total, every=max(total // 20, 1)))
+
+    # LOGGING
+    env = gym.make(f"certgym/{GYM_ID[name]}", image_size=size, nuisance=nuisance)
+    returns = []
+    for k in range(int(cfg.train.eval_episodes)):
+        obs, _ = env.reset(seed=int(cfg.seed) + 1000 + k)
+        done, ret = False, 0.0
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, r, term, trunc, _ = env.step(action)
+            ret += float(r)
+            done = term or trunc
+        returns.append(ret)
+    report = {
+        "env": name,
+        "image_size": size,
+        "timesteps": total,
+        "preset": cfg.policy.preset,
+        "activation": kwargs["activation_fn"].__name__,
+        "eval_return_mean": float(np.mean(returns)) if returns else None,
+        "eval_return_std": float(np.std(returns)) if returns else None,
+        "eval_episodes": len(returns),
+        "config": OmegaConf.to_container(cfg, resolve=True),
+    }
+    model.save(run_dir / "model.zip")
+    (run_dir / "train.json").write_text(json.dumps(report, indent=2) + "\n")
+    if cfg.train.out:
+        out = _abs(str(cfg.train.out))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        ship_model(model, out)
+        out.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
+        print(f"shipped {out}", file=sys.stderr)
+    if returns:
+        print(
+            f"{name} {size}px: mean return {report['eval_return_mean']:.1f} +- "
+            f"{report['eval_return_std']:.1f} over {len(returns)} episodes"
+        )
+    return report

@@ -1,0 +1,27 @@
+# CartPole-v1 seen through the cart-pole scene.
+name: cartpole
+# The paper's box: x in [-0.1, 0.1], theta in [-3, 3] degrees, velocities at rest.
+initial_box:
+  x: [-0.1, 0.1]
+  x_dot: [0.0, 0.0]
+  theta: [-0.05235987755982988, 0.05235987755982988]
+  theta_dot: [0.0, 0.0]
+nuisance: null
+# The episode's own limits: |theta| <= 12 degrees and |x| <= 2.4.
+properties:
+  theta: [-0.20943951023931953, 0.20943951023931953]
+  x: [-2.4, 2.4]
+# PPO hyper-parameters (rl-baselines3-zoo's for CartPole-v1).
+ppo:
+  n_envs: 8
+  n_steps: 32
+  batch_size: 256
+  gae_lambda: 0.8
+  gamma: 0.98
+  n_epochs: 20
+  ent_coef: 0.0
+  learning_rate: 0.001
+  clip_range: 0.2
+total_timesteps: 150000
+# The actor's activation for this env (null: the policy preset's).
+activation: null

@@ -1,0 +1,27 @@
+# Pendulum-v1 seen through the pendulum scene.
+name: pendulum
+# The paper's box: theta in [40, 45] degrees, at rest.
+initial_box:
+  theta: [0.6981317007977318, 0.7853981633974483]
+  theta_dot: [0.0, 0.0]
+# Perception nuisance (camera_dx, camera_dy, camera_rot, brightness, contrast): null = none.
+nuisance: null
+# Safety properties checked over the horizon: {name: [lo, hi]} per state variable.
+properties:
+  theta_dot: [-8.0, 8.0]
+# PPO hyper-parameters (rl-baselines3-zoo's for Pendulum-v1, with gSDE).
+ppo:
+  n_envs: 4
+  n_steps: 1024
+  batch_size: 64
+  gae_lambda: 0.95
+  gamma: 0.9
+  n_epochs: 10
+  ent_coef: 0.0
+  learning_rate: 0.001
+  clip_range: 0.2
+  use_sde: true
+  sde_sample_freq: 4
+total_timesteps: 300000
+# The actor's activation for this env (null: the policy preset's).
+activation: null

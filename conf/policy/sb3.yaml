@@ -1,0 +1,4 @@
+# SB3's default MlpPolicy actor: two hidden layers of 64, tanh.
+preset: sb3
+activation: null
+path: results/policies/${env.name}_${image_size}px.zip
