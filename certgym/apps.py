@@ -47,21 +47,23 @@ def _box_from(cfg_box, names) -> np.ndarray:
         else cfg_box
     )
     if not isinstance(box, dict):
-        raise AppError(f"initial_box must map each state variable {names} to [lo, hi], got {box!r}")
+        raise AppError(
+            f"env.initial_box must map each state variable {names} to [lo, hi], got {box!r}"
+        )
     missing = [n for n in names if n not in box]
     unknown = [n for n in box if n not in names]
     if missing or unknown:
-        raise AppError(f"initial_box needs {list(names)}: missing {missing}, unknown {unknown}")
+        raise AppError(f"env.initial_box needs {list(names)}: missing {missing}, unknown {unknown}")
     out = np.empty((len(names), 2))
     for k, n in enumerate(names):
         v = box[n]
         if not isinstance(v, (list, tuple)) or len(v) != 2:
-            raise AppError(f"initial_box.{n} must be [lo, hi], got {v!r}")
+            raise AppError(f"env.initial_box.{n} must be [lo, hi], got {v!r}")
         lo, hi = float(v[0]), float(v[1])
         if not (math.isfinite(lo) and math.isfinite(hi)):
-            raise AppError(f"initial_box.{n} must be finite, got {v!r}")
+            raise AppError(f"env.initial_box.{n} must be finite, got {v!r}")
         if lo > hi:
-            raise AppError(f"initial_box.{n} is inverted: lo={lo} > hi={hi}")
+            raise AppError(f"env.initial_box.{n} is inverted: lo={lo} > hi={hi}")
         out[k] = lo, hi
     return out
 
@@ -134,9 +136,9 @@ def verify(cfg: DictConfig, run_dir: Path):
     if isinstance(size, bool) or not isinstance(size, int) or size < 8:
         raise AppError(f"image_size must be an integer >= 8, got {size!r}")
     names = STATE_NAMES[name]
-    box = _box_from(cfg.initial_box, names)
-    nuisance = OmegaConf.to_container(cfg.nuisance, resolve=True) if cfg.nuisance else None
-    props = OmegaConf.to_container(cfg.properties, resolve=True) if cfg.properties else {}
+    box = _box_from(cfg.env.initial_box, names)
+    nuisance = OmegaConf.to_container(cfg.env.nuisance, resolve=True) if cfg.env.nuisance else None
+    props = OmegaConf.to_container(cfg.env.properties, resolve=True) if cfg.env.properties else {}
     v = cfg.verify
     try:
         rcfg = ReachConfig(
@@ -178,7 +180,6 @@ def verify(cfg: DictConfig, run_dir: Path):
     run_dir.mkdir(parents=True, exist_ok=True)
     record = result.to_json()
     record["config"] = OmegaConf.to_container(cfg, resolve=True)
-    record["initial_box_source"] = "conf/env/" + name + ".yaml (initial_box), overridable"
     _write_atomic(
         run_dir / "reach.json", lambda p: p.write_text(json.dumps(record, indent=2) + "\n")
     )
@@ -211,9 +212,10 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from certgym.callbacks import ProgressCallback
+    from certgym.callbacks import CertCallback, ProgressCallback
     from certgym.envs import GYM_ID, MAX_STEPS, make_env
     from certgym.policy import policy_kwargs, ship_model
+    from certgym.reach import ReachConfig
 
     # CONFIG
     try:
@@ -267,7 +269,25 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     )
 
     # LOOP
-    model.learn(total_timesteps=total, callback=ProgressCallback(total, every=max(total // 20, 1)))
+    callbacks = [ProgressCallback(total, every=max(total // 20, 1))]
+    cert = cfg.train.get("cert")
+    if cert and int(cert.every) > 0:
+        callbacks.append(
+            CertCallback(
+                name,
+                size,
+                OmegaConf.to_container(cfg.env.initial_box, resolve=True),
+                horizon=int(cert.horizon),
+                every=int(cert.every),
+                config=ReachConfig(n_samples=int(cert.n_samples), progress=False),
+                properties=OmegaConf.to_container(cfg.env.properties, resolve=True)
+                if cfg.env.properties
+                else None,
+                nuisance=nuisance,
+                verbose=1,
+            )
+        )
+    model.learn(total_timesteps=total, callback=callbacks)
 
     # LOGGING
     env = gym.make(f"certgym/{GYM_ID[name]}", image_size=size, nuisance=nuisance)
@@ -292,6 +312,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         "eval_episodes": len(returns),
         "config": OmegaConf.to_container(cfg, resolve=True),
     }
+    if len(callbacks) > 1:
+        report["cert"] = callbacks[1].results
     model.save(run_dir / "model.zip")
     (run_dir / "train.json").write_text(json.dumps(report, indent=2) + "\n")
     if cfg.train.out:

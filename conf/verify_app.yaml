@@ -7,8 +7,6 @@ defaults:
 
 image_size: 25
 horizon: 10
-# The initial box and the safety properties come from the env config; override them here, e.g.
-# initial_box.theta=[0.7,0.75]
-initial_box: ${env.initial_box}
-properties: ${env.properties}
-nuisance: ${env.nuisance}
+# The initial box, the nuisance box and the safety properties live in the env config
+# (conf/env/<env>.yaml); override them on the command line, e.g.
+#   env.initial_box.theta=[0.7,0.75]   env.nuisance={camera_dx:[-1,1]}   env.properties={}

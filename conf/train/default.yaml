@@ -7,3 +7,9 @@ out: null
 tensorboard: true
 # Domain randomisation of the env's nuisance box during training.
 randomize: false
+# Verify the policy during training (certgym.callbacks.CertCallback) every `every` steps;
+# 0 turns it off. Logged to TensorBoard as cert/... (escapes, widths, slackness, properties).
+cert:
+  every: 0
+  horizon: 5
+  n_samples: 200

@@ -4,3 +4,9 @@ eval_episodes: 1
 out: null
 tensorboard: false
 randomize: false
+# Verify the policy during training (certgym.callbacks.CertCallback) every `every` steps;
+# 0 turns it off. Logged to TensorBoard as cert/... (escapes, widths, slackness, properties).
+cert:
+  every: 0
+  horizon: 5
+  n_samples: 200

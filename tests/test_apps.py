@@ -1,0 +1,183 @@
+"""The Hydra apps: composed configs through the library functions, the README's verify command
+as a subprocess, bad input that writes nothing, and one real multirun."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hydra import compose, initialize_config_dir
+from stable_baselines3 import PPO
+
+from certgym.apps import AppError, train, verify
+
+warnings.filterwarnings("ignore", category=UserWarning)
+ROOT = Path(__file__).resolve().parents[1]
+CONF = str(ROOT / "conf")
+
+
+def _cfg(name, overrides):
+    with initialize_config_dir(config_dir=CONF, version_base=None):
+        return compose(config_name=name, overrides=overrides)
+
+
+@pytest.fixture(scope="module")
+def policy(tmp_path_factory):
+    """A policy trained for a few hundred steps at 10 px, shipped like the real ones."""
+    d = tmp_path_factory.mktemp("train")
+    out = d / "pendulum_10px.zip"
+    cfg = _cfg(
+        "train_app",
+        ["env=pendulum", "image_size=10", "train=quick", "policy=tiny", f"train.out={out}"],
+    )
+    report = train(cfg, d / "run")
+    assert (d / "run" / "model.zip").exists() and (d / "run" / "train.json").exists()
+    assert report["timesteps"] == 512
+    return out
+
+
+def test_shipped_policy_loads_and_acts_like_the_trained_one(policy):
+    shipped = PPO.load(policy, device="cpu")
+    full = PPO.load(policy.parent / "run" / "model.zip", device="cpu")
+    obs = (
+        np.random.default_rng(0).random((16,) + shipped.observation_space.shape).astype(np.float32)
+    )
+    assert np.array_equal(
+        shipped.predict(obs, deterministic=True)[0], full.predict(obs, deterministic=True)[0]
+    )
+    assert policy.stat().st_size < (policy.parent / "run" / "model.zip").stat().st_size
+
+
+def test_verify_writes_reach_json_and_png(policy, tmp_path):
+    cfg = _cfg(
+        "verify_app",
+        [
+            "env=pendulum",
+            "image_size=10",
+            "horizon=2",
+            f"policy.path={policy}",
+            "verify.n_samples=200",
+        ],
+    )
+    result = verify(cfg, tmp_path)
+    rec = json.loads((tmp_path / "reach.json").read_text())
+    for key in (
+        "env",
+        "image_size",
+        "horizon",
+        "state_names",
+        "initial_box",
+        "boxes",
+        "timings_s",
+        "policy",
+        "mode",
+        "partitions",
+        "escapes",
+        "n_samples",
+        "slackness_upper",
+        "slackness_lower",
+        "width_ratio",
+        "cell_boxes",
+        "properties",
+    ):
+        assert key in rec, key
+    assert rec["env"] == "Pendulum-v1" and rec["image_size"] == 10 and rec["horizon"] == 2
+    assert np.asarray(rec["boxes"]).shape == (3, 2, 2)
+    assert rec["initial_box"] == rec["boxes"][0]
+    assert rec["escapes"] == 0 == result.escapes
+    assert rec["policy"] == str(policy)
+    assert set(rec["timings_s"]) >= {"observation", "policy", "dynamics", "total"}
+    assert len(rec["slackness_upper"]) == 3
+    assert (tmp_path / "reach.png").stat().st_size > 10_000
+    assert np.load(tmp_path / "samples.npz")["samples"].shape == (3, 200, 2)
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["policy.path=/no/such/policy.zip"], "policy file not found: /no/such/policy.zip"),
+        (
+            ["image_size=12"],
+            r"takes observations of shape \(301,\), but pendulum at 12 px gives \(433,\)",
+        ),
+        (
+            ["env.initial_box.theta=[0.8,0.7]"],
+            r"env.initial_box.theta is inverted: lo=0.8 > hi=0.7",
+        ),
+        (["horizon=0"], "horizon must be an integer >= 1, got 0"),
+        (["verify.mode=loose"], "unknown mode 'loose'"),
+        (["verify.partitions=0"], "partitions must be a positive integer"),
+    ],
+)
+def test_bad_input_is_named_and_writes_nothing(policy, tmp_path, overrides, message):
+    base = [
+        "env=pendulum",
+        "image_size=10",
+        "horizon=2",
+        f"policy.path={policy}",
+        "verify.n_samples=50",
+    ]
+    cfg = _cfg("verify_app", base + overrides)
+    with pytest.raises(AppError, match=message):
+        verify(cfg, tmp_path)
+    assert not (tmp_path / "reach.json").exists() and not (tmp_path / "reach.png").exists()
+
+
+def test_wrong_file_is_named(tmp_path):
+    bad = tmp_path / "notapolicy.zip"
+    bad.write_text("hello")
+    cfg = _cfg("verify_app", ["env=pendulum", "image_size=10", f"policy.path={bad}"])
+    with pytest.raises(AppError, match="cannot load .* as a Stable-Baselines3 PPO model"):
+        verify(cfg, tmp_path)
+
+
+def test_the_readme_verify_command(policy, tmp_path):
+    run = tmp_path / "run"
+    cmd = [
+        sys.executable,
+        "verify/verify.py",
+        "env=pendulum",
+        "image_size=10",
+        "horizon=2",
+        f"policy.path={policy}",
+        f"hydra.run.dir={run}",
+        "verify.n_samples=100",
+    ]
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "escapes: 0 of 100" in out.stdout
+    assert (run / "reach.json").exists() and (run / "reach.png").exists()
+    bad = subprocess.run(
+        cmd[:5] + ["policy.path=/missing.zip", f"hydra.run.dir={tmp_path / 'bad'}"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert bad.returncode == 2 and "error: policy file not found: /missing.zip" in bad.stderr
+    assert not (tmp_path / "bad" / "reach.json").exists()
+
+
+def test_a_real_multirun(tmp_path):
+    sweep = tmp_path / "sweep"
+    cmd = [
+        sys.executable,
+        "train/train.py",
+        "-m",
+        "env=pendulum,cartpole",
+        "image_size=8",
+        "train=quick",
+        "policy=tiny",
+        "train.eval_episodes=0",
+        f"hydra.sweep.dir={sweep}",
+        "hydra/launcher=serial",
+    ]
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-2000:]
+    reports = sorted(json.loads(p.read_text())["env"] for p in sweep.glob("*/train.json"))
+    assert reports == ["cartpole", "pendulum"]

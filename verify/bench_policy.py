@@ -1,0 +1,138 @@
+"""Policy bounds: CROWN through the six-layer actor from real observation bounds.
+
+    python verify/bench_policy.py              # writes results/policy_bounds.{md,json}
+
+For each environment at 25, 50 and 100 px, the shipped paper6 policy (results/policies/) is
+bounded over the observation set of the paper's box (the pixel bounds of the perception stage,
+with the velocity features appended). In the same run: CROWN (seconds, mean output width),
+alpha-CROWN, interval propagation (IBP) and CROWN over the naive L-infinity ball that covers the
+same observation set (centre = middle of each feature's interval, radius = the largest
+half-width over features), which is what a pixel-space verifier would have to assume.
+Output width: mean over the actor's outputs (the torque for Pendulum, the logits otherwise).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import torch
+from stable_baselines3 import PPO
+
+from certgym.bounds import DTYPE, Box, LinearBounds
+from certgym.envs import make_env
+from certgym.perception import flat_observation, observation_bounds
+from certgym.policy import CrownConfig, Network, crown, extract_actor, ibp
+from certgym.utils import machine_info, progress, timed
+
+d2r = math.radians
+SIZES = (25, 50, 100)
+BOXES = {  # the paper's boxes, velocities at rest
+    "pendulum": ([d2r(40), 0.0], [d2r(45), 0.0]),
+    "cartpole": ([-0.1, 0.0, d2r(-3), 0.0], [0.1, 0.0, d2r(3), 0.0]),
+    "acrobot": ([d2r(45), d2r(10), 0.0, 0.0], [d2r(50), d2r(13), 0.0, 0.0]),
+}
+
+
+def width(b: LinearBounds) -> float:
+    return float((b.upper() - b.lower()).mean())
+
+
+def measure(net, x, config, repeat):
+    """Seconds (best of `repeat`) and mean output width of CROWN on input bounds x."""
+    return timed(lambda: crown(net, x, config=config), repeat=repeat), width(
+        crown(net, x, config=config)
+    )
+
+
+def measure_ibp(net, x, repeat):
+    lo, hi = ibp(net, x)[-1]
+    return timed(lambda: ibp(net, x), repeat=repeat), float((hi - lo).mean())
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--policies", default="results/policies")
+    parser.add_argument("--out", default="results")
+    parser.add_argument("--repeat", type=int, default=3)
+    args = parser.parse_args(argv)
+    rows = []
+    jobs = [(e, s) for e in BOXES for s in SIZES]
+    for name, size in progress(jobs, desc="policy bounds"):
+        path = Path(args.policies) / f"{name}_{size}px.zip"
+        if not path.exists():
+            print(f"skipping {name} {size}px: no policy at {path}")
+            continue
+        model = PPO.load(path, device="cpu")
+        env = make_env(name, image_size=size)
+        net = Network(extract_actor(model), env.observation_space.shape)
+        box = Box(*BOXES[name], names=env.scene.variables)
+        obs = flat_observation(observation_bounds(env.scene, box, deployed=True), env.velocities)
+        r = {
+            "env": name,
+            "size": size,
+            "policy": str(path),
+            "features": obs.features,
+            "bounded_features": int((obs.index < obs.features).sum()),
+        }
+        r["crown_s"], r["crown_width"] = measure(net, obs, None, args.repeat)
+        r["alpha_s"], r["alpha_width"] = measure(net, obs, CrownConfig(alpha=True), 1)
+        r["ibp_s"], r["ibp_width"] = measure_ibp(net, obs, args.repeat)
+        # the naive L-infinity ball around the observation set
+        dense = obs.dense()
+        c = 0.5 * (dense.lower() + dense.upper())
+        eps = float((0.5 * (dense.upper() - dense.lower())).max())
+        ball = LinearBounds.from_interval(c - eps, c + eps, box)
+        r["linf_eps"] = eps
+        r["linf_s"], r["linf_width"] = measure(net, ball, None, 1)
+        # the sampled range of the real actor over the box, for scale
+        z = box.sample(500, generator=torch.Generator().manual_seed(0))
+        y = net(torch.as_tensor(env.observe(z[0].numpy()), dtype=DTYPE))
+        r["sampled_range"] = float((y.amax(0) - y.amin(0)).mean())
+        rows.append(r)
+        print(
+            f"{name:9s} {size:3d}px  CROWN {r['crown_s']:.4f}s w {r['crown_width']:.4g}  alpha "
+            f"{r['alpha_width']:.4g}  IBP {r['ibp_width']:.4g}  Linf(eps={eps:.3f}) "
+            f"{r['linf_width']:.4g}"
+        )
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "policy_bounds.json").write_text(json.dumps(rows, indent=2) + "\n")
+    lines = [
+        "# Policy bounds from linear observation bounds",
+        "",
+        "The shipped six-layer actors (`paper6`: five hidden layers of 64 and the action layer),",
+        "bounded over the observation set of the paper's box (pixel bounds from the perception",
+        "stage, velocity features appended, float32 rounding of the observation covered).",
+        "Width = mean over the actor's outputs of upper - lower (torque for Pendulum, logits",
+        "otherwise); `sampled` is the range of the real actor over 500 sampled states. The naive",
+        "L-infinity ball is centred on the observation set with the radius eps that covers it,",
+        "bounded with CROWN too. Seconds: best of "
+        f"{args.repeat} (alpha-CROWN and the ball: one run). Same run, same machine.",
+        "",
+        f"Machine: {machine_info()}",
+        "",
+        "| env | px | bounded features | CROWN s | CROWN width | alpha-CROWN width | IBP s "
+        "| IBP width | L-inf eps | L-inf width | L-inf / CROWN | sampled |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        ratio = r["linf_width"] / max(r["crown_width"], 1e-300)
+        lines.append(
+            f"| {r['env']} | {r['size']} | {r['bounded_features']} / {r['features']} | "
+            f"{r['crown_s']:.4f} | {r['crown_width']:.4g} | {r['alpha_width']:.4g} | "
+            f"{r['ibp_s']:.4f} | {r['ibp_width']:.4g} | {r['linf_eps']:.3f} | "
+            f"{r['linf_width']:.4g} | {ratio:.0f}x | {r['sampled_range']:.4g} |"
+        )
+    lines += [
+        "",
+        "Reproduce: `python verify/bench_policy.py` (uses the shipped results/policies/).",
+    ]
+    (out / "policy_bounds.md").write_text("\n".join(lines) + "\n")
+    print(f"wrote {out / 'policy_bounds.md'}")
+
+
+if __name__ == "__main__":
+    main()
