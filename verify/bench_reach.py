@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -63,7 +64,10 @@ def main(argv=None) -> None:
                         f"verify.n_samples={args.samples}",
                     ],
                 )
-                res = verify(cfg, Path(tmp) / f"{name}_{size}")
+                run = Path(tmp) / f"{name}_{size}"
+                res = verify(cfg, run)
+                if size == 25:  # the reachable-set figure of the main command's size
+                    shutil.copy(run / "reach.png", Path(args.out) / f"reach_{name}_25px.png")
                 t = res.timings_s
                 T = res.horizon
                 rows.append(
