@@ -166,8 +166,8 @@ def extract_actor(model) -> nn.Sequential:
 
 def ship_model(model, path) -> None:
     """Save `model` for shipping: the actor as trained; the critic's weights and the
-    optimizer's state are zeroed (neither enters `predict`), so the zip stays small and still
-    loads with `PPO.load`. Modifies `model`."""
+    optimizer's state are zeroed (neither enters `predict`) and the zip is compressed, so it
+    stays small and still loads with `PPO.load`. Modifies `model`."""
     policy = model.policy
     with torch.no_grad():
         for p in policy.mlp_extractor.value_net.parameters():
@@ -181,3 +181,17 @@ def ship_model(model, path) -> None:
         policy.parameters(), lr=1e-4, **policy.optimizer_kwargs
     )
     model.save(path)
+    _deflate(path)
+
+
+def _deflate(path) -> None:
+    """Rewrite an SB3 zip with compression (SB3 stores it uncompressed); `PPO.load` reads both."""
+    import os
+    import zipfile
+
+    path = str(path)
+    tmp = path + ".tmp"
+    with zipfile.ZipFile(path) as src, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as dst:
+        for item in src.infolist():
+            dst.writestr(item.filename, src.read(item.filename))
+    os.replace(tmp, path)
