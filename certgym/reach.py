@@ -52,8 +52,8 @@ class ReachConfig:
     n_samples: sampled initial states (all corners first) for slackness and soundness.
     float32_margin: the deployed actor runs in float32 while CROWN bounds the real-valued
         network; its outputs are widened by this much (times 1 + |bound|), and a discrete action
-        is ruled out only when another logit is larger by more than it. An engineering margin
-        for float32 evaluation, not a proof of it.
+        is ruled out only when another logit is larger by more than it times 1 + the largest
+        |logit|. An engineering margin for float32 evaluation, not a proof of it.
     """
 
     mode: str = "tight"
@@ -91,6 +91,8 @@ class ReachResult:
     slackness_lower: list
     width_ratio: list
     properties: list
+    # mean number of possible discrete actions per cell, one entry per verified step computed
+    # (with partitions: per step of each batch of cells)
     possible_actions: list = field(default_factory=list)
     policy: str | None = None
     config: dict = field(default_factory=dict)
@@ -189,10 +191,12 @@ class _Stepper:
         self.crown_cfg = CrownConfig(alpha=cfg.alpha)
         if pol.kind == "discrete":
             n = len(system.inputs)
+            # the logits themselves (for the margin's scale), then every difference e_i - e_j
             rows = [(i, j) for i in range(n) for j in range(n) if i != j]
-            C = torch.zeros(len(rows), n, dtype=DTYPE)
+            C = torch.zeros(n + len(rows), n, dtype=DTYPE)
+            C[:n] = torch.eye(n, dtype=DTYPE)
             for r, (i, j) in enumerate(rows):
-                C[r, i], C[r, j] = 1.0, -1.0
+                C[n + r, i], C[n + r, j] = 1.0, -1.0
             self.C, self.pairs = C, rows
         self.t_obs = self.t_pol = self.t_dyn = 0.0
         self.possible: list[float] = []
@@ -212,11 +216,13 @@ class _Stepper:
         t1 = time.perf_counter()
         m = self.cfg.float32_margin
         if self.pol.kind == "discrete":
-            diff = crown(self.net, obs, C=self.C, config=self.crown_cfg)
+            out = crown(self.net, obs, C=self.C, config=self.crown_cfg)
             n = len(self.system.inputs)
+            scale = torch.maximum(out.lower()[:, :n].abs(), out.upper()[:, :n].abs()).amax(1)
+            margin = m * (1.0 + scale)  # float32 errors grow with the logits' magnitude
             possible = torch.ones(B, n, dtype=torch.bool)
             for r, (_, j) in enumerate(self.pairs):
-                possible[:, j] &= ~(diff.lower()[:, r] > m)
+                possible[:, j] &= ~(out.lower()[:, n + r] > margin)
             possible[~possible.any(1)] = True  # (never happens for a sound bound; stay safe)
             self.possible.append(float(possible.sum(1).double().mean()))
         else:
@@ -533,7 +539,7 @@ def _properties(props: dict, names, boxes: np.ndarray, samples: np.ndarray, x0: 
                 f"reach: property on unknown state variable {name!r}; variables are {names}"
             )
         k = names.index(name)
-        inside = bool(((boxes[1:, k, 0] >= lo) & (boxes[1:, k, 1] <= hi)).all())
+        inside = bool(((boxes[:, k, 0] >= lo) & (boxes[:, k, 1] <= hi)).all())  # steps 0..T
         bad = (samples[:, :, k] < lo) | (samples[:, :, k] > hi)
         rec = {"variable": name, "bounds": [float(lo), float(hi)]}
         if inside:

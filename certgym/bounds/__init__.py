@@ -6,7 +6,7 @@ these pieces; see DESIGN §2 for the representation and `relax.py` for the relax
 
 from certgym.bounds import ops
 from certgym.bounds.interval import Interval
-from certgym.bounds.linear import DTYPE, Box, LinearBounds
+from certgym.bounds.linear import DTYPE, Box, LinearBounds, concrete
 from certgym.bounds.relax import RELAXATIONS, Relaxation, get_relaxation, register_relaxation
 
 __all__ = [
@@ -16,6 +16,7 @@ __all__ = [
     "Interval",
     "LinearBounds",
     "Relaxation",
+    "concrete",
     "get_relaxation",
     "ops",
     "register_relaxation",

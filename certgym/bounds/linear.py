@@ -113,7 +113,8 @@ class Box:
         rest = n - (pts[0].shape[1] if pts else 0)
         if rest > 0:
             u = torch.rand(self.batch, rest, self.dim, generator=generator, dtype=DTYPE)
-            pts.append(self.lo[:, None] + u.to(self.device) * (self.hi - self.lo)[:, None])
+            p = self.lo[:, None] + u.to(self.device) * (self.hi - self.lo)[:, None]
+            pts.append(torch.minimum(torch.maximum(p, self.lo[:, None]), self.hi[:, None]))
         return torch.cat(pts, 1)
 
     def contains(self, z: Tensor, tol: float = 0.0) -> Tensor:
@@ -142,10 +143,15 @@ def _centre_spread(A: Tensor, b: Tensor, box: Box) -> tuple[Tensor, Tensor]:
     return _dot(A, box.centre) + b, _dot(A.abs(), box.radius)
 
 
-def _concretise(A: Tensor, b: Tensor, box: Box, upper: bool) -> Tensor:
-    """min (or max) over the box of `A @ z + b`; A has shape (B, ..., d)."""
+_EPS = 2.0**-52
+
+
+def concrete(A: Tensor, b: Tensor, box: Box) -> tuple[Tensor, Tensor]:
+    """min and max over the box of `A @ z + b` (A: (B, ..., d)), rounded outward: widened by
+    a few ulps of the magnitudes summed, for the float64 rounding of the sums."""
     c, s = _centre_spread(A, b, box)
-    return c + s if upper else c - s
+    pad = 4.0 * _EPS * (c.abs() + s + _dot(A.abs(), box.centre.abs()) + b.abs()) + 1e-300
+    return c - s - pad, c + s + pad
 
 
 def _at_centre(A: Tensor, b: Tensor, box: Box) -> Tensor:
@@ -188,9 +194,8 @@ class LinearBounds:
                 f"{box.batch}"
             )
         self.lA, self.lb, self.uA, self.ub, self.box = lA, lb, uA, ub, box
-        lc, ls = _centre_spread(lA, lb, box)
-        uc, us = _centre_spread(uA, ub, box)
-        cl, cu = lc - ls, uc + us
+        cl, lmax = concrete(lA, lb, box)
+        umin, cu = concrete(uA, ub, box)
         if lo is None:
             lo, hi = cl, cu
         else:
@@ -200,9 +205,10 @@ class LinearBounds:
                     f"{tuple(lb.shape)}"
                 )
             lo, hi = torch.maximum(lo, cl), torch.minimum(hi, cu)
-            # Replace a linear side that the constant dominates everywhere in the box.
-            low_dom = lo >= lc + ls
-            up_dom = hi <= uc - us
+            # Replace a linear side that the constant dominates everywhere in the box (any valid
+            # constant is sound; this only ever tightens).
+            low_dom = lo >= lmax
+            up_dom = hi <= umin
             if bool(low_dom.any()):
                 self.lA = torch.where(low_dom[..., None], 0.0, lA)
                 self.lb = torch.where(low_dom, lo, lb)
@@ -429,6 +435,11 @@ class LinearBounds:
     def __matmul__(self, W) -> LinearBounds:
         """`v @ W` for a constant matrix W of shape (n, m), along the last dimension of v."""
         W = _const(W, self.lb)
+        if self.ndim < 2:
+            raise ValueError(
+                f"LinearBounds: matmul needs bounds of shape (B, ..., n); got {tuple(self.shape)} "
+                "(the leading axis is the batch of cells)"
+            )
         if W.ndim != 2 or W.shape[0] != self.shape[-1]:
             raise ValueError(
                 f"LinearBounds: cannot multiply bounds of shape {tuple(self.shape)} by a matrix "
@@ -453,6 +464,10 @@ class LinearBounds:
 
     def __getitem__(self, key) -> LinearBounds:
         k = key if isinstance(key, tuple) else (key,)
+        advanced = [e for e in k if isinstance(e, (Tensor, list)) or hasattr(e, "__array__")]
+        if len(advanced) > 1:
+            # torch would move the indexed axes to the front, displacing the batch axis
+            raise ValueError(f"LinearBounds: index {key!r} has more than one tensor or list index")
         if any(e is Ellipsis for e in k):
             # x[..., i] indexes S, so the trailing variable axis must come after the ellipsis
             ka = k + (slice(None),)

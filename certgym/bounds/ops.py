@@ -111,7 +111,7 @@ def cat(items, dim: int = -1):
     if any(isinstance(i, LinearBounds) for i in items):
         return LinearBounds.cat(items, dim)
     if any(isinstance(i, Interval) for i in items):
-        items = [i if isinstance(i, Interval) else Interval.point(i) for i in items]
+        items = [i if isinstance(i, Interval) else Interval.point(_like(i, items)) for i in items]
         return Interval(
             torch.cat([i.lo for i in items], dim), torch.cat([i.hi for i in items], dim)
         )

@@ -97,29 +97,28 @@ class PointSlope(Relaxation):
         if self.domain is not None:
             self.domain(l, u)
 
-    def _extremes(self, k: Tensor, l: Tensor, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """min and max of h(v) = f(v) - k v over [l, u], and a rounding pad for both."""
-        hmin = hmax = scale = None
+    def _extremes(self, k: Tensor, l: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+        """Sound min and max of h(v) = f(v) - k v over [l, u]: the exact extremes over the
+        endpoints and critical points, each padded for its own float64 rounding (of f, of k v
+        and of their difference) and for its location: a critical point computed to within
+        delta = 4 eps |v| of the true one changes h by at most delta^2 |h''| / 2 <= 16 eps^2 v^2
+        (|f''| <= 2 for every smooth entry; kinks are exact constants)."""
+        lo = hi = None
         for p in [l, u] + [_clamp_into(p, l, u) for p in self.critical(k, l, u)]:
             fv = self._f(p)
             kp = k * p
             h = fv - kp
-            mag = fv.abs() + kp.abs()
-            if hmin is None:
-                hmin, hmax, scale = h, h, mag
+            pad = 8.0 * _EPS * (fv.abs() + kp.abs()) + 16.0 * _EPS**2 * p * p + 1e-300
+            if lo is None:
+                lo, hi = h - pad, h + pad
             else:
-                hmin, hmax = torch.minimum(hmin, h), torch.maximum(hmax, h)
-                scale = torch.maximum(scale, mag)
-        # float64 rounding of f, of k*v and of the difference, plus the O(delta^2) effect of a
-        # critical point located to within a few ulps (h is flat there).
-        return hmin, hmax, 8.0 * _EPS * scale + 1e-300
+                lo, hi = torch.minimum(lo, h - pad), torch.maximum(hi, h + pad)
+        return lo, hi
 
     def image(self, l: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
         self.check(l, u)
-        hmin, hmax, pad = self._extremes(torch.zeros_like(l), l, u)
-        lo = (hmin - pad).clamp(min=self.fmin)
-        hi = (hmax + pad).clamp(max=self.fmax)
-        return lo, hi
+        lo, hi = self._extremes(torch.zeros_like(l), l, u)
+        return lo.clamp(min=self.fmin), hi.clamp(max=self.fmax)
 
     def candidate_slopes(self, l: Tensor, u: Tensor) -> list[Tensor]:
         """Chord, tangents at both ends and the middle, and zero."""
@@ -134,14 +133,13 @@ class PointSlope(Relaxation):
         self.check(l, u)
         if slopes is not None:
             kl, ku = slopes
-            lmin, _, lpad = self._extremes(kl, l, u)
-            _, umax, upad = self._extremes(ku, l, u)
-            return kl, lmin - lpad, ku, umax + upad
+            bl, _ = self._extremes(kl, l, u)
+            _, bu = self._extremes(ku, l, u)
+            return kl, bl, ku, bu
         mid = 0.5 * (l + u)
         best = None
         for k in self.candidate_slopes(l, u):
-            hmin, hmax, pad = self._extremes(k, l, u)
-            bl, bu = hmin - pad, hmax + pad
+            bl, bu = self._extremes(k, l, u)
             if best is None:
                 kl, ku, bbl, bbu = k, k, bl, bu
                 best = (k * mid + bl, k * mid + bu)
@@ -208,15 +206,19 @@ def _cos_critical(k, l, u):
 
 
 def _tanh_critical(k, l, u):
-    # 1 - tanh(v)^2 = k  <=>  v = ±atanh(sqrt(1 - k)), only for 0 < k <= 1
-    v = torch.atanh(torch.sqrt((1.0 - k).clamp(0.0, 1.0)))
+    # 1 - tanh(v)^2 = k  <=>  cosh(v)^2 = 1 / k  <=>  v = ±acosh(1 / sqrt(k)), for 0 < k <= 1.
+    # (The form atanh(sqrt(1 - k)) loses the point once k < 1e-16: sqrt(1 - k) rounds to 1.)
+    v = torch.acosh(1.0 / torch.sqrt(k.clamp(1e-300, 1.0)))
     return [v, -v]
 
 
 def _sigmoid_critical(k, l, u):
-    # s (1 - s) = k  <=>  s = (1 ± sqrt(1 - 4k)) / 2, only for 0 < k <= 1/4
-    r = torch.sqrt((1.0 - 4.0 * k).clamp(0.0, 1.0))
-    return [torch.logit(0.5 * (1.0 + r)), torch.logit(0.5 * (1.0 - r))]
+    # s (1 - s) = k  <=>  s = (1 - sqrt(1 - 4k)) / 2 = 2k / (1 + sqrt(1 - 4k)) (the small root,
+    # written without cancellation), for 0 < k <= 1/4; v = logit(s) and, by symmetry, -v.
+    kk = k.clamp(1e-300, 0.25)
+    s = 2.0 * kk / (1.0 + torch.sqrt(1.0 - 4.0 * kk))
+    v = torch.log(s) - torch.log1p(-s)
+    return [v, -v]
 
 
 def _reciprocal_domain(l, u):

@@ -23,12 +23,13 @@ bounded pixel is widened by one float32 rounding per compositing step.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
 
-from certgym.bounds import DTYPE, Box, Interval, LinearBounds, ops
+from certgym.bounds import DTYPE, Box, Interval, LinearBounds, get_relaxation, ops
 from certgym.perception.pixels import (
     CellIntervals,
     Footprint,
@@ -38,6 +39,7 @@ from certgym.perception.pixels import (
     fit_lines,
     footprint,
     footprint_intervals,
+    share_cells,
 )
 from certgym.scene.scene import NUISANCE, Scene
 from certgym.scene.transforms import Pose
@@ -82,6 +84,7 @@ class ImageBounds:
     bounds: LinearBounds
     mode: str
     entities: dict[str, Layer] = field(default_factory=dict)
+    deployed: bool = False
 
     def evaluate(self, z: Tensor) -> tuple[Tensor, Tensor]:
         """Lower and upper images at points z (B, n, d): two (B, n, 3, N, N) tensors."""
@@ -270,15 +273,7 @@ def _entity_paper(scene: Scene, i: int, box: Box, cells: int) -> tuple[Tensor, L
     )
     w = (hi - lo).amax(0)
     disp = [float(w[k]) * (reach if f in ("angle", "scale") else 1.0) for k, f in enumerate(fields)]
-    counts = [1] * len(fields)
-    while fields:
-        k = max(range(len(fields)), key=lambda j: disp[j] / counts[j])
-        rest = 1
-        for j, c in enumerate(counts):
-            rest *= c if j != k else 1
-        if disp[k] / counts[k] < 0.05 or rest * (counts[k] + 1) > cells:
-            break
-        counts[k] += 1
+    counts = share_cells(disp, cells)
     grid = Grid.over(mbox, tuple(range(len(fields))), tuple(counts))
     ivs = grid.intervals()
     cell_pose = Pose(
@@ -414,7 +409,8 @@ def _composite(scene, box, base, first, results) -> tuple[Tensor, LinearBounds |
 
 
 def _take(Y: LinearBounds, where: Tensor) -> LinearBounds:
-    """Y (B, P, C) at positions `where` (B, M); position P (padding) reads position 0."""
+    """Y (B, P, C) at positions `where` (B, M); position P (padding) reads position P - 1,
+    whose value is then never used."""
     P = Y.shape[1]
     w = where.clamp(max=max(P - 1, 0))
 
@@ -503,7 +499,7 @@ def _joint(scene: Scene, box: Box, base: Tensor, first: int, cells: int):
     if dims:
         per = [choose_grid(scene, i, box, dims, cells) for i in dyn]
         counts = [max(p[k] for p in per) for k in range(len(dims))]
-        while _prod(counts) > cells:
+        while math.prod(counts) > cells:
             k = max(range(len(dims)), key=lambda j: counts[j])
             counts[k] = max(1, counts[k] // 2)
     grid = Grid.over(box, dims, tuple(counts))
@@ -530,13 +526,6 @@ def _joint(scene: Scene, box: Box, base: Tensor, first: int, cells: int):
         y = Interval(ylo, yhi) * (1.0 - a) + col
         ylo, yhi = y.lo.clamp(0.0, 1.0), y.hi.clamp(0.0, 1.0)
     return index, _lines(CellIntervals(index, ylo, yhi, grid), box), entities
-
-
-def _prod(xs):
-    p = 1
-    for x in xs:
-        p *= x
-    return p
 
 
 def observation_bounds(
@@ -594,20 +583,28 @@ def observation_bounds(
     if Y is None:
         Y = LinearBounds.constant(torch.zeros(B, 0, 3, dtype=DTYPE, device=box.device), box)
     if deployed:
-        # the wrapper stores the image in float32: exact pixels are rounded once, and each
-        # compositing step (and brightness/contrast) rounds a value in [0, 1] by <= 2^-24
+        # The wrapper stores the image in float32: exact pixels are rounded once; each
+        # compositing step rounds a value in [0, 1] by <= 2^-24, and those errors shrink
+        # through (1 - alpha); brightness/contrast multiplies them by the contrast and rounds
+        # once more.
         base = base.to(torch.float32).to(DTYPE)
-        pad = (len(scene.entities) + 2) * _F32
+        gain = 1.0
+        if "contrast" in scene.nuisance:
+            gain = max(1.0, abs(scene.nuisance["contrast"][0]), abs(scene.nuisance["contrast"][1]))
+        pad = ((len(scene.entities) + 1) * gain + 1) * _F32
         Y = LinearBounds(Y.lA, Y.lb - pad, Y.uA, Y.ub + pad, box, Y.lo - pad, Y.hi + pad)
-    return ImageBounds(scene, box, base, index, Y, mode, entities)
+    return ImageBounds(scene, box, base, index, Y, mode, entities, deployed)
 
 
 def flat_observation(
-    img: ImageBounds, velocities: tuple[str, ...] = (), deployed: bool = True
+    img: ImageBounds, velocities: tuple[str, ...] = (), deployed: bool | None = None
 ) -> ObservationBounds:
     """The flat observation vector `[image (3 N N), velocities]` that the wrapper returns, as
     ObservationBounds: image pixel (p, channel c) is feature c N^2 + p; each velocity is the
-    identity map of its state variable (widened by its float32 rounding when deployed)."""
+    identity map of its state variable, widened by its float32 rounding when `deployed` (by
+    default: when the image bounds are)."""
+    if deployed is None:
+        deployed = img.deployed
     scene, box = img.scene, img.box
     B, NN = box.batch, scene.size**2
     F = 3 * NN + len(velocities)
@@ -623,7 +620,7 @@ def flat_observation(
         cols = [scene.variables.index(v) for v in velocities]
         v = z[:, cols]
         if deployed:
-            pad = _F32 * torch.maximum(v.lo.abs(), v.hi.abs())
+            pad = get_relaxation("f32")._pad(v.lo, v.hi)  # 2^-24 |v| + the subnormal floor
             v = LinearBounds(v.lA, v.lb - pad, v.uA, v.ub + pad, box, v.lo - pad, v.hi + pad)
         parts.append(v)
         idx.append(torch.arange(3 * NN, F, device=box.device).expand(B, len(velocities)))

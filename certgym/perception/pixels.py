@@ -119,11 +119,16 @@ def choose_grid(
             pts.append(apply(pose, e.pivot, (cx[None], cy[None])))
         d = torch.sqrt((pts[0][0] - pts[1][0]) ** 2 + (pts[0][1] - pts[1][1]) ** 2)
         disp.append(float(d.max()))
-    counts = [1] * len(dims)
-    # Refine the variable whose cells move the sprite most (doubling, else by one), until the
-    # budget is spent or every cell moves it by less than a twentieth of a pixel.
-    while True:
-        j = max(range(len(dims)), key=lambda k: disp[k] / counts[k])
+    return share_cells(disp, target)
+
+
+def share_cells(disp: list[float], target: int) -> tuple[int, ...]:
+    """Cells per variable from each variable's pixel displacement over its range: refine the
+    variable whose cells move the sprite most (doubling, else by one) until about `target`
+    cells, or until every cell moves it by less than a twentieth of a pixel."""
+    counts = [1] * len(disp)
+    while disp:
+        j = max(range(len(disp)), key=lambda k: disp[k] / counts[k])
         if disp[j] / counts[j] < 0.05:
             break
         rest = math.prod(counts) // counts[j]

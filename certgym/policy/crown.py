@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from certgym.bounds import DTYPE, LinearBounds
+from certgym.bounds import DTYPE, LinearBounds, concrete
 from certgym.bounds.relax import Relaxation, clamp, get_relaxation, leaky_relu
 from certgym.perception.observation import ObservationBounds
 
@@ -446,8 +446,7 @@ class _Input:
 
 
 def _concrete_lower(A: Tensor, b: Tensor, box) -> Tensor:
-    c, r = box.centre[:, None], box.radius[:, None]
-    return (A * c).sum(-1) - (A.abs() * r).sum(-1) + b
+    return concrete(A, b, box)[0]
 
 
 class _Pass:

@@ -340,3 +340,58 @@ def test_division_by_interval_containing_zero_is_an_error():
 def test_unknown_op_names_the_registration_function():
     with pytest.raises(ValueError, match="Unsupported op: 'erf'.*register_relaxation"):
         get_relaxation("erf")
+
+
+# ------------------------------------------------------------------------------ precision edges
+
+
+def test_saturated_tanh_and_sigmoid_keep_their_critical_points():
+    """Slopes below 1e-16 (saturated, wide pre-activations): the critical point must still be
+    found, or the line cuts through the function (found in review: 9.4e-16 for tanh)."""
+    cases = {
+        "tanh": [(-109.154, -17.105), (17.2, 80.0)],
+        "sigmoid": [(-40.0, -30.0), (-59.8, -58.6)],
+    }
+    for name, intervals in cases.items():
+        op = get_relaxation(name)
+        for a, b in intervals:
+            l = torch.tensor([a], dtype=DTYPE)
+            u = torch.tensor([b], dtype=DTYPE)
+            kl, bl, ku, bu = op.lines(l, u)
+            v = torch.linspace(a, b, 200_001, dtype=DTYPE)
+            f = op.f(v)
+            slack = 4 * 2.0**-52 * f.abs()  # float64 evaluation of f itself
+            assert (kl * v + bl - f - slack).max() <= 0, (name, a, b)
+            assert (f - ku * v - bu - slack).max() <= 0, (name, a, b)
+
+
+def test_sin_image_exact_at_huge_arguments():
+    """Around (2n + 1/2) pi for n ~ 1e9..1e11 the interval contains a true maximiser, so the
+    image's upper end must be 1 (found in review: 0.99999999997)."""
+    for n in (1e9, 1e10, 1e11):
+        p = (2 * n + 0.5) * math.pi
+        l = torch.tensor([p - 1.0], dtype=DTYPE)
+        u = torch.tensor([p + 1.0], dtype=DTYPE)
+        lo, hi = get_relaxation("sin").image(l, u)
+        assert float(hi) == 1.0
+        kl, bl, ku, bu = get_relaxation("sin").lines(l, u)
+        assert float((ku * u + bu).max()) >= 1.0 or float((ku * l + bu).max()) >= 1.0
+
+
+def test_concretisation_is_rounded_outward():
+    """The upper bound of a sum of many terms equal to exactly 1.0 is not below 1.0."""
+    box = Box([0.1, -0.3, 0.7], [0.1, -0.3, 0.7])  # a point
+    x = LinearBounds.variables(box)
+    y = x[:, 0] * 0.1 + x[:, 1] * 0.2 + x[:, 2] * 0.3 + (1.0 - (0.1 * 0.1 + -0.3 * 0.2 + 0.7 * 0.3))
+    assert float(y.upper()) >= 1.0 - 1e-300 - 0.0 and float(y.lower()) <= 1.0
+
+
+def test_matmul_and_indexing_keep_the_batch_axis():
+    box = Box([[0.0, 0.0], [5.0, 5.0]], [[1.0, 1.0], [6.0, 6.0]])
+    x = LinearBounds.variables(box)
+    with pytest.raises(ValueError, match="matmul needs bounds of shape"):
+        x[:, 0] @ torch.eye(2, dtype=DTYPE)
+    big = LinearBounds.constant(torch.zeros(2, 3, 4, 5, dtype=DTYPE), box)
+    with pytest.raises(ValueError, match="more than one tensor or list index"):
+        big[:, [0, 1], :, [0, 1]]
+    assert tuple(big[:, [0, 2]].shape) == (2, 2, 4, 5)

@@ -220,3 +220,27 @@ def test_padding_never_overwrites_pixel_zero():
     img = base.clone()
     _scatter_pixels(img, index, vals)
     assert (img[:, :, 0] == vals[:, 0]).all() and (img[0, :, 5] == vals[0, 1]).all()
+
+
+def test_point_box_bounds_contain_the_render_exactly():
+    """On a point box the bounds must contain the render with no tolerance at all (an upper
+    bound rounded down to 0.9999999999999999 below a pixel of exactly 1.0 was found in review)."""
+    for env in sorted(BOXES):
+        for N in (16, 25):
+            scene = make_scene(env, N)
+            lo, hi = BOXES[env]["point"]
+            box = Box(lo, hi)
+            img = render(scene, torch.tensor([lo], dtype=DTYPE)).image[0]
+            for mode in ("ibp", "state"):
+                blo, bhi = observation_bounds(scene, box, mode=mode).interval()
+                assert (blo[0] <= img).all() and (img <= bhi[0]).all(), (env, N, mode)
+
+
+def test_tiny_velocities_are_covered_after_float32_rounding():
+    env = make_env("pendulum", image_size=10)
+    box = Box([0.5, 1e-45], [0.5, 1e-45])
+    flat = flat_observation(
+        observation_bounds(env.scene, box, deployed=True), env.velocities
+    ).dense()
+    obs = torch.as_tensor(env.observe([[0.5, 1e-45]]), dtype=DTYPE)  # float32(1e-45) = 1.4e-45
+    assert (flat.lower()[0] <= obs[0]).all() and (obs[0] <= flat.upper()[0]).all()
