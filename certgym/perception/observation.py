@@ -363,27 +363,9 @@ def _brightness_contrast(scene: Scene, box: Box, base: Tensor, index: Tensor, Y:
     z = LinearBounds.variables(box)
     vars_ = scene.variables
     full_index = torch.arange(NN, device=base.device).expand(B, NN).contiguous()
-    pos = torch.full((B, NN + 1), NN, dtype=torch.long, device=base.device)
-    pos[:, :NN] = torch.arange(NN, device=base.device)
     dense = LinearBounds.constant(base.transpose(1, 2), box)  # (B, NN, 3)
     if Y is not None:
-        moved = _gather_into(Y, index, pos, NN, box)
-        hit = torch.zeros(B, NN + 1, dtype=torch.bool, device=base.device)
-        hit.scatter_(1, index, True)  # padding marks the sink column NN, then dropped
-        keep = hit[:, :NN, None].expand(B, NN, 3)
-
-        def pick(a, b):
-            return torch.where(keep[..., None] if a.ndim == 4 else keep, a, b)
-
-        dense = LinearBounds(
-            pick(moved.lA, dense.lA),
-            pick(moved.lb, dense.lb),
-            pick(moved.uA, dense.uA),
-            pick(moved.ub, dense.ub),
-            box,
-            pick(moved.lo, dense.lo),
-            pick(moved.hi, dense.hi),
-        )
+        dense = _put(dense, index, Y)  # padding (index N*N) lands in _put's sink
     c = z[:, vars_.index("contrast")] if "contrast" in vars_ else NUISANCE["contrast"]
     b = z[:, vars_.index("brightness")] if "brightness" in vars_ else NUISANCE["brightness"]
     if isinstance(c, LinearBounds):

@@ -34,7 +34,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from certgym.bounds import DTYPE, LinearBounds, concrete
-from certgym.bounds.relax import Relaxation, clamp, get_relaxation, leaky_relu
+from certgym.bounds.relax import PointSlope, Relaxation, clamp, get_relaxation, leaky_relu
 from certgym.perception.observation import ObservationBounds
 
 
@@ -229,44 +229,21 @@ class ActOp(Op):
 
 
 class ClampOp(ActOp):
-    """A per-element clamp (the action clip): an activation whose lines depend on the element."""
+    """A per-element clamp (the action clip): `clamp`'s relaxation with one (low, high) pair
+    per element, its kinks."""
 
     def __init__(self, m: Clamp, in_shape):
-        low = m.low.detach().to(DTYPE).expand(in_shape)
-        high = m.high.detach().to(DTYPE).expand(in_shape)
-        super().__init__(_ElementClamp(low, high), in_shape)
-
-
-class _ElementClamp(Relaxation):
-    """clamp(v, low_i, high_i) with per-element limits: the relaxation of `clamp` for each."""
-
-    name = "clamp"
-
-    def __init__(self, low: Tensor, high: Tensor):
-        self.low, self.high = low, high
-
-    def _each(self, fn, l, u, *extra):
-        # one PointSlope per distinct (low, high) pair; action clips have a single pair per dim
-        outs = None
-        pairs = torch.stack([self.low.reshape(-1), self.high.reshape(-1)], 1)
-        for lo, hi in torch.unique(pairs, dim=0).tolist():
-            op = clamp(lo, hi)
-            mask = (self.low == lo) & (self.high == hi)
-            res = fn(op, l, u, *extra)
-            res = res if isinstance(res, tuple) else (res,)
-            if outs is None:
-                outs = [torch.zeros_like(r * torch.ones_like(l)) for r in res]
-            outs = [torch.where(mask, r, o) for r, o in zip(res, outs, strict=True)]
-        return tuple(outs)
-
-    def f(self, v):
-        return torch.minimum(torch.maximum(v, self.low.to(v.dtype)), self.high.to(v.dtype))
-
-    def image(self, l, u):
-        return self._each(lambda op, a, b: op.image(a, b), l, u)
-
-    def lines(self, l, u, slopes=None):
-        return self._each(lambda op, a, b, s: op.lines(a, b, s), l, u, slopes)
+        low = m.low.detach().to(DTYPE).expand(in_shape).reshape(-1)
+        high = m.high.detach().to(DTYPE).expand(in_shape).reshape(-1)
+        rel = PointSlope(
+            "clamp",
+            lambda v: torch.minimum(torch.maximum(v, low), high),
+            lambda v: ((v > low) & (v < high)).to(v.dtype),
+            lambda k, l, u: [low.expand_as(k), high.expand_as(k)],
+            low,
+            high,
+        )
+        super().__init__(rel, in_shape)
 
 
 def _act(name):
