@@ -5,9 +5,9 @@ install:
 	pip install "torch==2.13.0" || pip install torch --index-url https://download.pytorch.org/whl/cpu
 	pip install -e ".[dev]"
 
-# the main job: verify the shipped Pendulum controller
+# the main job: verify the shipped CartPole controller
 verify:
-	python verify/verify.py env=pendulum
+	python verify/verify.py env=cartpole
 
 test:
 	python -m pytest

@@ -216,6 +216,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     from certgym.envs import GYM_ID, MAX_STEPS, make_env
     from certgym.policy import policy_kwargs, ship_model
     from certgym.reach import ReachConfig
+    from certgym.wrappers import ResetOptions
 
     # CONFIG
     try:
@@ -236,9 +237,16 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         raise AppError("train.randomize=true needs a nuisance box (env.nuisance)")
 
     # SET-UP
+    reset_options = cfg.env.get("reset_options")
+    reset_options = OmegaConf.to_container(reset_options, resolve=True) if reset_options else None
+
+    def with_options(env):
+        return ResetOptions(env, reset_options) if reset_options else env
+
     def factory(rank):
         def make():
             env = make_env(name, image_size=size, nuisance=nuisance, randomize=randomize)
+            env = with_options(env)
             env.reset(seed=int(cfg.seed) + rank)
             return Monitor(TimeLimit(env, MAX_STEPS[name]))
 
@@ -290,7 +298,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     model.learn(total_timesteps=total, callback=callbacks)
 
     # LOGGING
-    env = gym.make(f"certgym/{GYM_ID[name]}", image_size=size, nuisance=nuisance)
+    env = with_options(gym.make(f"certgym/{GYM_ID[name]}", image_size=size, nuisance=nuisance))
     returns = []
     for k in range(int(cfg.train.eval_episodes)):
         obs, _ = env.reset(seed=int(cfg.seed) + 1000 + k)
@@ -310,6 +318,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         "eval_return_mean": float(np.mean(returns)) if returns else None,
         "eval_return_std": float(np.std(returns)) if returns else None,
         "eval_episodes": len(returns),
+        "reset_options": reset_options,
         "config": OmegaConf.to_container(cfg, resolve=True),
     }
     if len(callbacks) > 1:

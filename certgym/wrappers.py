@@ -163,3 +163,26 @@ class EntityLayerObservation(gym.ObservationWrapper):
         if self._last_image is None:
             return None
         return (np.clip(self._last_image.transpose(1, 2, 0), 0, 1) * 255).round().astype(np.uint8)
+
+
+class ResetOptions(gym.Wrapper):
+    """Pass fixed `options` to every `reset()` that is given none, e.g. a narrower range of
+    initial states for training (Pendulum-v1 reads `x_init`, `y_init`; CartPole-v1 and
+    Acrobot-v1 read `low`, `high`).
+
+    Example:
+        >>> import gymnasium as gym
+        >>> env = ResetOptions(gym.make("Pendulum-v1"), {"x_init": 0.5, "y_init": 0.1})
+        >>> obs, _ = env.reset(seed=0)
+        >>> bool(abs(env.unwrapped.state[0]) <= 0.5)
+        True
+    """
+
+    def __init__(self, env: gym.Env, options: dict):
+        if not isinstance(options, dict):
+            raise TypeError(f"ResetOptions: options must be a dict, got {options!r}")
+        super().__init__(env)
+        self.options = dict(options)
+
+    def reset(self, *, seed=None, options=None):
+        return self.env.reset(seed=seed, options=self.options if options is None else options)

@@ -1,6 +1,7 @@
 # python verify/verify.py env=pendulum image_size=25 horizon=10 policy.path=PATH.zip hydra.run.dir=DIR
+# (the defaults below verify the shipped 25 px CartPole controller for 10 steps)
 defaults:
-  - env: pendulum
+  - env: cartpole
   - policy: paper6
   - verify: default
   - _self_

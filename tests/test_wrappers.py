@@ -162,3 +162,16 @@ def test_wrapper_bad_input_is_named():
         make_env("pong")
     with pytest.raises(gym.error.Error):
         gym.make("certgym/Pong-v1")
+
+
+def test_reset_options_narrow_the_initial_states():
+    from certgym.wrappers import ResetOptions
+
+    env = ResetOptions(make_env("pendulum", image_size=10), {"x_init": 0.2, "y_init": 0.1})
+    for seed in range(20):
+        env.reset(seed=seed)
+        th, thdot = env.unwrapped.state
+        assert abs(th) <= 0.2 and abs(thdot) <= 0.1
+    env.reset(seed=0, options={"x_init": 3.0, "y_init": 1.0})  # explicit options still win
+    with pytest.raises(TypeError, match="options must be a dict"):
+        ResetOptions(env, [1, 2])

@@ -125,11 +125,13 @@ def choose_grid(
 def share_cells(disp: list[float], target: int) -> tuple[int, ...]:
     """Cells per variable from each variable's pixel displacement over its range: refine the
     variable whose cells move the sprite most (doubling, else by one) until about `target`
-    cells, or until every cell moves it by less than a twentieth of a pixel."""
+    cells. Small boxes get the full budget too: even sub-pixel motions need several cells per
+    variable for the fitted lines to follow the pixel's slope, and the policy downstream
+    amplifies every bit of slack."""
     counts = [1] * len(disp)
     while disp:
         j = max(range(len(disp)), key=lambda k: disp[k] / counts[k])
-        if disp[j] / counts[j] < 0.05:
+        if disp[j] <= 0:
             break
         rest = math.prod(counts) // counts[j]
         grown = next((n for n in (2 * counts[j], counts[j] + 1) if rest * n <= target), None)
