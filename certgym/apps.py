@@ -315,6 +315,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         "timesteps": total,
         "preset": cfg.policy.preset,
         "activation": kwargs["activation_fn"].__name__,
+        "pixel_scale": float(kwargs["features_extractor_kwargs"]["scale"][0]),
         "eval_return_mean": float(np.mean(returns)) if returns else None,
         "eval_return_std": float(np.std(returns)) if returns else None,
         "eval_episodes": len(returns),

@@ -60,11 +60,22 @@ class CenteredExtractor(BaseFeaturesExtractor):
         return (observations.flatten(1) - self.reference) * self.scale
 
 
-def centering(env) -> dict:
+def centering(env, pixel_scale: float | None = None) -> dict:
     """`reference` and `scale` for `CenteredExtractor` from an `EntityLayerObservation`: the
-    empty scene, and 1 / (the velocity bound) for velocities with finite bounds."""
+    empty scene; velocities divided by their bound where it is finite; pixels multiplied by
+    `pixel_scale`, by default min(1, (25 / N)^2) for N-pixel images.
+
+    Why the pixel scale: an Adam step moves every first-layer weight by about the learning
+    rate, so a pre-activation moves by about lr x the L1 norm of the centred image, which
+    grows with the entities' area, N^2. Keeping that product at its 25 px value is what lets
+    the same PPO settings train at 50 and 100 px.
+    """
     ref = env.reference_observation().reshape(-1)
     scale = np.ones_like(ref)
+    n_pix = 3 * env.scene.size**2
+    if pixel_scale is None:
+        pixel_scale = min(1.0, (25.0 / env.scene.size) ** 2)
+    scale[:n_pix] = pixel_scale
     k = len(env.velocities)
     if k:
         hi = env.observation_space.high.reshape(-1)[-k:]
