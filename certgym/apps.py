@@ -26,12 +26,30 @@ class AppError(Exception):
 
 
 def _abs(path: str) -> Path:
-    try:
-        from hydra.utils import to_absolute_path
+    """A path relative to where the app was started (Hydra changes nothing else)."""
+    from hydra.utils import to_absolute_path
 
-        return Path(to_absolute_path(path))
-    except ValueError:  # outside a Hydra run
-        return Path(path).resolve()
+    return Path(to_absolute_path(path))
+
+
+def _int(value, name: str, least: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < least:
+        raise AppError(f"{name} must be an integer >= {least}, got {value!r}")
+    return value
+
+
+def _properties_from(cfg_props, names) -> dict:
+    props = OmegaConf.to_container(cfg_props, resolve=True) if cfg_props else {}
+    if not isinstance(props, dict):
+        raise AppError(f"env.properties must map state variables to [lo, hi], got {props!r}")
+    for n, v in props.items():
+        if n not in names:
+            raise AppError(
+                f"env.properties.{n}: unknown state variable; variables are {list(names)}"
+            )
+        if not isinstance(v, (list, tuple)) or len(v) != 2 or not float(v[0]) <= float(v[1]):
+            raise AppError(f"env.properties.{n} must be [lo, hi] with lo <= hi, got {v!r}")
+    return props
 
 
 def _write_atomic(path: Path, write) -> None:
@@ -120,8 +138,9 @@ def verify(cfg: DictConfig, run_dir: Path):
     """Reachability of the configured policy; writes reach.json, reach.png and samples.npz in
     `run_dir` and returns the ReachResult."""
     from certgym.envs import make_env
+    from certgym.perception import OBSERVATION_MODES
     from certgym.plotting import reach_figure
-    from certgym.reach import ReachConfig, reach
+    from certgym.reach import REACH_MODES, ReachConfig, reach
     from certgym.scene.builtin import make_scene
 
     # CHECKS (nothing is written until they all pass)
@@ -129,28 +148,36 @@ def verify(cfg: DictConfig, run_dir: Path):
         name = canonical_name(cfg.env.name)
     except ValueError as err:
         raise AppError(str(err)) from err
-    horizon = cfg.horizon
-    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-        raise AppError(f"horizon must be an integer >= 1, got {horizon!r}")
-    size = cfg.image_size
-    if isinstance(size, bool) or not isinstance(size, int) or size < 8:
-        raise AppError(f"image_size must be an integer >= 8, got {size!r}")
+    horizon = _int(cfg.horizon, "horizon")
+    size = _int(cfg.image_size, "image_size", 8)
     names = STATE_NAMES[name]
     box = _box_from(cfg.env.initial_box, names)
     nuisance = OmegaConf.to_container(cfg.env.nuisance, resolve=True) if cfg.env.nuisance else None
-    props = OmegaConf.to_container(cfg.env.properties, resolve=True) if cfg.env.properties else {}
+    props = _properties_from(cfg.env.properties, names)
     v = cfg.verify
+    if v.mode not in REACH_MODES:
+        raise AppError(f"verify.mode: unknown mode {v.mode!r}; choose one of {REACH_MODES}")
+    if v.partition not in ("uniform", "refine"):
+        raise AppError(f"verify.partition must be 'uniform' or 'refine', got {v.partition!r}")
+    if v.observation_mode not in OBSERVATION_MODES:
+        raise AppError(
+            f"verify.observation_mode: unknown mode {v.observation_mode!r}; choose one of "
+            f"{OBSERVATION_MODES}"
+        )
+    margin = v.float32_margin
+    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or margin < 0:
+        raise AppError(f"verify.float32_margin must be a number >= 0, got {margin!r}")
     try:
         rcfg = ReachConfig(
             mode=v.mode,
-            partitions=int(v.partitions),
+            partitions=_int(v.partitions, "verify.partitions"),
             partition=v.partition,
             observation_mode=v.observation_mode,
-            cells=int(v.cells),
+            cells=_int(v.cells, "verify.cells"),
             alpha=bool(v.alpha_crown),
-            n_samples=int(v.n_samples),
-            seed=int(v.seed),
-            float32_margin=float(v.float32_margin),
+            n_samples=_int(v.n_samples, "verify.n_samples"),
+            seed=_int(v.seed, "verify.seed", 0),
+            float32_margin=float(margin),
         )
         env = make_env(name, image_size=size, nuisance=nuisance)
         scene = make_scene(name, size, nuisance)
@@ -179,7 +206,8 @@ def verify(cfg: DictConfig, run_dir: Path):
     # OUTPUT
     run_dir.mkdir(parents=True, exist_ok=True)
     record = result.to_json()
-    record["config"] = OmegaConf.to_container(cfg, resolve=True)
+    record["reach_config"] = record.pop("config")  # the ReachConfig used
+    record["config"] = OmegaConf.to_container(cfg, resolve=True)  # the whole app config
     _write_atomic(
         run_dir / "reach.json", lambda p: p.write_text(json.dumps(record, indent=2) + "\n")
     )
@@ -223,15 +251,19 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         name = canonical_name(cfg.env.name)
     except ValueError as err:
         raise AppError(str(err)) from err
-    size = cfg.image_size
-    if isinstance(size, bool) or not isinstance(size, int) or size < 8:
-        raise AppError(f"image_size must be an integer >= 8, got {size!r}")
+    size = _int(cfg.image_size, "image_size", 8)
     nuisance = OmegaConf.to_container(cfg.env.nuisance, resolve=True) if cfg.env.nuisance else None
     ppo = OmegaConf.to_container(cfg.env.ppo, resolve=True)
     n_envs = int(ppo.pop("n_envs"))
-    total = int(cfg.train.total_timesteps)
-    if total < 1:
-        raise AppError(f"train.total_timesteps must be positive, got {total}")
+    total = _int(cfg.train.total_timesteps, "train.total_timesteps")
+    cert = cfg.train.get("cert")
+    cert_every = _int(cert.every, "train.cert.every", 0) if cert else 0
+    if cert_every:
+        cert_box = _box_from(cfg.env.initial_box, STATE_NAMES[name])
+        cert_box = {n: tuple(b) for n, b in zip(STATE_NAMES[name], cert_box.tolist(), strict=True)}
+        cert_horizon = _int(cert.horizon, "train.cert.horizon")
+        cert_samples = _int(cert.n_samples, "train.cert.n_samples")
+        cert_props = _properties_from(cfg.env.properties, STATE_NAMES[name])
     randomize = bool(cfg.train.randomize)
     if randomize and not nuisance:
         raise AppError("train.randomize=true needs a nuisance box (env.nuisance)")
@@ -278,19 +310,16 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
 
     # LOOP
     callbacks = [ProgressCallback(total, every=max(total // 20, 1))]
-    cert = cfg.train.get("cert")
-    if cert and int(cert.every) > 0:
+    if cert_every:
         callbacks.append(
             CertCallback(
                 name,
                 size,
-                OmegaConf.to_container(cfg.env.initial_box, resolve=True),
-                horizon=int(cert.horizon),
-                every=int(cert.every),
-                config=ReachConfig(n_samples=int(cert.n_samples), progress=False),
-                properties=OmegaConf.to_container(cfg.env.properties, resolve=True)
-                if cfg.env.properties
-                else None,
+                cert_box,
+                horizon=cert_horizon,
+                every=cert_every,
+                config=ReachConfig(n_samples=cert_samples, progress=False),
+                properties=cert_props,
                 nuisance=nuisance,
                 verbose=1,
             )

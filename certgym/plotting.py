@@ -1,7 +1,11 @@
 """Figures: scenes and their entity layers, observation bounds, and reachable sets.
 
 Holds `scene_figure` (the composed scene beside each entity's layer and alpha),
-`save_figure`, and the plots used by the benchmarks and the verify app. Everything draws with
+`observation_bounds_figure` (the paper's observation-set figure: upper and lower bound images
+of every entity layer and of the blended scene at a point, beside the true render and the
+bound width), `reach_figure` (the paper's reachable-set figure: the box of every step over
+sampled closed-loop states, by pairs of state variables, and the slackness per step) and
+`save_figure` (write a figure, creating its folder, and close it). Everything draws with
 matplotlib's non-interactive Agg backend, so it works on machines without a screen.
 """
 

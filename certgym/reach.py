@@ -3,8 +3,8 @@
 Holds `ReachConfig`, `reach` (boxes that provably contain every state reachable after 1..T
 steps from an initial box, under a nuisance box), `ReachResult` (per-step union boxes, per-cell
 boxes, timings, slackness, the soundness check, properties; JSON-serialisable), `simulate`
-(the real closed loop: the wrapper's renderer, the actual policy and Gymnasium's own `step`)
-and `partition_box`.
+(the real closed loop: the wrapper's renderer, the actual policy and Gymnasium's own `step`),
+`slackness` (the paper's Eq. slack) and `partition_box`.
 
 One step for a batch of cells Z (state box x nuisance box): observation bounds (linear in z)
 -> CROWN through the actor (outputs linear in z) -> the dynamics on LinearBounds -> concretise
@@ -38,7 +38,17 @@ from certgym.policy import CrownConfig, Network, action_kind, crown, extract_act
 from certgym.scene.scene import Scene
 from certgym.utils import progress
 
-MODES = ("tight", "paper")
+REACH_MODES = ("tight", "paper")
+
+__all__ = [
+    "REACH_MODES",
+    "ReachConfig",
+    "ReachResult",
+    "partition_box",
+    "reach",
+    "simulate",
+    "slackness",
+]
 
 
 @dataclass
@@ -137,7 +147,9 @@ class _Policy:
             self._model = policy
         elif isinstance(policy, nn.Module):
             if action not in ("box", "discrete"):
-                raise ValueError("reach: a torch policy needs action='box' or action='discrete'")
+                raise ValueError(
+                    f"reach: a torch policy needs action='box' or action='discrete', got {action!r}"
+                )
             self.module = policy.eval()
             self.kind = action
             self._model = None
@@ -328,6 +340,23 @@ def simulate(pol, system: System, wrapper, x0: np.ndarray, horizon: int, rng: np
     return np.stack(xs)
 
 
+def slackness(boxes: np.ndarray, samples: np.ndarray) -> tuple[list, list, list]:
+    """The paper's Eq. slack per step, and the width ratio per step and variable.
+
+    boxes (T + 1, n_x, 2), samples (T + 1, N, n_x). Upper slackness at step t is
+    sum_k min_samples (hi[t, k] - x[t, k]); lower likewise with x - lo. The width ratio is the
+    box's width over the samples' range (None where the samples do not spread).
+    """
+    upper, lower, ratio = [], [], []
+    for t in range(boxes.shape[0]):
+        upper.append(float(np.sum(np.min(boxes[t, :, 1][None] - samples[t], axis=0))))
+        lower.append(float(np.sum(np.min(samples[t] - boxes[t, :, 0][None], axis=0))))
+        spread = samples[t].max(0) - samples[t].min(0)
+        width = boxes[t, :, 1] - boxes[t, :, 0]
+        ratio.append([float(w / r) if r > 0 else None for w, r in zip(width, spread, strict=True)])
+    return upper, lower, ratio
+
+
 def _initial_samples(lo: np.ndarray, hi: np.ndarray, n: int, rng) -> np.ndarray:
     """The distinct corners of the box first, then uniform points; n in all (at least the
     corners)."""
@@ -379,8 +408,8 @@ def reach(
     cfg = config or ReachConfig()
     if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
         raise ValueError(f"reach: horizon must be an integer >= 1, got {horizon!r}")
-    if cfg.mode not in MODES:
-        raise ValueError(f"reach: unknown mode {cfg.mode!r}; choose one of {MODES}")
+    if cfg.mode not in REACH_MODES:
+        raise ValueError(f"reach: unknown mode {cfg.mode!r}; choose one of {REACH_MODES}")
     if cfg.partition not in ("uniform", "refine"):
         raise ValueError(
             f"reach: unknown partition {cfg.partition!r}; choose 'uniform' or 'refine'"
@@ -461,17 +490,7 @@ def reach(
     tol = 1e-9
     out = (samples < boxes[:, None, :, 0] - tol) | (samples > boxes[:, None, :, 1] + tol)
     escapes = int(out.any(axis=(0, 2)).sum())
-    slack_u = [
-        float(np.sum(np.min(boxes[t, :, 1][None] - samples[t], axis=0))) for t in range(horizon + 1)
-    ]
-    slack_l = [
-        float(np.sum(np.min(samples[t] - boxes[t, :, 0][None], axis=0))) for t in range(horizon + 1)
-    ]
-    ratio = []
-    for t in range(horizon + 1):
-        rng_t = samples[t].max(0) - samples[t].min(0)
-        w = boxes[t, :, 1] - boxes[t, :, 0]
-        ratio.append([float(w[k] / rng_t[k]) if rng_t[k] > 0 else None for k in range(len(names))])
+    slack_u, slack_l, ratio = slackness(boxes, samples)
     props = _properties(properties or {}, names, boxes, samples, x0)
     return ReachResult(
         env=system.gym_id,

@@ -1,10 +1,15 @@
-"""The Gymnasium observation wrapper that makes any environment a pixel-input one.
+"""Gymnasium wrappers: the pixel observation the verifier bounds, and fixed reset options.
 
 Holds `EntityLayerObservation`: it replaces an environment's observation with the entity-layer
 rendering of its true state (float32 in [0, 1]), optionally followed by velocity components of
 the state, and can randomise the scene's perception nuisance (camera shift and rotation,
 brightness, contrast) for domain randomisation. The verifier bounds exactly this function:
-`observe` is the batched form the closed-loop soundness check calls.
+`observe` is the batched form the closed-loop soundness check calls, `sample_nuisance` draws
+from the nuisance box, and `reference_observation` is the empty scene (what
+`certgym.policy.CenteredExtractor` subtracts).
+
+Also holds `ResetOptions`, which passes fixed `options` to every `reset()` given none (e.g. a
+narrower range of initial states for training).
 """
 
 from __future__ import annotations

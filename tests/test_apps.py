@@ -37,7 +37,7 @@ def policy(tmp_path_factory):
     )
     report = train(cfg, d / "run")
     assert (d / "run" / "model.zip").exists() and (d / "run" / "train.json").exists()
-    assert report["timesteps"] == 512
+    assert report["eval_episodes"] == 1 and report["pixel_scale"] == 1.0
     return out
 
 
@@ -111,7 +111,21 @@ def test_verify_writes_reach_json_and_png(policy, tmp_path):
         ),
         (["horizon=0"], "horizon must be an integer >= 1, got 0"),
         (["verify.mode=loose"], "unknown mode 'loose'"),
-        (["verify.partitions=0"], "partitions must be a positive integer"),
+        (["verify.partitions=0"], "verify.partitions must be an integer >= 1, got 0"),
+        (["verify.partitions=2.5"], "verify.partitions must be an integer >= 1, got 2.5"),
+        (["verify.observation_mode=exact"], "verify.observation_mode: unknown mode 'exact'"),
+        (
+            ["verify.partition=random"],
+            "verify.partition must be 'uniform' or 'refine', got 'random'",
+        ),
+        (["verify.float32_margin=-1"], "verify.float32_margin must be a number >= 0, got -1"),
+        (
+            ["env.properties.theta_dot=[1,0]"],
+            r"env.properties.theta_dot must be \[lo, hi\] with lo <= hi",
+        ),
+        (["+env.properties.omega=[0,1]"], "env.properties.omega: unknown state variable"),
+        (["image_size=7"], "image_size must be an integer >= 8, got 7"),
+        (["env.initial_box.theta=[0.1]"], r"env.initial_box.theta must be \[lo, hi\], got \[0.1\]"),
     ],
 )
 def test_bad_input_is_named_and_writes_nothing(policy, tmp_path, overrides, message):
@@ -125,7 +139,7 @@ def test_bad_input_is_named_and_writes_nothing(policy, tmp_path, overrides, mess
     cfg = _cfg("verify_app", base + overrides)
     with pytest.raises(AppError, match=message):
         verify(cfg, tmp_path)
-    assert not (tmp_path / "reach.json").exists() and not (tmp_path / "reach.png").exists()
+    assert not any((tmp_path / f).exists() for f in ("reach.json", "reach.png", "samples.npz"))
 
 
 def test_wrong_file_is_named(tmp_path):
@@ -181,3 +195,41 @@ def test_a_real_multirun(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     reports = sorted(json.loads(p.read_text())["env"] for p in sweep.glob("*/train.json"))
     assert reports == ["cartpole", "pendulum"]
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["train.total_timesteps=0"], "train.total_timesteps must be an integer >= 1, got 0"),
+        (["train.randomize=true"], "train.randomize=true needs a nuisance box"),
+        (
+            ["train.cert.every=100", "env.initial_box.theta=[1.0,0.5]"],
+            "env.initial_box.theta is inverted",
+        ),
+        (
+            ["train.cert.every=100", "train.cert.horizon=0"],
+            "train.cert.horizon must be an integer >= 1",
+        ),
+        (["env=mountaincar"], None),
+    ],
+)
+def test_train_bad_input_is_named_before_training(tmp_path, overrides, message):
+    if message is None:  # an unknown env is Hydra's own error: the option does not exist
+        with pytest.raises(Exception, match="mountaincar"):
+            _cfg("train_app", ["image_size=8", "train=quick", "policy=tiny"] + overrides)
+        return
+    cfg = _cfg(
+        "train_app", ["env=pendulum", "image_size=8", "train=quick", "policy=tiny"] + overrides
+    )
+    with pytest.raises(AppError, match=message):
+        train(cfg, tmp_path / "run")
+    assert not (tmp_path / "run" / "model.zip").exists()
+
+
+def test_the_main_command_on_the_shipped_policy(tmp_path):
+    """The README's main job, on the shipped CartPole policy (a short horizon to stay quick)."""
+    cfg = _cfg("verify_app", ["horizon=2", "verify.n_samples=200"])
+    assert cfg.env.name == "cartpole" and cfg.image_size == 25
+    result = verify(cfg, tmp_path)
+    assert result.escapes == 0
+    assert json.loads((tmp_path / "reach.json").read_text())["policy"].endswith("cartpole_25px.zip")

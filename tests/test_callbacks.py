@@ -34,7 +34,12 @@ def test_cert_callback_during_ppo(tmp_path, capsys):
     model.set_logger(configure(str(tmp_path), ["csv", "tensorboard"]))
     box = {"theta": (d2r(40), d2r(45)), "theta_dot": (0.0, 0.0)}
     cert = CertCallback(
-        "pendulum", 10, box, horizon=2, every=128, properties={"theta_dot": (-8, 8)}
+        "pendulum",
+        10,
+        box,
+        horizon=2,
+        every=128,
+        properties={"theta": (0.3, 1.2), "theta_dot": (-8, 8)},
     )
     model.learn(total_timesteps=320, callback=[cert, ProgressCallback(320, every=160)])
     # counters: runs at 128 and 256 steps (the rollout of 64 steps ends at 320)
@@ -43,9 +48,11 @@ def test_cert_callback_during_ppo(tmp_path, capsys):
     rows = list(csv.DictReader(open(tmp_path / "progress.csv")))
     logged = [r for r in rows if r.get("cert/escapes")]
     assert len(logged) == 2 and float(logged[0]["cert/escapes"]) == 0
-    assert "cert/width/theta" in rows[0] and "cert/property/theta_dot" in rows[0]
-    assert float(logged[0]["cert/property/theta_dot"]) == 1  # verified
-    assert "cert/reach" not in rows[0]  # the figure goes to TensorBoard only
+    assert float(logged[0]["cert/property/theta_dot"]) == 1  # |theta_dot| <= 8 always holds
+    assert float(logged[0]["cert/property/theta"]) == 1  # verified: two steps stay in [0.3, 1.2]
+    widths = [float(r["cert/width/theta"]) for r in logged]
+    assert all(0.087 < w < 0.3 for w in widths)  # the box starts 5 degrees wide and grows
+    assert "cert/reach" not in logged[0]  # the figure goes to TensorBoard only
     assert list(tmp_path.glob("events.out.tfevents*"))
     assert "320/320" in capsys.readouterr().err
 

@@ -14,7 +14,7 @@ from stable_baselines3 import PPO
 
 from certgym.envs import make_env
 from certgym.policy import policy_kwargs
-from certgym.reach import ReachConfig, partition_box, reach
+from certgym.reach import ReachConfig, partition_box, reach, slackness
 from certgym.scene import make_scene
 
 warnings.filterwarnings("ignore", category=UserWarning)
@@ -73,8 +73,12 @@ def test_sound_in_both_modes_and_tight_never_looser(case):
         assert r.n_samples == 2000
         runs[mode] = r
     assert (_widths(runs["tight"]) <= _widths(runs["paper"]) + 1e-9).all()
-    # the samples start in the initial box (corners included) and the boxes contain them
-    assert np.allclose(runs["tight"].boxes[0], np.asarray(BOXES[name]))
+    # the samples include every corner of the initial box
+    x0 = runs["tight"].samples[0]
+    lo, hi = np.asarray(BOXES[name]).T
+    live = hi > lo
+    corners = np.where((x0[:, live] == lo[live]) | (x0[:, live] == hi[live]), 1, 0).all(1)
+    assert corners.sum() >= 2 ** int(live.sum())
 
 
 def test_partitions_sound_and_never_looser(case):
@@ -89,12 +93,22 @@ def test_partitions_sound_and_never_looser(case):
             config=ReachConfig(partitions=k, partition=partition, n_samples=2000, progress=False),
         )
         assert r.escapes == 0
-        assert r.partitions == (k if partition == "refine" else r.cells_initial.shape[0])
+        assert r.partitions == k and r.cells_initial.shape[0] == k
         assert (r.boxes[..., 0] >= whole.boxes[..., 0] - 1e-9).all()
         assert (r.boxes[..., 1] <= whole.boxes[..., 1] + 1e-9).all()
-        # every cell's box contains... the union is the union of the cells
-        assert np.allclose(r.boxes[..., 0], r.cell_boxes[..., 0].min(1))
-        assert np.allclose(r.boxes[..., 1], r.cell_boxes[..., 1].max(1))
+        # every cell's own boxes contain the trajectories that start in that cell
+        x0 = r.samples[0]
+        checked = 0
+        for c in range(k):
+            lo, hi = r.cells_initial[c, :, 0], r.cells_initial[c, :, 1]
+            inside = ((x0 >= lo) & (x0 <= hi)).all(1)
+            traj = r.samples[:, inside]  # (T + 1, n, n_x)
+            b = r.cell_boxes[:, c]
+            assert (traj >= b[:, None, :, 0] - 1e-9).all() and (
+                traj <= b[:, None, :, 1] + 1e-9
+            ).all()
+            checked += int(inside.sum())
+        assert checked >= x0.shape[0]
 
 
 def test_nuisance_and_alpha_crown_sound():
@@ -114,19 +128,29 @@ def test_nuisance_and_alpha_crown_sound():
     assert r.nuisance == {k: list(v) for k, v in nuis.items()}
 
 
-def test_slackness_and_width_ratio_follow_their_definitions(case):
+def test_slackness_on_a_hand_built_case():
+    """Two steps of a 2-variable system with three samples, worked out by hand."""
+    boxes = np.array([[[0.0, 1.0], [0.0, 2.0]], [[-1.0, 3.0], [0.0, 1.0]]])
+    samples = np.array(
+        [
+            [[0.2, 0.5], [0.9, 1.0], [0.5, 1.9]],
+            [[0.0, 0.5], [2.0, 0.5], [1.0, 0.25]],
+        ]
+    )
+    up, lo, ratio = slackness(boxes, samples)
+    # step 0: min(1 - x) = 0.1, min(2 - y) = 0.1; min(x - 0) = 0.2, min(y - 0) = 0.5
+    assert up[0] == pytest.approx(0.2) and lo[0] == pytest.approx(0.7)
+    # step 1: min(3 - x) = 1, min(1 - y) = 0.5; min(x + 1) = 1, min(y) = 0.25
+    assert up[1] == pytest.approx(1.5) and lo[1] == pytest.approx(1.25)
+    assert ratio[1] == [pytest.approx(4.0 / 2.0), pytest.approx(1.0 / 0.25)]
+
+
+def test_result_is_json_serialisable(case):
     name, model, scene = case
     r = reach(model, scene, 2, BOXES[name], config=ReachConfig(n_samples=300, progress=False))
-    for t in range(3):
-        x = r.samples[t]
-        up = np.sum(np.min(r.boxes[t, :, 1][None] - x, axis=0))
-        lo = np.sum(np.min(x - r.boxes[t, :, 0][None], axis=0))
-        assert abs(up - r.slackness_upper[t]) < 1e-12 and abs(lo - r.slackness_lower[t]) < 1e-12
-        assert r.slackness_upper[t] >= -1e-9 and r.slackness_lower[t] >= -1e-9
-    k = 0
-    rng = r.samples[2, :, k].max() - r.samples[2, :, k].min()
-    assert abs(r.width_ratio[2][k] - (r.boxes[2, k, 1] - r.boxes[2, k, 0]) / rng) < 1e-9
-    json.dumps(r.to_json())  # serialisable
+    rec = json.loads(json.dumps(r.to_json()))
+    assert len(rec["slackness_upper"]) == 3 and len(rec["width_ratio"]) == 3
+    assert rec["boxes"] == r.boxes.tolist()
 
 
 def test_properties_verified_violated_unknown():
@@ -138,22 +162,38 @@ def test_properties_verified_violated_unknown():
         scene,
         2,
         BOXES[name],
-        config=ReachConfig(n_samples=200, progress=False),
-        properties={"theta_dot": (-8.0, 8.0), "theta": (0.0, 0.6)},
+        config=ReachConfig(n_samples=300, progress=False),
+        properties={"theta": (0.3, 1.2), "theta_dot": (-0.3, 0.3)},
     )
     status = {p["variable"]: p for p in r.properties}
-    assert status["theta_dot"]["status"] == "verified"
-    assert status["theta"]["status"] == "violated"  # the initial box reaches 45 degrees
-    assert status["theta"]["counterexample"]["value"] > 0.6
+    # theta: the boxes stay inside [0.3, 1.2] for two steps (the box grows by under 0.1)
+    assert status["theta"]["status"] == "verified"
+    # theta_dot: gravity alone adds about 15 sin(0.6) 0.05 = 0.4 rad/s in one step
+    assert status["theta_dot"]["status"] == "violated"
+    assert abs(status["theta_dot"]["counterexample"]["value"]) > 0.3
+    # a property the boxes break but no sample does is "unknown"
+    hi = float(r.samples[:, :, 0].max())
     r = reach(
         model,
         scene,
         2,
         BOXES[name],
-        config=ReachConfig(n_samples=50, progress=False),
-        properties={"theta": (d2r(30) - 1e-3, d2r(45) + 0.3 * 0.05 * 2 + 0.4)},
+        config=ReachConfig(n_samples=300, progress=False),
+        properties={"theta": (0.0, hi + 1e-12)},
     )
-    assert r.properties[0]["status"] in ("verified", "unknown")
+    assert r.properties[0]["status"] == "unknown"
+    # a property the initial box itself breaks is never "verified"
+    r = reach(
+        model,
+        scene,
+        1,
+        BOXES[name],
+        config=ReachConfig(n_samples=50, progress=False),
+        properties={"theta": (d2r(40), 10.0)},
+    )
+    assert (
+        r.properties[0]["status"] == "violated" and r.properties[0]["counterexample"]["step"] == 0
+    )
 
 
 def test_random_torch_policy_is_accepted():

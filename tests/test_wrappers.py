@@ -172,6 +172,10 @@ def test_reset_options_narrow_the_initial_states():
         env.reset(seed=seed)
         th, thdot = env.unwrapped.state
         assert abs(th) <= 0.2 and abs(thdot) <= 0.1
-    env.reset(seed=0, options={"x_init": 3.0, "y_init": 1.0})  # explicit options still win
+    wide = []
+    for seed in range(20):  # explicit options still win
+        env.reset(seed=seed, options={"x_init": 3.0, "y_init": 1.0})
+        wide.append(abs(env.unwrapped.state[0]))
+    assert max(wide) > 0.2
     with pytest.raises(TypeError, match="options must be a dict"):
         ResetOptions(env, [1, 2])

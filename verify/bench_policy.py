@@ -2,9 +2,10 @@
 
     python verify/bench_policy.py              # writes results/policy_bounds.{md,json}
 
-For each environment at 25, 50 and 100 px, the shipped paper6 policy (results/policies/) is
-bounded over the observation set of the paper's box (the pixel bounds of the perception stage,
-with the velocity features appended). In the same run: CROWN (seconds, mean output width),
+For each environment at 25, 50 and 100 px, the shipped paper6 policy (results/policies/; an
+untrained one of the same architecture where none is shipped, marked so) is bounded over the
+observation set of the paper's box (the pixel bounds of the perception stage, with the velocity
+features appended). In the same run: CROWN (seconds, mean output width),
 alpha-CROWN, interval propagation (IBP) and CROWN over the naive L-infinity ball that covers the
 same observation set (centre = middle of each feature's interval, radius = the largest
 half-width over features), which is what a pixel-space verifier would have to assume.
@@ -16,9 +17,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import tempfile
 from pathlib import Path
 
 import torch
+from bench_reach import untrained_policy  # the sibling script in verify/
 from stable_baselines3 import PPO
 
 from certgym.bounds import DTYPE, Box, LinearBounds
@@ -59,12 +62,14 @@ def main(argv=None) -> None:
     parser.add_argument("--repeat", type=int, default=3)
     args = parser.parse_args(argv)
     rows = []
+    tmp = tempfile.TemporaryDirectory()
     jobs = [(e, s) for e in BOXES for s in SIZES]
     for name, size in progress(jobs, desc="policy bounds"):
         path = Path(args.policies) / f"{name}_{size}px.zip"
-        if not path.exists():
-            print(f"skipping {name} {size}px: no policy at {path}")
-            continue
+        trained = path.exists()
+        if not trained:  # the runtime and the widths' ratios hardly depend on training
+            path = Path(tmp.name) / f"untrained_{name}_{size}px.zip"
+            untrained_policy(name, size, path)
         model = PPO.load(path, device="cpu")
         env = make_env(name, image_size=size)
         net = Network(extract_actor(model), env.observation_space.shape)
@@ -73,7 +78,7 @@ def main(argv=None) -> None:
         r = {
             "env": name,
             "size": size,
-            "policy": str(path),
+            "policy": str(path) if trained else "untrained",
             "features": obs.features,
             "bounded_features": int((obs.index < obs.features).sum()),
         }
@@ -114,21 +119,24 @@ def main(argv=None) -> None:
         "",
         f"Machine: {machine_info()}",
         "",
-        "| env | px | bounded features | CROWN s | CROWN width | alpha-CROWN width | IBP s "
-        "| IBP width | L-inf eps | L-inf width | L-inf / CROWN | sampled |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| env | px | policy | bounded features | CROWN s | CROWN width | alpha-CROWN width "
+        "| IBP s | IBP width | L-inf eps | L-inf width | L-inf / CROWN | sampled |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
+        untrained = r["policy"] == "untrained"
         ratio = r["linf_width"] / max(r["crown_width"], 1e-300)
         lines.append(
-            f"| {r['env']} | {r['size']} | {r['bounded_features']} / {r['features']} | "
+            f"| {r['env']} | {r['size']} | {'untrained' if untrained else 'shipped'}"
+            f" | {r['bounded_features']} / {r['features']} | "
             f"{r['crown_s']:.4f} | {r['crown_width']:.4g} | {r['alpha_width']:.4g} | "
             f"{r['ibp_s']:.4f} | {r['ibp_width']:.4g} | {r['linf_eps']:.3f} | "
             f"{r['linf_width']:.4g} | {ratio:.0f}x | {r['sampled_range']:.4g} |"
         )
     lines += [
         "",
-        "Reproduce: `python verify/bench_policy.py` (uses the shipped results/policies/).",
+        "Reproduce: `python verify/bench_policy.py` (uses the shipped results/policies/; where",
+        "none is shipped for a size, an `untrained` seed-0 actor of the same architecture).",
     ]
     (out / "policy_bounds.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {out / 'policy_bounds.md'}")

@@ -23,8 +23,12 @@ import tempfile
 from pathlib import Path
 
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+from stable_baselines3 import PPO
 
 from certgym.apps import verify
+from certgym.envs import make_env
+from certgym.policy.sb3 import policy_kwargs, ship_model
 from certgym.utils import machine_info
 
 SIZES = (25, 50, 100)
@@ -35,6 +39,16 @@ PAPER_OBS_SECONDS = {
     "Acrobot": {25: 4.92, 50: 6.03, 100: 26.20},
 }
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+def untrained_policy(name: str, size: int, path: Path) -> None:
+    """An untrained PPO with the paper's six-layer actor (and the env's activation from
+    conf/env/<name>.yaml) for env `name` at `size` px, saved to `path`: the stand-in where no
+    policy is shipped."""
+    env = make_env(name, image_size=size)
+    activation = OmegaConf.load(Path(CONF) / "env" / f"{name}.yaml").get("activation")
+    kwargs = policy_kwargs("paper6", activation, center=env)
+    ship_model(PPO("MlpPolicy", env, seed=0, device="cpu", policy_kwargs=kwargs), path)
 
 
 def main(argv=None) -> None:
@@ -51,9 +65,10 @@ def main(argv=None) -> None:
         for name, label in ENVS.items():
             for size in SIZES:
                 policy = Path(f"results/policies/{name}_{size}px.zip")
-                if not policy.exists():
-                    print(f"skipping {name} {size}px: no policy at {policy}")
-                    continue
+                trained = policy.exists()
+                if not trained:
+                    policy = Path(tmp) / f"untrained_{name}_{size}px.zip"
+                    untrained_policy(name, size, policy)
                 cfg = compose(
                     config_name="verify_app",
                     overrides=[
@@ -74,6 +89,7 @@ def main(argv=None) -> None:
                     {
                         "env": label,
                         "size": size,
+                        "policy": "shipped" if trained else "untrained",
                         "horizon": T,
                         "escapes": res.escapes,
                         "n_samples": res.n_samples,
@@ -100,14 +116,15 @@ def main(argv=None) -> None:
         "",
         f"Machine: {machine_info()}",
         "",
-        "| env | px | observation s | policy s | dynamics s | step s | paper obs. s | escapes |",
-        "|---|---|---|---|---|---|---|---|",
+        "| env | px | policy | observation s | policy s | dynamics s | step s | paper obs. s "
+        "| escapes |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['env']} | {r['size']} | {r['observation_s']:.4f} | {r['policy_s']:.4f} | "
-            f"{r['dynamics_s']:.4f} | {r['step_s']:.4f} | {r['paper_observation_s']:.2f} | "
-            f"{r['escapes']} / {r['n_samples']} |"
+            f"| {r['env']} | {r['size']} | {r['policy']} | {r['observation_s']:.4f} | "
+            f"{r['policy_s']:.4f} | {r['dynamics_s']:.4f} | {r['step_s']:.4f} | "
+            f"{r['paper_observation_s']:.2f} | {r['escapes']} / {r['n_samples']} |"
         )
     at100 = [r for r in rows if r["size"] == 100]
     if at100:
@@ -120,7 +137,8 @@ def main(argv=None) -> None:
         ]
     lines += [
         "",
-        "Reproduce: `python verify/bench_reach.py` (uses the shipped results/policies/).",
+        "Reproduce: `python verify/bench_reach.py` (uses the shipped results/policies/;",
+        "`untrained` rows use a seed-0 untrained actor of the same architecture).",
     ]
     (out / "reach_runtime.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {out / 'reach_runtime.md'}")

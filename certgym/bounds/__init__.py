@@ -1,4 +1,5 @@
-"""The bound engine: boxes, LinearBounds, Intervals, the relaxation table and the ops namespace.
+"""The bound engine: boxes, LinearBounds, Intervals, sparse ObservationBounds, the relaxation
+table and the ops namespace.
 
 Everything above this package (pixel bounds, blending, CROWN, dynamics, reach) is built from
 these pieces; see DESIGN §2 for the representation and `relax.py` for the relaxation recipe.
@@ -7,7 +8,14 @@ these pieces; see DESIGN §2 for the representation and `relax.py` for the relax
 from certgym.bounds import ops
 from certgym.bounds.interval import Interval
 from certgym.bounds.linear import DTYPE, Box, LinearBounds, concrete
-from certgym.bounds.relax import RELAXATIONS, Relaxation, get_relaxation, register_relaxation
+from certgym.bounds.relax import (
+    RELAXATIONS,
+    PointSlope,
+    Relaxation,
+    get_relaxation,
+    register_relaxation,
+)
+from certgym.bounds.sparse import ObservationBounds
 
 __all__ = [
     "DTYPE",
@@ -15,6 +23,8 @@ __all__ = [
     "Box",
     "Interval",
     "LinearBounds",
+    "ObservationBounds",
+    "PointSlope",
     "Relaxation",
     "concrete",
     "get_relaxation",

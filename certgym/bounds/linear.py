@@ -176,7 +176,7 @@ class LinearBounds:
         >>> from certgym.bounds import Box, LinearBounds, ops
         >>> z = LinearBounds.variables(Box([0.0], [0.5]))
         >>> y = ops.sin(z[:, 0]) * z[:, 0]
-        >>> bool(y.lower() >= 0) and bool(y.upper() <= 0.25)
+        >>> bool(y.lower() >= -1e-12) and bool(y.upper() <= 0.25)  # true range [0, 0.24]
         True
     """
 

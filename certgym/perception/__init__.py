@@ -5,11 +5,17 @@ nuisance); `flat_observation` turns that into bounds on the wrapper's flat obser
 """
 
 from certgym.perception.observation import (
-    MODES,
+    OBSERVATION_MODES,
     ImageBounds,
     ObservationBounds,
     flat_observation,
     observation_bounds,
 )
 
-__all__ = ["MODES", "ImageBounds", "ObservationBounds", "flat_observation", "observation_bounds"]
+__all__ = [
+    "OBSERVATION_MODES",
+    "ImageBounds",
+    "ObservationBounds",
+    "flat_observation",
+    "observation_bounds",
+]

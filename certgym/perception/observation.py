@@ -1,8 +1,11 @@
 """Bounds on a whole rendered observation: per-entity bounds blended by alpha compositing.
 
-Holds `observation_bounds` (the entry point, with its modes), `ImageBounds` (sparse bounds on
-an image: the pixels that can change, bounded; the rest exact) and `ObservationBounds` (the same
-for the flat observation vector the policy reads, velocities appended).
+Holds `observation_bounds` (the entry point; its modes are `OBSERVATION_MODES`), `ImageBounds`
+(sparse bounds on an image: the pixels that can change, bounded; the rest exact), `Layer` (one
+entity's RGBA bounds on its pixels, fitted lazily) and `flat_observation`, which turns
+`ImageBounds` into `ObservationBounds` on the flat vector the policy reads (image, then
+velocities). `ObservationBounds` lives in `certgym.bounds.sparse` so that CROWN does not
+depend on this stage; it is re-exported here.
 
 Modes, selectable so that benchmarks compare them on the same inputs:
 - `state` (default): each entity's pixels are bounded directly in the state (and nuisance)
@@ -29,7 +32,15 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from certgym.bounds import DTYPE, Box, Interval, LinearBounds, get_relaxation, ops
+from certgym.bounds import (
+    DTYPE,
+    Box,
+    Interval,
+    LinearBounds,
+    ObservationBounds,
+    get_relaxation,
+    ops,
+)
 from certgym.perception.pixels import (
     CellIntervals,
     Footprint,
@@ -44,7 +55,7 @@ from certgym.perception.pixels import (
 from certgym.scene.scene import NUISANCE, Scene
 from certgym.scene.transforms import Pose
 
-MODES = ("state", "paper", "joint", "ibp")
+OBSERVATION_MODES = ("state", "paper", "joint", "ibp")
 _F32 = 2.0**-24
 
 
@@ -130,42 +141,6 @@ def _dense_eval(base, index, lb: LinearBounds, z, N, C):
         full.scatter_(3, idx, v.transpose(2, 3))  # padding goes to the sink column NN
         out.append(full[..., :NN].reshape(B, n, C, N, N))
     return out[0], out[1]
-
-
-@dataclass
-class ObservationBounds:
-    """Bounds on a flat observation of F features, sparse: features `index` (B, K) (F marks
-    padding) are bounded by `bounds` (LinearBounds (B, K)); all others equal `base` (B, F)."""
-
-    base: Tensor
-    index: Tensor
-    bounds: LinearBounds
-
-    @property
-    def features(self) -> int:
-        return self.base.shape[1]
-
-    def dense(self) -> LinearBounds:
-        """The same bounds over all F features, (B, F)."""
-        B, F = self.base.shape
-        d = self.bounds.box.dim
-        b = self.bounds
-
-        def put(vals, fill):  # fill (B, F, ...) <- vals (B, K, ...) at index; padding -> sink
-            full = torch.cat([fill, torch.zeros_like(fill[:, :1])], 1)
-            idx = self.index.reshape(self.index.shape + (1,) * (vals.ndim - 2)).expand_as(vals)
-            return full.scatter(1, idx, vals)[:, :F]
-
-        zA = torch.zeros(B, F, d, dtype=DTYPE, device=self.base.device)
-        return LinearBounds(
-            put(b.lA, zA),
-            put(b.lb, self.base),
-            put(b.uA, zA),
-            put(b.ub, self.base),
-            b.box,
-            put(b.lo, self.base),
-            put(b.hi, self.base),
-        )
 
 
 # ------------------------------------------------------------------------------------ checks
@@ -533,8 +508,10 @@ def observation_bounds(
         >>> tuple(b.bounds.shape[2:])
         (3,)
     """
-    if mode not in MODES:
-        raise ValueError(f"observation_bounds: unknown mode {mode!r}; choose one of {MODES}")
+    if mode not in OBSERVATION_MODES:
+        raise ValueError(
+            f"observation_bounds: unknown mode {mode!r}; choose one of {OBSERVATION_MODES}"
+        )
     if isinstance(cells, bool) or not isinstance(cells, int) or cells < 1:
         raise ValueError(f"observation_bounds: cells must be a positive integer, got {cells!r}")
     _check_box(scene, box)

@@ -1,10 +1,16 @@
 """Pixel-wise linear bounds of one entity's layer over a box (the paper's DeepG step, §3.2).
 
-Holds `Grid` (a uniform grid of small cells over some variables of every box in a batch),
-`choose_grid` (how many cells each variable gets), `footprint_intervals` (for every pixel the
-entity can reach, the sound interval of each RGBA channel on every cell), `bilinear_range`
-(the exact range of the bilinear interpolant over a rectangle of sprite coordinates) and
-`fit_lines` (sound affine lower and upper functions from per-cell intervals).
+Holds
+- `Grid`: a uniform grid of small cells over some variables of every box in a batch;
+  `choose_grid` gives how many cells each variable gets for an entity, from its pixel
+  displacement, and `share_cells` shares a cell budget out from such displacements;
+- `footprint` (the pixels the entity can reach, as a `Footprint`, with the sprite rectangle
+  each pixel sees on every cell), `cell_ranges` (the exact RGBA range on every such pixel and
+  cell, optionally composited over a given colour) and `footprint_intervals` (both in one,
+  as `CellIntervals`);
+- `bilinear_range`: the exact range of the bilinear interpolant over a rectangle of sprite
+  coordinates;
+- `fit_lines`: sound affine lower and upper functions from per-cell intervals.
 
 The recipe, vectorised over boxes, pixels, cells and channels:
 

@@ -2,8 +2,16 @@
 CROWN, Theorem lirpa; DESIGN §3.4).
 
 Holds `Network` (a plain torch module flattened into supported layers, in float64), the layer
-registry (`LAYERS`, `register_layer`), `CrownConfig`, `crown` (bounds of C @ f(x) as
-LinearBounds in the box variables) and `ibp` (interval propagation, the baseline).
+registry (`LAYERS`: module type -> factory of an `Op`, extended with `register_layer`),
+`CrownConfig`, `crown` (bounds of C @ f(x) as LinearBounds in the box variables) and `ibp`
+(interval propagation, the baseline). `Clamp` (SB3's action clip) and `Affine` (a constant
+elementwise `(x + pre_shift) * scale + shift`: image normalisation, `CenteredExtractor`) are
+the torch modules `certgym.policy.sb3.extract_actor` builds actors from: Affine is an exact
+affine layer for CROWN, Clamp an activation with its own relaxation.
+
+The input is `ObservationBounds` (sparse, from the perception stage) or dense `LinearBounds`.
+A sparse input is fused with the first Linear layer (and any Flatten/Affine before it), so
+only the columns of its weight that belong to bounded features are touched.
 
 Backward CROWN from an output (or a layer's pre-activations) keeps a matrix Lambda of
 coefficients and walks back through the layers: a linear layer maps Lambda to Lambda W and adds
@@ -15,9 +23,9 @@ concretised before the dynamics. Pre-activation bounds of every activation come 
 backward pass started at that layer, intersected with interval propagation, so they are never
 looser than IBP. Upper bounds are lower bounds of -C.
 
-alpha-CROWN (optional) then optimises the slopes of every relaxation line used in the final
-pass by gradient steps; offsets stay exact for any slope, so every iterate is sound, and the
-best bound seen per output is kept, so it is never looser than CROWN.
+alpha-CROWN (optional, `CrownConfig(alpha=True)`) then optimises the slopes of every relaxation
+line used in the final pass by gradient steps; offsets stay exact for any slope, so every
+iterate is sound, and the best bound seen per output is kept, so it is never looser than CROWN.
 
 The verified function is the real-valued network with the deployed (float32) weights converted
 to float64; float32 rounding inside the deployed forward pass is not modelled.
@@ -33,9 +41,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from certgym.bounds import DTYPE, LinearBounds, concrete
+from certgym.bounds import DTYPE, LinearBounds, ObservationBounds, concrete
 from certgym.bounds.relax import PointSlope, Relaxation, clamp, get_relaxation, leaky_relu
-from certgym.perception.observation import ObservationBounds
 
 
 class Clamp(nn.Module):
@@ -51,15 +58,18 @@ class Clamp(nn.Module):
 
 
 class Affine(nn.Module):
-    """`x * scale + shift` with constant scale and shift (e.g. image normalisation)."""
+    """`(x + pre_shift) * scale + shift` with constant (per-element) tensors: image
+    normalisation, or `CenteredExtractor`'s `(x - reference) * scale`, computed in the same
+    order so that the float32 module matches SB3's bit for bit."""
 
-    def __init__(self, scale=1.0, shift=0.0):
+    def __init__(self, scale=1.0, shift=0.0, pre_shift=0.0):
         super().__init__()
         self.register_buffer("scale", torch.as_tensor(scale, dtype=torch.float32))
         self.register_buffer("shift", torch.as_tensor(shift, dtype=torch.float32))
+        self.register_buffer("pre_shift", torch.as_tensor(pre_shift, dtype=torch.float32))
 
     def forward(self, x: Tensor) -> Tensor:
-        return x * self.scale.to(x.dtype) + self.shift.to(x.dtype)
+        return (x + self.pre_shift.to(x.dtype)) * self.scale.to(x.dtype) + self.shift.to(x.dtype)
 
 
 # ---------------------------------------------------------------------------------- layers
@@ -199,7 +209,8 @@ class AffineOp(Op):
     def __init__(self, m: Affine, in_shape):
         super().__init__(in_shape)
         self.s = m.scale.detach().to(DTYPE)
-        self.t = m.shift.detach().to(DTYPE)
+        # (x + p) s + t = x s + (p s + t); the product of two float32 numbers is exact in float64
+        self.t = m.pre_shift.detach().to(DTYPE) * self.s + m.shift.detach().to(DTYPE)
 
     def forward(self, x):
         return x * self.s + self.t

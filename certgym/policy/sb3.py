@@ -1,17 +1,26 @@
-"""Stable-Baselines3 actors as plain torch modules, and the paper's network preset.
+"""Stable-Baselines3 actors as plain torch modules, the network presets, and model shipping.
 
-Holds `extract_actor` (the module that computes exactly what
-`model.predict(obs, deterministic=True)` computes), `action_kind`, and `NET_ARCH` presets
-(`policy_kwargs(preset)`), including `paper6`, the six-layer fully connected actor of the
-paper's experiments.
+Holds
+- `CenteredExtractor`: a features extractor computing `(flatten(obs) - reference) * scale`,
+  with `centering(env)` giving its `reference` (the empty scene, zero velocities) and `scale`
+  (pixels times min(1, (25 / N)^2) for N-pixel images; velocities divided by their bound);
+  without it PPO does not learn from pixels (see the class for why);
+- `NET_ARCH`, the presets `paper6` (the paper's six-layer fully connected actor: five hidden
+  ReLU layers of 64 and the action layer), `sb3` (SB3's default MlpPolicy, tanh 64-64) and
+  `tiny` (one tanh layer of 16, for tests), and `policy_kwargs(preset, activation, center)`
+  that turns one into SB3 `policy_kwargs`;
+- `extract_actor` (the module that computes exactly what `model.predict(obs,
+  deterministic=True)` computes, built from `certgym.policy.crown`'s `Affine` and `Clamp` so
+  CROWN takes it as is) and `action_kind` ("box" or "discrete");
+- `ship_model`: save a model with the critic and optimizer state zeroed, compressed.
 
 What `predict(deterministic=True)` does for an `ActorCriticPolicy` (SB3 >= 2): preprocess the
 observation (`obs.float()`, divided by 255 for uint8 image spaces when `normalize_images`),
 apply the actor's features extractor (`Flatten` for `MlpPolicy`, `NatureCNN` for
-`CnnPolicy`), `mlp_extractor.policy_net`, `action_net`, then take the distribution's mode:
-the mean for Box actions, clipped to the action bounds (`np.clip`); the argmax of the logits
-for Discrete actions. The extracted module ends with the clip for Box actions and with the
-logits for Discrete ones.
+`CnnPolicy`, or `CenteredExtractor`), `mlp_extractor.policy_net`, `action_net`, then take the
+distribution's mode: the mean for Box actions, clipped to the action bounds (`np.clip`); the
+argmax of the logits for Discrete actions. The extracted module ends with the clip for Box
+actions and with the logits for Discrete ones.
 """
 
 from __future__ import annotations
@@ -156,8 +165,8 @@ def extract_actor(model) -> nn.Sequential:
     if isinstance(fe, FlattenExtractor):
         layers.append(nn.Flatten())
     elif isinstance(fe, CenteredExtractor):
-        sc = fe.scale.detach().clone()
-        layers += [nn.Flatten(), Affine(sc, -fe.reference.detach().clone() * sc)]
+        sc = fe.scale.detach().clone()  # (x - reference) * scale, as the extractor computes it
+        layers += [nn.Flatten(), Affine(sc, 0.0, -fe.reference.detach().clone())]
     elif isinstance(fe, NatureCNN):
         layers += list(fe.cnn) + list(fe.linear)
     else:

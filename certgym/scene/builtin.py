@@ -1,8 +1,13 @@
 """Built-in scenes for CartPole-v1, Pendulum-v1 and Acrobot-v1, at any integer size >= 8.
 
-Holds `cartpole_scene`, `pendulum_scene`, `acrobot_scene` and `make_scene` (look-up by name or
-Gymnasium id). Colours and proportions follow Gymnasium's own `render()`; the frames are square
-and chosen so the whole system stays in view over the states the environments visit:
+Holds `cartpole_scene`, `pendulum_scene`, `acrobot_scene`, their registry `SCENES`,
+`make_scene` (look-up by name or Gymnasium id; `canonical_name` and `ALIASES` map
+'CartPole-v1' or 'certgym/CartPole-v1' to 'cartpole'), and per scene `STATE_NAMES` (the
+environment's state vector, in Gymnasium's order) and `VELOCITIES` (the state components one
+image does not show; `certgym.envs.make_env` appends them to the observation by default).
+
+Colours and proportions follow Gymnasium's own `render()`; the frames are square and chosen so
+the whole system stays in view over the states the environments visit:
 
 - CartPole: the frame spans x in [-2.65, 2.65] m, so the cart (0.4 m wide) stays fully in view
   for |x| <= 2.4, the range where the episode is alive. The pole (1 m above the axle) rides on

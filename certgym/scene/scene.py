@@ -1,10 +1,14 @@
 """Entity-layer scenes and their batched renderer (the observation process `o`, DESIGN §3.1).
 
 Holds `Entity` (an RGBA sprite, a pivot and a pose map), `Scene` (a background plus entities
-back to front at a square image size, with an optional perception-nuisance box), `render`
-(batched torch rendering: inverse mapping, bilinear interpolation with zero padding, and
-premultiplied alpha compositing) and `bilinear`, the interpolation that the pixel-bound stage
-bounds. The Gymnasium wrapper and the verifier both call `render`; nothing else draws.
+back to front at a square image size, with an optional perception-nuisance box; its
+`variables` are the state names, then the active nuisance names), `NUISANCE` (the nuisance
+parameters a scene may switch on, with their identity values), `render` (batched torch
+rendering: inverse mapping, bilinear interpolation with zero padding, and premultiplied alpha
+compositing) with its result `Rendered` (the image, and optionally each entity's layer),
+`bilinear`, the interpolation that the pixel-bound stage bounds, and `check_size` (the image
+size check the built-in scenes share). The Gymnasium wrapper and the verifier both call
+`render`; nothing else draws.
 
 Compositing (the paper's Eq. alpha_blend, in premultiplied form): starting from the
 background, each entity i updates `Y <- Y (1 - alpha_i) + C_i`, where C_i is the entity's
@@ -23,6 +27,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -74,7 +79,7 @@ class Entity:
     def __post_init__(self):
         self.sprite = as_sprite(self.sprite, self.name, self.premultiplied)
         self.premultiplied = True
-        if len(self.pivot) != 2:
+        if np.shape(self.pivot) != (2,):
             raise ValueError(f"Entity {self.name!r}: pivot must be (x, y), got {self.pivot!r}")
         self.pivot = (float(self.pivot[0]), float(self.pivot[1]))
         if not callable(self.pose):
@@ -171,13 +176,14 @@ class Scene:
             self.nuisance[k] = (lo, hi)
         self.nuisance_names = tuple(k for k in NUISANCE if k in self.nuisance)
         self.entities = list(entities)
+        for i, e in enumerate(self.entities):
+            if not isinstance(e, Entity):
+                raise TypeError(f"Scene: entity {i} is {type(e).__name__}, not an Entity")
         names = [e.name for e in self.entities]
         if len(set(names)) != len(names):
             raise ValueError(f"Scene: duplicate entity names in {names}")
         known = set(self.state_names) | set(NUISANCE)
         for i, e in enumerate(self.entities):
-            if not isinstance(e, Entity):
-                raise TypeError(f"Scene: entity {i} is {type(e).__name__}, not an Entity")
             bad = [v for v in e.inputs if v not in known]
             if bad:
                 raise ValueError(

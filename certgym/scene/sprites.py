@@ -31,8 +31,8 @@ class Canvas:
     """
 
     def __init__(self, width: int, height: int):
-        if width < 1 or height < 1:
-            raise ValueError(f"Canvas: size must be positive, got {width} x {height}")
+        if not all(isinstance(n, (int, np.integer)) and n >= 1 for n in (width, height)):
+            raise ValueError(f"Canvas: size must be positive integers, got {width!r} x {height!r}")
         self.width, self.height = int(width), int(height)
         self.rgba = np.zeros((4, self.height, self.width))
         o = (np.arange(_SS) + 0.5) / _SS - 0.5

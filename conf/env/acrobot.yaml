@@ -8,7 +8,11 @@ initial_box:
   dtheta2: [0.0, 0.0]
 nuisance: null
 properties:
-  dtheta1: [-12.566370614359172, 12.566370614359172]
+  theta1: [-1.5707963267948966, 1.5707963267948966]  # the first link stays below horizontal
+  dtheta1: [-12.566370614359172, 12.566370614359172]  # Gymnasium's speed limit (4 pi)
+# Options passed to every training reset() (certgym.wrappers.ResetOptions), e.g.
+# {x_init: 0.5, y_init: 0.5} for Pendulum or {low: -0.05, high: 0.05}; null = Gymnasium's.
+reset_options: null
 # PPO hyper-parameters (after rl-baselines3-zoo's for Acrobot-v1, without VecNormalize, whose
 # statistics would live outside the policy that is verified; more epochs and some entropy,
 # which pixel inputs need).

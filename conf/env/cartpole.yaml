@@ -11,6 +11,9 @@ nuisance: null
 properties:
   theta: [-0.20943951023931953, 0.20943951023931953]
   x: [-2.4, 2.4]
+# Options passed to every training reset() (certgym.wrappers.ResetOptions), e.g.
+# {x_init: 0.5, y_init: 0.5} for Pendulum or {low: -0.05, high: 0.05}; null = Gymnasium's.
+reset_options: null
 # PPO hyper-parameters (rl-baselines3-zoo's for CartPole-v1).
 ppo:
   n_envs: 8

@@ -379,11 +379,25 @@ def test_sin_image_exact_at_huge_arguments():
 
 
 def test_concretisation_is_rounded_outward():
-    """The upper bound of a sum of many terms equal to exactly 1.0 is not below 1.0."""
-    box = Box([0.1, -0.3, 0.7], [0.1, -0.3, 0.7])  # a point
-    x = LinearBounds.variables(box)
-    y = x[:, 0] * 0.1 + x[:, 1] * 0.2 + x[:, 2] * 0.3 + (1.0 - (0.1 * 0.1 + -0.3 * 0.2 + 0.7 * 0.3))
-    assert float(y.upper()) >= 1.0 - 1e-300 - 0.0 and float(y.lower()) <= 1.0
+    """Sums of many float64 terms, checked against their exact rational value: the concrete
+    bounds must contain it (without outward rounding they miss by an ulp or more)."""
+    from fractions import Fraction
+
+    g = torch.Generator().manual_seed(6)
+    misses = 0
+    for _ in range(200):
+        z = torch.randn(1, 40, generator=g, dtype=DTYPE)
+        box = Box(z, z)  # a point: the bounds' only slack is rounding
+        a = torch.randn(1, 1, 40, generator=g, dtype=DTYPE)
+        b = torch.randn(1, 1, generator=g, dtype=DTYPE)
+        y = LinearBounds(a, b, a, b, box)
+        exact = sum(
+            Fraction(float(a[0, 0, i])) * Fraction(float(z[0, i])) for i in range(40)
+        ) + Fraction(float(b[0, 0]))
+        assert Fraction(float(y.lower()[0, 0])) <= exact <= Fraction(float(y.upper()[0, 0]))
+        plain = Fraction(float((a[0, 0] * z[0]).sum() + b[0, 0]))
+        misses += plain != exact
+    assert misses > 0  # the test does exercise rounding
 
 
 def test_matmul_and_indexing_keep_the_batch_axis():

@@ -17,7 +17,7 @@ from helpers import TOL
 
 from certgym.bounds import DTYPE, Box
 from certgym.envs import make_env
-from certgym.perception import MODES, flat_observation, observation_bounds
+from certgym.perception import OBSERVATION_MODES, flat_observation, observation_bounds
 from certgym.scene import make_scene, render
 
 d2r = math.radians
@@ -98,7 +98,7 @@ def test_state_mode_sound_100px(env, which):
 
 
 @pytest.mark.parametrize("env", sorted(BOXES))
-@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("mode", OBSERVATION_MODES)
 @pytest.mark.parametrize("size", [10, 25])
 def test_every_mode_sound_with_nuisance(env, mode, size):
     scene = make_scene(env, size, nuisance=NUISANCE)

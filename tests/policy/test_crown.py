@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import pytest
 import torch
 from helpers import TOL, random_affine, random_box, sample_box, sample_inside
@@ -202,13 +200,22 @@ def test_unsupported_layer_names_the_registry():
 
 
 def test_register_layer_extends_crown():
+    from certgym.policy import LAYERS, Op
+
     class Half(nn.Module):
         def forward(self, x):
             return 0.5 * x
 
-    register_layer(Half, lambda m, shape: Network(Affine(0.5, 0.0), shape).ops[0])
-    g = torch.Generator().manual_seed(5)
-    box = random_box(2, g, 1.0)
-    x = random_affine(box, 3, g)
-    _check_sound(nn.Sequential(Half(), nn.Linear(3, 2)), x, box, g)
-    assert math.isfinite(1.0)
+    def factory(m, shape) -> Op:
+        return Network(Affine(0.5, 0.0), shape).ops[0]
+
+    register_layer(Half, factory)
+    try:
+        g = torch.Generator().manual_seed(5)
+        box = random_box(2, g, 1.0)
+        x = random_affine(box, 3, g)
+        _check_sound(nn.Sequential(Half(), nn.Linear(3, 2)), x, box, g)
+    finally:
+        LAYERS.pop(Half)
+    with pytest.raises(ValueError, match="Unsupported layer for CROWN: Half"):
+        Network(nn.Sequential(Half()), (3,))

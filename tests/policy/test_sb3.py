@@ -3,6 +3,7 @@ on it, fed by real observation bounds, is sound."""
 
 from __future__ import annotations
 
+import copy
 import math
 import warnings
 
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 from gymnasium import spaces
+from helpers import TOL, assert_within, random_affine, random_box, sample_box, sample_inside
 from stable_baselines3 import PPO
 from torch import nn
 
@@ -18,6 +20,7 @@ from certgym.bounds import DTYPE, Box
 from certgym.envs import make_env
 from certgym.perception import flat_observation, observation_bounds
 from certgym.policy import Network, crown, extract_actor, policy_kwargs
+from certgym.policy.sb3 import CenteredExtractor
 
 warnings.filterwarnings("ignore", category=UserWarning)
 
@@ -55,10 +58,11 @@ def test_mlp_actor_equals_predict(name):
         assert np.array_equal(out.argmax(-1).numpy(), action)
 
 
-@pytest.mark.parametrize("name", ["pendulum", "cartpole"])
-def test_cnn_actor_equals_predict(name):
-    env = make_env(name, image_size=36, velocities=False, flatten=False)
-    model = PPO(
+CNN_SIZE = 36  # the smallest image NatureCNN (CnnPolicy) accepts
+
+
+def _cnn_model(env):
+    return PPO(
         "CnnPolicy",
         env,
         policy_kwargs={
@@ -69,6 +73,12 @@ def test_cnn_actor_equals_predict(name):
         seed=0,
         n_steps=64,
     )
+
+
+@pytest.mark.parametrize("name", ["pendulum", "cartpole"])
+def test_cnn_actor_equals_predict(name):
+    env = make_env(name, image_size=CNN_SIZE, velocities=False, flatten=False)
+    model = _cnn_model(env)
     actor = extract_actor(model)
     obs = _random_obs(env, 32)
     action, _ = model.predict(obs, deterministic=True)
@@ -155,3 +165,67 @@ def test_unsupported_models_are_named():
     model.policy._squash_output = True  # what use_sde=True, squash_output=True sets
     with pytest.raises(ValueError, match="squash_output"):
         extract_actor(model)
+
+
+@pytest.mark.parametrize("name", ["pendulum", pytest.param("cartpole", marks=pytest.mark.slow)])
+def test_crown_on_cnn_policy_actor_is_sound(name):
+    """CROWN on the NatureCNN actor of a CnnPolicy, from dense LinearBounds around a real
+    observation: every input between the lower and upper input functions (the extremes
+    included) at every sampled point of the box gives actor outputs within the output bounds."""
+    env = make_env(name, image_size=CNN_SIZE, velocities=False, flatten=False)
+    model = _cnn_model(env)
+    with torch.no_grad():
+        for p in model.policy.parameters():
+            p.mul_(2.0)  # a sharper policy than a fresh one: more unstable ReLUs
+    actor = extract_actor(model)
+    shape = env.observation_space.shape  # (3, 36, 36)
+    state = np.zeros(len(env.scene.state_names))
+    state[0] = 0.3  # a position or angle away from the rest state
+    obs = torch.as_tensor(env.observe(state), dtype=DTYPE)  # (1, 3, 36, 36)
+    g = torch.Generator().manual_seed(0)
+    box = random_box(3, g, 0.2)
+    n = math.prod(shape)
+    x = random_affine(box, n, g, scale=0.01, slack=0.5) + obs.reshape(1, n)
+    x = x.reshape((box.batch,) + shape)
+    net = Network(actor, shape)
+    out = crown(net, x)
+    assert out.shape == (box.batch, net.output_shape[0])
+    z = sample_box(box, 60, g)  # every corner, then uniform points
+    v = sample_inside(x, z, g)  # (B, m, 3, 36, 36), a third at each input extreme
+    B, m = v.shape[:2]
+    actor64 = copy.deepcopy(actor).double()
+    y = actor64(v.reshape((B * m,) + shape)).reshape(B, m, -1)
+    # the float64 actor is the function CROWN bounds
+    assert torch.allclose(y, net(v.reshape((B * m,) + shape)).reshape(B, m, -1), rtol=0, atol=1e-12)
+    lo, hi = out.evaluate(z)
+    assert_within(y, lo, hi, TOL, "actor output")
+    assert_within(y, out.lower()[:, None], out.upper()[:, None], TOL, "actor output")
+    assert (out.upper() > out.lower()).all()  # the inputs really vary
+
+
+@pytest.mark.parametrize("name", ["pendulum", "cartpole", "acrobot"])
+def test_centered_actor_equals_predict(name):
+    """Through CenteredExtractor (reference subtracted, pixels and velocities scaled), the
+    extracted actor gives exactly SB3's deterministic action."""
+    env = make_env(name, image_size=12)
+    model = PPO(
+        "MlpPolicy",
+        env,
+        policy_kwargs=policy_kwargs("sb3", center=env),
+        device="cpu",
+        seed=0,
+        n_steps=64,
+    )
+    assert isinstance(model.policy.pi_features_extractor, CenteredExtractor)
+    with torch.no_grad():
+        for p in model.policy.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    actor = extract_actor(model)
+    obs = _random_obs(env, 256, seed=1)
+    action, _ = model.predict(obs, deterministic=True)
+    out = actor(torch.as_tensor(obs))
+    if isinstance(env.action_space, spaces.Box):
+        assert np.array_equal(out.numpy(), action)  # the clipped actions, bitwise
+        assert (np.abs(action) == env.action_space.high).any()  # the clip is exercised
+    else:
+        assert np.array_equal(out.argmax(-1).numpy(), action)

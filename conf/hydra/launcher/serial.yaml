@@ -1,3 +1,3 @@
-# Run multirun jobs one after another in this process (Hydra's built-in basic launcher), so
-# benchmark sweeps measure one job at a time on a quiet machine.
+# Hydra's built-in basic launcher, named explicitly: multirun jobs run one after another in
+# this process (Hydra's default too), so benchmark sweeps time one job at a time.
 _target_: hydra._internal.core_plugins.basic_launcher.BasicLauncher

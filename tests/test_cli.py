@@ -1,0 +1,43 @@
+"""The `python -m certgym scene` command: it saves a PNG, and bad input is named."""
+
+from __future__ import annotations
+
+import pytest
+
+from certgym.__main__ import main
+
+
+def test_scene_command_saves_a_png(tmp_path, capsys):
+    out = tmp_path / "x.png"
+    rc = main(["scene", *"--env cartpole --size 10 --state 0 0 0 0".split(), "--out", str(out)])
+    assert rc == 0
+    assert out.is_file() and out.stat().st_size > 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert f"saved {out}" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--env", "pong", "--state", "0"], "error: unknown environment 'pong'"),
+        (
+            ["--env", "cartpole", "--state", "0", "0"],
+            "error: --state needs 4 numbers ('x', 'x_dot', 'theta', 'theta_dot') for cartpole, "
+            "got 2",
+        ),
+        (["--env", "pendulum", "--size", "7"], "image_size must be at least 8 pixels, got 7"),
+    ],
+)
+def test_scene_command_names_bad_input(tmp_path, capsys, args, message):
+    out = tmp_path / "x.png"
+    rc = main(["scene", *args, "--out", str(out)])
+    assert rc == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_scene_command_needs_an_env(capsys):
+    with pytest.raises(SystemExit) as err:
+        main(["scene", "--size", "10"])
+    assert err.value.code == 2
+    assert "--env" in capsys.readouterr().err
