@@ -243,6 +243,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     from certgym.callbacks import CertCallback, ProgressCallback
     from certgym.envs import GYM_ID, MAX_STEPS, make_env
     from certgym.policy import policy_kwargs, ship_model
+    from certgym.policy.sb3 import centering
     from certgym.reach import ReachConfig
     from certgym.wrappers import ResetOptions
 
@@ -287,7 +288,11 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     venv = DummyVecEnv([factory(i) for i in range(n_envs)])
     ppo["batch_size"] = min(int(ppo.get("batch_size", 64)), n_envs * int(ppo.get("n_steps", 2048)))
     try:
+        pixel_scale = cfg.policy.get("pixel_scale")
+        if pixel_scale is not None and not float(pixel_scale) > 0:
+            raise ValueError(f"policy.pixel_scale must be positive, got {pixel_scale!r}")
         center = make_env(name, image_size=size, nuisance=nuisance)
+        center = centering(center, None if pixel_scale is None else float(pixel_scale))
         activation = cfg.policy.activation or cfg.env.get("activation")
         kwargs = policy_kwargs(cfg.policy.preset, activation, center=center)
     except ValueError as err:

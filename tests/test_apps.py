@@ -33,11 +33,12 @@ def policy(tmp_path_factory):
     out = d / "pendulum_10px.zip"
     cfg = _cfg(
         "train_app",
-        ["env=pendulum", "image_size=10", "train=quick", "policy=tiny", f"train.out={out}"],
+        ["env=pendulum", "image_size=10", "train=quick", "policy=tiny", f"train.out={out}"]
+        + ["policy.pixel_scale=0.5"],
     )
     report = train(cfg, d / "run")
     assert (d / "run" / "model.zip").exists() and (d / "run" / "train.json").exists()
-    assert report["eval_episodes"] == 1 and report["pixel_scale"] == 1.0
+    assert report["eval_episodes"] == 1 and report["pixel_scale"] == 0.5
     return out
 
 
@@ -202,6 +203,7 @@ def test_a_real_multirun(tmp_path):
     [
         (["train.total_timesteps=0"], "train.total_timesteps must be an integer >= 1, got 0"),
         (["train.randomize=true"], "train.randomize=true needs a nuisance box"),
+        (["policy.pixel_scale=0"], "policy.pixel_scale must be positive, got 0"),
         (
             ["train.cert.every=100", "env.initial_box.theta=[1.0,0.5]"],
             "env.initial_box.theta is inverted",
