@@ -249,15 +249,15 @@ class _Stepper:
         if self.pol.kind == "discrete":
             inputs = torch.tensor(self.system.inputs, dtype=DTYPE)
             if self.cfg.mode == "tight":
+                # one batch of every possible (cell, action) pair; the union over the actions
+                cell, act = possible.nonzero(as_tuple=True)
+                Zp = Box(Z.lo[cell], Z.hi[cell], names=Z.names)
+                nb = self.system.step(LinearBounds.variables(Zp)[:, : self.n_x], inputs[act])
+                idx = cell[:, None].expand(-1, self.n_x)
                 nlo = torch.full((B, self.n_x), math.inf, dtype=DTYPE)
                 nhi = torch.full((B, self.n_x), -math.inf, dtype=DTYPE)
-                for a in range(len(inputs)):
-                    if not bool(possible[:, a].any()):
-                        continue
-                    nb = self.system.step(x, float(inputs[a]))
-                    pa = possible[:, a, None]
-                    nlo = torch.where(pa, torch.minimum(nlo, nb.lower()), nlo)
-                    nhi = torch.where(pa, torch.maximum(nhi, nb.upper()), nhi)
+                nlo = nlo.scatter_reduce(0, idx, nb.lower(), "amin")
+                nhi = nhi.scatter_reduce(0, idx, nb.upper(), "amax")
             else:
                 u_lo = torch.where(possible, inputs, math.inf).amin(1)
                 u_hi = torch.where(possible, inputs, -math.inf).amax(1)

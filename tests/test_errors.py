@@ -363,6 +363,10 @@ def _torch_policy():
     return nn.Sequential(nn.Linear(3 * 10 * 10 + 1, 1))
 
 
+def _reach_with(config):
+    return reach(_torch_policy(), make_scene("pendulum", 10), 1, _PBOX, action="box", config=config)
+
+
 REACH_CASES = {
     "torch-policy-without-action": (
         lambda: reach(_torch_policy(), make_scene("pendulum", 10), 1, _PBOX),
@@ -380,38 +384,17 @@ REACH_CASES = {
         "policy must be an SB3 model or a torch module, got str",
     ),
     "partition": (
-        lambda: reach(
-            _torch_policy(),
-            make_scene("pendulum", 10),
-            1,
-            _PBOX,
-            action="box",
-            config=ReachConfig(partition="grid"),
-        ),
+        lambda: _reach_with(ReachConfig(partition="grid")),
         ValueError,
         "unknown partition 'grid'; choose 'uniform' or 'refine'",
     ),
     "partitions-zero": (
-        lambda: reach(
-            _torch_policy(),
-            make_scene("pendulum", 10),
-            1,
-            _PBOX,
-            action="box",
-            config=ReachConfig(partitions=0),
-        ),
+        lambda: _reach_with(ReachConfig(partitions=0)),
         ValueError,
         "partitions must be a positive integer, got 0",
     ),
     "partitions-float": (
-        lambda: reach(
-            _torch_policy(),
-            make_scene("pendulum", 10),
-            1,
-            _PBOX,
-            action="box",
-            config=ReachConfig(partitions=2.0),
-        ),
+        lambda: _reach_with(ReachConfig(partitions=2.0)),
         ValueError,
         "partitions must be a positive integer, got 2.0",
     ),

@@ -38,7 +38,7 @@ class Box:
         [[0.5, 1.0]]
     """
 
-    __slots__ = ("lo", "hi", "names")
+    __slots__ = ("lo", "hi", "names", "centre", "radius", "_spread")
 
     def __init__(self, lo, hi, names: tuple[str, ...] | None = None, device=None):
         lo = torch.as_tensor(lo, dtype=DTYPE, device=device)
@@ -68,6 +68,11 @@ class Box:
                 f"lo={float(lo[b, j])} > hi={float(hi[b, j])}"
             )
         self.lo, self.hi, self.names = lo, hi, names
+        # computed once: every bound over this box is concretised with them (boxes are
+        # never changed in place)
+        self.centre = 0.5 * (lo + hi)
+        self.radius = 0.5 * (hi - lo)
+        self._spread = torch.stack([self.radius, self.centre.abs()], -1)  # (B, d, 2)
 
     @staticmethod
     def _name(names, j):
@@ -84,14 +89,6 @@ class Box:
     @property
     def device(self):
         return self.lo.device
-
-    @property
-    def centre(self) -> Tensor:
-        return 0.5 * (self.lo + self.hi)
-
-    @property
-    def radius(self) -> Tensor:
-        return 0.5 * (self.hi - self.lo)
 
     def corners(self) -> Tensor:
         """All 2^d corners, shape (B, 2^d, d)."""
@@ -138,19 +135,18 @@ def _dot(A: Tensor, v: Tensor) -> Tensor:
     return torch.bmm(A.reshape(B, -1, d), v.view(B, d, 1)).view(A.shape[:-1])
 
 
-def _centre_spread(A: Tensor, b: Tensor, box: Box) -> tuple[Tensor, Tensor]:
-    """The affine function `A @ z + b` at the box centre, and its half-range over the box."""
-    return _dot(A, box.centre) + b, _dot(A.abs(), box.radius)
-
-
 _EPS = 2.0**-52
 
 
 def concrete(A: Tensor, b: Tensor, box: Box) -> tuple[Tensor, Tensor]:
     """min and max over the box of `A @ z + b` (A: (B, ..., d)), rounded outward: widened by
     a few ulps of the magnitudes summed, for the float64 rounding of the sums."""
-    c, s = _centre_spread(A, b, box)
-    pad = 4.0 * _EPS * (c.abs() + s + _dot(A.abs(), box.centre.abs()) + b.abs()) + 1e-300
+    c = _dot(A, box.centre) + b
+    B, d = box.centre.shape
+    # |A| @ radius (the half-range) and |A| @ |centre| (for the rounding pad) in one product
+    sm = torch.bmm(A.abs().reshape(B, -1, d), box._spread)
+    s, m = sm[..., 0].view(c.shape), sm[..., 1].view(c.shape)
+    pad = 4.0 * _EPS * (c.abs() + s + m + b.abs()) + 1e-300
     return c - s - pad, c + s + pad
 
 

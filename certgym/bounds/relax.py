@@ -103,17 +103,14 @@ class PointSlope(Relaxation):
         and of their difference) and for its location: a critical point computed to within
         delta = 4 eps |v| of the true one changes h by at most delta^2 |h''| / 2 <= 16 eps^2 v^2
         (|f''| <= 2 for every smooth entry; kinks are exact constants)."""
-        lo = hi = None
-        for p in [l, u] + [_clamp_into(p, l, u) for p in self.critical(k, l, u)]:
-            fv = self._f(p)
-            kp = k * p
-            h = fv - kp
-            pad = 8.0 * _EPS * (fv.abs() + kp.abs()) + 16.0 * _EPS**2 * p * p + 1e-300
-            if lo is None:
-                lo, hi = h - pad, h + pad
-            else:
-                lo, hi = torch.minimum(lo, h - pad), torch.maximum(hi, h + pad)
-        return lo, hi
+        shape = torch.broadcast_shapes(k.shape, l.shape)
+        cands = [l, u] + [_clamp_into(p, l, u) for p in self.critical(k, l, u)]
+        p = torch.stack([c.expand(shape) for c in cands])  # all candidate points at once
+        fv = self._f(p)
+        kp = k * p
+        h = fv - kp
+        pad = 8.0 * _EPS * (fv.abs() + kp.abs()) + 16.0 * _EPS**2 * p * p + 1e-300
+        return (h - pad).amin(0), (h + pad).amax(0)
 
     def image(self, l: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
         self.check(l, u)

@@ -163,6 +163,33 @@ def bilinear_range(
     """
     fx0 = torch.floor(x0)
     fy0 = torch.floor(y0)
+    wide = ((x1 - fx0) > _K_MAX - 1) | ((y1 - fy0) > _K_MAX - 1)
+    if not bool(wide.any()):
+        return _lattice_range(entity, x0, x1, y0, y1, fx0, fy0, under)
+    # Wide rectangles get the sprite's global range (and interval arithmetic for the
+    # composite); only the others pay for the lattice.
+    s = entity.sprite.to(x0.device)
+    glo = torch.minimum(s.amin((1, 2)), torch.zeros(4, dtype=DTYPE, device=x0.device))
+    ghi = s.amax((1, 2))
+    lo = glo.expand(x0.shape + (4,)).clone()
+    hi = ghi.expand(x0.shape + (4,)).clone()
+    if under is not None:
+        a = Interval(lo[..., 3:4], hi[..., 3:4])
+        c = Interval(under, under) * (1.0 - a) + Interval(lo[..., :3], hi[..., :3])
+        clo, chi = c.lo.clamp(min=0.0), c.hi.clamp(max=1.0)  # a layer over [0, 1] stays there
+    keep = ~wide
+    if bool(keep.any()):
+        part = [t[keep] for t in (x0, x1, y0, y1, fx0, fy0)]
+        got = _lattice_range(entity, *part, None if under is None else under[keep])
+        lo[keep], hi[keep] = got[0], got[1]
+        if under is not None:
+            clo[keep], chi[keep] = got[2], got[3]
+    return (lo, hi) if under is None else (lo, hi, clo, chi)
+
+
+def _lattice_range(entity: Entity, x0, x1, y0, y1, fx0, fy0, under):
+    """`bilinear_range` for rectangles spanning at most _K_MAX - 1 texels: the exact range
+    over the lattice."""
     span_x = (x1 - fx0).amax() if x0.numel() else torch.tensor(0.0)
     span_y = (y1 - fy0).amax() if y0.numel() else torch.tensor(0.0)
     Kx = int(min(math.ceil(float(span_x)) + 1, _K_MAX))
@@ -176,26 +203,12 @@ def bilinear_range(
     v = bilinear(entity, X, Y)  # (4, S, Kx, Ky)
     lo = v.amin((-2, -1)).movedim(0, -1)
     hi = v.amax((-2, -1)).movedim(0, -1)
-    wide = ((x1 - fx0) > _K_MAX - 1) | ((y1 - fy0) > _K_MAX - 1)
-    any_wide = bool(wide.any())
-    if any_wide:
-        s = entity.sprite.to(x0.device)
-        glo = torch.minimum(s.amin((1, 2)), torch.zeros(4, dtype=DTYPE, device=x0.device))
-        ghi = s.amax((1, 2))
-        lo = torch.where(wide[..., None], glo, lo)
-        hi = torch.where(wide[..., None], ghi, hi)
     if under is None:
         return lo, hi
     u = under.movedim(-1, 0)[..., None, None]  # (3, S, 1, 1)
     comp = u * (1.0 - v[3:4]) + v[:3]  # (3, S, Kx, Ky)
     clo = comp.amin((-2, -1)).movedim(0, -1)
     chi = comp.amax((-2, -1)).movedim(0, -1)
-    if any_wide:  # interval arithmetic on the global channel ranges
-        a = Interval(lo[..., 3:4], hi[..., 3:4])
-        c = Interval(under, under) * (1.0 - a) + Interval(lo[..., :3], hi[..., :3])
-        # a layer over a colour in [0, 1] stays in [0, 1]
-        clo = torch.where(wide[..., None], c.lo.clamp(min=0.0), clo)
-        chi = torch.where(wide[..., None], c.hi.clamp(max=1.0), chi)
     return lo, hi, clo, chi
 
 

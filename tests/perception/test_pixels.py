@@ -1,0 +1,88 @@
+"""The exact range of a sprite's bilinear interpolant over rectangles (perception.pixels)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from helpers import TOL
+
+from certgym.bounds import DTYPE
+from certgym.perception.pixels import _K_MAX, bilinear_range
+from certgym.scene import Entity, Pose
+from certgym.scene.scene import bilinear
+
+
+def _entity(seed: int) -> Entity:
+    g = torch.Generator().manual_seed(seed)
+    alpha = torch.rand(1, 6, 9, generator=g, dtype=DTYPE)
+    alpha[alpha < 0.3] = 0.0  # transparent texels too
+    rgb = torch.rand(3, 6, 9, generator=g, dtype=DTYPE) * alpha  # premultiplied
+    return Entity("blob", torch.cat([rgb, alpha]), (0.0, 0.0), lambda: Pose())
+
+
+def _rectangles(n: int, seed: int) -> tuple[torch.Tensor, ...]:
+    """Rectangles over and around the sprite: points, sub-texel, a few texels, and wider than
+    the lattice (which fall back to the global range), mixed in one batch."""
+    g = torch.Generator().manual_seed(seed)
+    x0 = torch.rand(n, generator=g, dtype=DTYPE) * 13.0 - 2.0
+    y0 = torch.rand(n, generator=g, dtype=DTYPE) * 10.0 - 2.0
+    scale = torch.tensor([0.0, 0.3, 3.0, 2.0 * _K_MAX], dtype=DTYPE)[torch.arange(n) % 4]
+    x1 = x0 + torch.rand(n, generator=g, dtype=DTYPE) * scale
+    y1 = y0 + torch.rand(n, generator=g, dtype=DTYPE) * scale
+    return x0, x1, y0, y1
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("with_under", [False, True])
+def test_bilinear_range_contains_every_sampled_value(seed, with_under):
+    e = _entity(seed)
+    x0, x1, y0, y1 = _rectangles(64, seed)
+    under = torch.rand(64, 3, generator=torch.Generator().manual_seed(seed), dtype=DTYPE)
+    got = bilinear_range(e, x0, x1, y0, y1, under if with_under else None)
+    g = torch.Generator().manual_seed(seed + 10)
+    # corners of each rectangle plus 400 uniform points in it
+    t = torch.rand(2, 64, 400, generator=g, dtype=DTYPE)
+    t = torch.cat(
+        [
+            torch.tensor([0.0, 0.0, 1.0, 1.0, 0.0, 1.0, 0.0, 1.0], dtype=DTYPE)
+            .view(2, 1, 4)
+            .expand(2, 64, 4),
+            t,
+        ],
+        -1,
+    )
+    X = x0[:, None] + t[0] * (x1 - x0)[:, None]
+    Y = y0[:, None] + t[1] * (y1 - y0)[:, None]
+    v = bilinear(e, X, Y)  # (4, 64, 404)
+    lo, hi = got[0].movedim(-1, 0)[..., None], got[1].movedim(-1, 0)[..., None]
+    assert bool((v >= lo - TOL).all()) and bool((v <= hi + TOL).all())
+    if with_under:
+        comp = under.T[..., None] * (1.0 - v[3:4]) + v[:3]
+        clo, chi = got[2].movedim(-1, 0)[..., None], got[3].movedim(-1, 0)[..., None]
+        assert bool((comp >= clo - TOL).all()) and bool((comp <= chi + TOL).all())
+
+
+def test_bilinear_range_is_exact_on_narrow_rectangles_and_global_on_wide_ones():
+    e = _entity(3)
+    x0, x1, y0, y1 = _rectangles(64, 3)
+    lo, hi = bilinear_range(e, x0, x1, y0, y1)
+    narrow = ((x1 - x0.floor()) <= _K_MAX - 1) & ((y1 - y0.floor()) <= _K_MAX - 1)
+
+    # narrow: the range is attained at points of the rectangle; a fine grid plus the
+    # texel-centre lines (where a bilinear patch's extremes lie) finds it
+    def coords(a0, a1):
+        t = torch.linspace(0.0, 1.0, 101, dtype=DTYPE)
+        lines = a0.floor()[:, None] + torch.arange(_K_MAX + 1, dtype=DTYPE)
+        pts = torch.cat([a0[:, None] + t * (a1 - a0)[:, None], lines], 1)
+        return torch.minimum(torch.maximum(pts, a0[:, None]), a1[:, None])
+
+    cx, cy = coords(x0, x1), coords(y0, y1)
+    X = cx[:, :, None].expand(-1, -1, cy.shape[1])
+    Y = cy[:, None, :].expand(-1, cx.shape[1], -1)
+    v = bilinear(e, X, Y).flatten(2)
+    assert torch.allclose(v.amin(-1).T[narrow], lo[narrow], atol=1e-12)
+    assert torch.allclose(v.amax(-1).T[narrow], hi[narrow], atol=1e-12)
+    # wide: the sprite's global range (with 0 for the transparent surroundings)
+    glo = torch.minimum(e.sprite.amin((1, 2)), torch.zeros(4, dtype=DTYPE))
+    assert bool((~narrow).any()) and torch.equal(lo[~narrow], glo.expand(int((~narrow).sum()), 4))
+    assert torch.equal(hi[~narrow], e.sprite.amax((1, 2)).expand(int((~narrow).sum()), 4))
