@@ -38,6 +38,20 @@ def _int(value, name: str, least: int = 1) -> int:
     return value
 
 
+def _pair(v, where: str) -> tuple[float, float]:
+    """[lo, hi] of finite numbers, or an AppError naming `where` and the value."""
+    ok = isinstance(v, (list, tuple)) and len(v) == 2
+    try:
+        lo, hi = (float(v[0]), float(v[1])) if ok else (0.0, 0.0)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok or isinstance(v[0], bool) or isinstance(v[1], bool):
+        raise AppError(f"{where} must be [lo, hi] of two numbers, got {v!r}")
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise AppError(f"{where} must be finite, got {v!r}")
+    return lo, hi
+
+
 def _properties_from(cfg_props, names) -> dict:
     props = OmegaConf.to_container(cfg_props, resolve=True) if cfg_props else {}
     if not isinstance(props, dict):
@@ -47,7 +61,8 @@ def _properties_from(cfg_props, names) -> dict:
             raise AppError(
                 f"env.properties.{n}: unknown state variable; variables are {list(names)}"
             )
-        if not isinstance(v, (list, tuple)) or len(v) != 2 or not float(v[0]) <= float(v[1]):
+        lo, hi = _pair(v, f"env.properties.{n}")
+        if lo > hi:
             raise AppError(f"env.properties.{n} must be [lo, hi] with lo <= hi, got {v!r}")
     return props
 
@@ -74,12 +89,7 @@ def _box_from(cfg_box, names) -> np.ndarray:
         raise AppError(f"env.initial_box needs {list(names)}: missing {missing}, unknown {unknown}")
     out = np.empty((len(names), 2))
     for k, n in enumerate(names):
-        v = box[n]
-        if not isinstance(v, (list, tuple)) or len(v) != 2:
-            raise AppError(f"env.initial_box.{n} must be [lo, hi], got {v!r}")
-        lo, hi = float(v[0]), float(v[1])
-        if not (math.isfinite(lo) and math.isfinite(hi)):
-            raise AppError(f"env.initial_box.{n} must be finite, got {v!r}")
+        lo, hi = _pair(box[n], f"env.initial_box.{n}")
         if lo > hi:
             raise AppError(f"env.initial_box.{n} is inverted: lo={lo} > hi={hi}")
         out[k] = lo, hi
@@ -165,8 +175,12 @@ def verify(cfg: DictConfig, run_dir: Path):
             f"{OBSERVATION_MODES}"
         )
     margin = v.float32_margin
-    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or margin < 0:
-        raise AppError(f"verify.float32_margin must be a number >= 0, got {margin!r}")
+    if (
+        isinstance(margin, bool)
+        or not isinstance(margin, (int, float))
+        or not (math.isfinite(margin) and margin >= 0)
+    ):
+        raise AppError(f"verify.float32_margin must be a finite number >= 0, got {margin!r}")
     try:
         rcfg = ReachConfig(
             mode=v.mode,
@@ -289,8 +303,12 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     ppo["batch_size"] = min(int(ppo.get("batch_size", 64)), n_envs * int(ppo.get("n_steps", 2048)))
     try:
         pixel_scale = cfg.policy.get("pixel_scale")
-        if pixel_scale is not None and not float(pixel_scale) > 0:
-            raise ValueError(f"policy.pixel_scale must be positive, got {pixel_scale!r}")
+        if pixel_scale is not None and (
+            isinstance(pixel_scale, bool)
+            or not isinstance(pixel_scale, (int, float))
+            or not (math.isfinite(pixel_scale) and pixel_scale > 0)
+        ):
+            raise ValueError(f"policy.pixel_scale must be a positive number, got {pixel_scale!r}")
         center = make_env(name, image_size=size, nuisance=nuisance)
         center = centering(center, None if pixel_scale is None else float(pixel_scale))
         activation = cfg.policy.activation or cfg.env.get("activation")

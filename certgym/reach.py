@@ -245,14 +245,25 @@ class _Stepper:
                 out.lA, out.lb - pad_l, out.uA, out.ub + pad_u, Z, out.lo - pad_l, out.hi + pad_u
             )
         t2 = time.perf_counter()
-        x = LinearBounds.variables(Z)[:, : self.n_x]
+        nlo, nhi = self._dynamics(Z, possible if self.pol.kind == "discrete" else u)
+        t3 = time.perf_counter()
+        self.t_obs += t1 - t0
+        self.t_pol += t2 - t1
+        self.t_dyn += t3 - t2
+        return nlo, nhi
+
+    def _dynamics(self, Z: Box, act) -> tuple[torch.Tensor, torch.Tensor]:
+        """The next-state box of each cell from its possible actions (discrete: (B, n) mask)
+        or its action bounds (box: LinearBounds (B, 1))."""
+        B = Z.batch
         if self.pol.kind == "discrete":
+            possible = act
             inputs = torch.tensor(self.system.inputs, dtype=DTYPE)
             if self.cfg.mode == "tight":
                 # one batch of every possible (cell, action) pair; the union over the actions
-                cell, act = possible.nonzero(as_tuple=True)
+                cell, action = possible.nonzero(as_tuple=True)
                 Zp = Box(Z.lo[cell], Z.hi[cell], names=Z.names)
-                nb = self.system.step(LinearBounds.variables(Zp)[:, : self.n_x], inputs[act])
+                nb = self.system.step(self._state(Zp), inputs[action])
                 idx = cell[:, None].expand(-1, self.n_x)
                 nlo = torch.full((B, self.n_x), math.inf, dtype=DTYPE)
                 nhi = torch.full((B, self.n_x), -math.inf, dtype=DTYPE)
@@ -262,19 +273,19 @@ class _Stepper:
                 u_lo = torch.where(possible, inputs, math.inf).amin(1)
                 u_hi = torch.where(possible, inputs, -math.inf).amax(1)
                 u = LinearBounds.from_interval(u_lo, u_hi, Z)
-                nb = self.system.step(x, u)
+                nb = self.system.step(self._state(Z), u)
                 nlo, nhi = nb.lower(), nb.upper()
         else:
-            u0 = u[:, 0]
+            u0 = act[:, 0]
             if self.cfg.mode == "paper":
                 u0 = LinearBounds.from_interval(u0.lower(), u0.upper(), Z)
-            nb = self.system.step(x, u0)
+            nb = self.system.step(self._state(Z), u0)
             nlo, nhi = nb.lower(), nb.upper()
-        t3 = time.perf_counter()
-        self.t_obs += t1 - t0
-        self.t_pol += t2 - t1
-        self.t_dyn += t3 - t2
         return nlo, nhi
+
+    def _state(self, Z: Box) -> LinearBounds:
+        """The state variables (the first n_x of the box) as exact linear bounds."""
+        return LinearBounds.variables(Z)[:, : self.n_x]
 
 
 def _run(stepper: _Stepper, lo, hi, horizon: int, parents=None, root_first=False, desc="reach"):

@@ -119,14 +119,23 @@ def test_verify_writes_reach_json_and_png(policy, tmp_path):
             ["verify.partition=random"],
             "verify.partition must be 'uniform' or 'refine', got 'random'",
         ),
-        (["verify.float32_margin=-1"], "verify.float32_margin must be a number >= 0, got -1"),
+        (["verify.float32_margin=-1"], "verify.float32_margin must be a finite number >= 0"),
+        (["verify.float32_margin=nan"], "verify.float32_margin must be a finite number >= 0"),
+        (
+            ["env.properties.theta_dot=[a,1]"],
+            r"env.properties.theta_dot must be \[lo, hi\] of two numbers, got \['a', 1\]",
+        ),
+        (
+            ["env.initial_box.theta=[0,null]"],
+            r"env.initial_box.theta must be \[lo, hi\] of two numbers, got \[0, None\]",
+        ),
         (
             ["env.properties.theta_dot=[1,0]"],
             r"env.properties.theta_dot must be \[lo, hi\] with lo <= hi",
         ),
         (["+env.properties.omega=[0,1]"], "env.properties.omega: unknown state variable"),
         (["image_size=7"], "image_size must be an integer >= 8, got 7"),
-        (["env.initial_box.theta=[0.1]"], r"env.initial_box.theta must be \[lo, hi\], got \[0.1\]"),
+        (["env.initial_box.theta=[0.1]"], r"env.initial_box.theta must be \[lo, hi\] of two"),
     ],
 )
 def test_bad_input_is_named_and_writes_nothing(policy, tmp_path, overrides, message):
@@ -203,7 +212,8 @@ def test_a_real_multirun(tmp_path):
     [
         (["train.total_timesteps=0"], "train.total_timesteps must be an integer >= 1, got 0"),
         (["train.randomize=true"], "train.randomize=true needs a nuisance box"),
-        (["policy.pixel_scale=0"], "policy.pixel_scale must be positive, got 0"),
+        (["policy.pixel_scale=0"], "policy.pixel_scale must be a positive number, got 0"),
+        (["policy.pixel_scale=inf"], "policy.pixel_scale must be a positive number, got inf"),
         (
             ["train.cert.every=100", "env.initial_box.theta=[1.0,0.5]"],
             "env.initial_box.theta is inverted",

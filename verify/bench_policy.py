@@ -125,15 +125,21 @@ def main(argv=None) -> None:
     ]
     for r in rows:
         untrained = r["policy"] == "untrained"
-        ratio = r["linf_width"] / max(r["crown_width"], 1e-300)
+        # (a CROWN width at rounding level means the output is constant over the box)
+        ratio = r["linf_width"] / r["crown_width"] if r["crown_width"] > 1e-9 else math.inf
+        ratio = "constant" if ratio == math.inf else f"{ratio:.0f}x"
         lines.append(
             f"| {r['env']} | {r['size']} | {'untrained' if untrained else 'shipped'}"
             f" | {r['bounded_features']} / {r['features']} | "
             f"{r['crown_s']:.4f} | {r['crown_width']:.4g} | {r['alpha_width']:.4g} | "
             f"{r['ibp_s']:.4f} | {r['ibp_width']:.4g} | {r['linf_eps']:.3f} | "
-            f"{r['linf_width']:.4g} | {ratio:.0f}x | {r['sampled_range']:.4g} |"
+            f"{r['linf_width']:.4g} | {ratio} | "
+            f"{r['sampled_range']:.4g} |"
         )
     lines += [
+        "",
+        "`constant`: CROWN proves the output constant over the box (the action clip is active",
+        "everywhere), where the L-infinity ball cannot.",
         "",
         "Reproduce: `python verify/bench_policy.py` (uses the shipped results/policies/; where",
         "none is shipped for a size, an `untrained` seed-0 actor of the same architecture).",

@@ -51,6 +51,22 @@ def untrained_policy(name: str, size: int, path: Path) -> None:
     ship_model(PPO("MlpPolicy", env, seed=0, device="cpu", policy_kwargs=kwargs), path)
 
 
+def run_for(tmp: Path, name: str, size: int, policy: Path, horizon: int, samples: int):
+    """One verify-app run (inside an initialised Hydra config dir): its run dir and result."""
+    cfg = compose(
+        config_name="verify_app",
+        overrides=[
+            f"env={name}",
+            f"image_size={size}",
+            f"horizon={horizon}",
+            f"policy.path={policy.resolve()}",
+            f"verify.n_samples={samples}",
+        ],
+    )
+    run = tmp / f"{name}_{size}_T{horizon}"
+    return run, verify(cfg, run)
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--horizon", type=int, default=10)
@@ -69,18 +85,9 @@ def main(argv=None) -> None:
                 if not trained:
                     policy = Path(tmp) / f"untrained_{name}_{size}px.zip"
                     untrained_policy(name, size, policy)
-                cfg = compose(
-                    config_name="verify_app",
-                    overrides=[
-                        f"env={name}",
-                        f"image_size={size}",
-                        f"horizon={args.horizon}",
-                        f"policy.path={policy.resolve()}",
-                        f"verify.n_samples={args.samples}",
-                    ],
-                )
-                run = Path(tmp) / f"{name}_{size}"
-                res = verify(cfg, run)
+                job = (Path(tmp), name, size, policy)
+                run, res = run_for(*job, args.horizon, args.samples)
+                first = run_for(*job, 1, 50)[1].timings_s  # the step from the initial box alone
                 if size == 25:  # the reachable-set figure of the main command's size
                     shutil.copy(run / "reach.png", Path(args.out) / f"reach_{name}_25px.png")
                 t = res.timings_s
@@ -97,6 +104,10 @@ def main(argv=None) -> None:
                         "policy_s": t["policy"] / T,
                         "dynamics_s": t["dynamics"] / T,
                         "step_s": t["total"] / T,
+                        "first_step_s": first["total"],
+                        "first_step_stages_s": {
+                            k: first[k] for k in ("observation", "policy", "dynamics")
+                        },
                         "paper_observation_s": PAPER_OBS_SECONDS[label][size],
                         "final_box": res.boxes[-1].tolist(),
                     }
@@ -109,32 +120,38 @@ def main(argv=None) -> None:
         "",
         "One verified closed-loop step (observation bounds, CROWN through the shipped six-layer",
         f"actor, dynamics), averaged over a {args.horizon}-step run from the env's default initial",
-        "box (conf/env/*.yaml) with the default verifier settings (conf/verify/default.yaml).",
+        "box (conf/env/*.yaml) with the default verifier settings (conf/verify/default.yaml);",
+        "`first step` is the step from the initial box alone (a 1-step run). Later steps start",
+        "from wider boxes, whose bounds touch more pixels and cost more.",
         "`paper obs.` is the paper's observation-bound time alone (its Table; i9 CPU + RTX 4090).",
         f"Soundness: `escapes` counts the {args.samples} sampled closed-loop trajectories (the",
         "wrapper's renderer, the SB3 policy, Gymnasium's step) that leave a box; it must be 0.",
         "",
         f"Machine: {machine_info()}",
         "",
-        "| env | px | policy | observation s | policy s | dynamics s | step s | paper obs. s "
-        "| escapes |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| env | px | policy | observation s | policy s | dynamics s | step s | first step s "
+        "| paper obs. s | escapes |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['env']} | {r['size']} | {r['policy']} | {r['observation_s']:.4f} | "
             f"{r['policy_s']:.4f} | {r['dynamics_s']:.4f} | {r['step_s']:.4f} | "
-            f"{r['paper_observation_s']:.2f} | {r['escapes']} / {r['n_samples']} |"
+            f"{r['first_step_s']:.4f} | {r['paper_observation_s']:.2f} | "
+            f"{r['escapes']} / {r['n_samples']} |"
         )
     at100 = [r for r in rows if r["size"] == 100]
     if at100:
-        ok = all(r["step_s"] <= 0.25 for r in at100)
-        lines += [
-            "",
-            "Goal (one full closed-loop step at 100 px within 0.25 s): "
-            f"{'met' if ok else 'NOT met'} on this machine (worst "
-            f"{max(r['step_s'] for r in at100):.3f} s).",
-        ]
+        lines += ["", "Goal (one full closed-loop step at 100 px within 0.25 s) on this machine:"]
+        for key, what in (
+            ("first_step_s", "the step from the initial box"),
+            ("step_s", f"the mean step of the {args.horizon}-step run"),
+        ):
+            bad = [r["env"] for r in at100 if r[key] > 0.25]
+            lines.append(
+                f"- {what}: {'met' if not bad else 'NOT met (' + ', '.join(bad) + ')'}, worst "
+                f"{max(r[key] for r in at100):.3f} s."
+            )
     lines += [
         "",
         "Reproduce: `python verify/bench_reach.py` (uses the shipped results/policies/;",

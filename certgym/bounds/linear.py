@@ -67,9 +67,10 @@ class Box:
                 f"Box: inverted interval for {self._name(names, j)} (cell {b}): "
                 f"lo={float(lo[b, j])} > hi={float(hi[b, j])}"
             )
-        self.lo, self.hi, self.names = lo, hi, names
-        # computed once: every bound over this box is concretised with them (boxes are
-        # never changed in place)
+        # own copies: centre, radius and spread below are computed once (every bound over this
+        # box is concretised with them), so a caller changing its tensors must not reach lo/hi
+        self.lo, self.hi, self.names = lo.clone(), hi.clone(), names
+        lo, hi = self.lo, self.hi
         self.centre = 0.5 * (lo + hi)
         self.radius = 0.5 * (hi - lo)
         self._spread = torch.stack([self.radius, self.centre.abs()], -1)  # (B, d, 2)
@@ -140,13 +141,14 @@ _EPS = 2.0**-52
 
 def concrete(A: Tensor, b: Tensor, box: Box) -> tuple[Tensor, Tensor]:
     """min and max over the box of `A @ z + b` (A: (B, ..., d)), rounded outward: widened by
-    a few ulps of the magnitudes summed, for the float64 rounding of the sums."""
+    (d + 4) ulps of the magnitudes summed, which covers the float64 rounding of d-term dot
+    products (at most d/2 ulps of the summed magnitudes) and of the final sums."""
     c = _dot(A, box.centre) + b
     B, d = box.centre.shape
     # |A| @ radius (the half-range) and |A| @ |centre| (for the rounding pad) in one product
     sm = torch.bmm(A.abs().reshape(B, -1, d), box._spread)
     s, m = sm[..., 0].view(c.shape), sm[..., 1].view(c.shape)
-    pad = 4.0 * _EPS * (c.abs() + s + m + b.abs()) + 1e-300
+    pad = (d + 4.0) * _EPS * (c.abs() + s + m + b.abs()) + 1e-300
     return c - s - pad, c + s + pad
 
 
@@ -190,8 +192,9 @@ class LinearBounds:
                 f"{box.batch}"
             )
         self.lA, self.lb, self.uA, self.ub, self.box = lA, lb, uA, ub, box
-        cl, lmax = concrete(lA, lb, box)
-        umin, cu = concrete(uA, ub, box)
+        # both sides in one product (one call instead of two on this hot path)
+        mins, maxs = concrete(torch.stack([lA, uA], 1), torch.stack([lb, ub], 1), box)
+        cl, lmax, umin, cu = mins[:, 0], maxs[:, 0], mins[:, 1], maxs[:, 1]
         if lo is None:
             lo, hi = cl, cu
         else:

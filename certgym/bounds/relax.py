@@ -103,7 +103,7 @@ class PointSlope(Relaxation):
         and of their difference) and for its location: a critical point computed to within
         delta = 4 eps |v| of the true one changes h by at most delta^2 |h''| / 2 <= 16 eps^2 v^2
         (|f''| <= 2 for every smooth entry; kinks are exact constants)."""
-        shape = torch.broadcast_shapes(k.shape, l.shape)
+        shape = torch.broadcast_shapes(k.shape, l.shape, u.shape)
         cands = [l, u] + [_clamp_into(p, l, u) for p in self.critical(k, l, u)]
         p = torch.stack([c.expand(shape) for c in cands])  # all candidate points at once
         fv = self._f(p)
@@ -133,19 +133,16 @@ class PointSlope(Relaxation):
             bl, _ = self._extremes(kl, l, u)
             _, bu = self._extremes(ku, l, u)
             return kl, bl, ku, bu
+        # every candidate slope at once: (n_slopes, *shape); each side keeps the slope whose
+        # line is best at the midpoint (the first of equals)
+        ks = torch.stack(torch.broadcast_tensors(*self.candidate_slopes(l, u)))
+        bl, bu = self._extremes(ks, l, u)
         mid = 0.5 * (l + u)
-        best = None
-        for k in self.candidate_slopes(l, u):
-            bl, bu = self._extremes(k, l, u)
-            if best is None:
-                kl, ku, bbl, bbu = k, k, bl, bu
-                best = (k * mid + bl, k * mid + bu)
-                continue
-            vl, vu = k * mid + bl, k * mid + bu
-            take_l, take_u = vl > best[0], vu < best[1]
-            kl, bbl = torch.where(take_l, k, kl), torch.where(take_l, bl, bbl)
-            ku, bbu = torch.where(take_u, k, ku), torch.where(take_u, bu, bbu)
-            best = (torch.maximum(best[0], vl), torch.minimum(best[1], vu))
+        vl = torch.nan_to_num(ks * mid + bl, nan=-math.inf)
+        vu = torch.nan_to_num(ks * mid + bu, nan=math.inf)
+        il, iu = vl.argmax(0, keepdim=True), vu.argmin(0, keepdim=True)
+        kl, bbl = ks.gather(0, il)[0], bl.gather(0, il)[0]
+        ku, bbu = ks.gather(0, iu)[0], bu.gather(0, iu)[0]
         return kl, bbl, ku, bbu
 
 

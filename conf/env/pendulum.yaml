@@ -8,7 +8,7 @@ initial_box:
 nuisance: null
 # Safety properties checked over the horizon: {name: [lo, hi]} per state variable.
 properties:
-  theta: [-1.5707963267948966, 1.5707963267948966]  # stays in the upper half
+  theta: [-3.141592653589793, 3.141592653589793]    # does not swing past the bottom
   theta_dot: [-8.0, 8.0]                            # Gymnasium's speed limit
 # Options passed to every training reset() (certgym.wrappers.ResetOptions), e.g.
 # {x_init: 0.5, y_init: 0.5} for Pendulum or {low: -0.05, high: 0.05}; null = Gymnasium's.
