@@ -364,6 +364,7 @@ class _Input:
                     f"shape {net.input_shape}"
                 )
             self.dense = x.reshape(x.shape[0], -1)
+            self._stack(self.dense)
         else:
             raise TypeError(
                 f"crown: input must be ObservationBounds or LinearBounds, got {type(x).__name__}"
@@ -378,6 +379,7 @@ class _Input:
                 self.fused = k + 1
             else:
                 self.dense = x.dense()
+                self._stack(self.dense)
 
     def _fuse(self, pre: list[Op], op: LinearOp):
         """Fold leading flatten/identity/elementwise-affine ops into the first Linear, then keep
@@ -403,6 +405,12 @@ class _Input:
         base.scatter_(1, x.index, 0.0)
         self.wb = base[:, :F_] @ W.t() + b  # (B, h)
         self.xb = x.bounds  # LinearBounds (B, K)
+        self._stack(self.xb)
+
+    def _stack(self, xb: LinearBounds) -> None:
+        """[A | b] of each side, (B, K, d + 1), so one product gives a bound's A and b."""
+        self.low = torch.cat([xb.lA, xb.lb[..., None]], -1)
+        self.up = torch.cat([xb.uA, xb.ub[..., None]], -1)
 
     def substitute(self, lam: Tensor) -> tuple[Tensor, Tensor]:
         """Lower bound of lam . x as (A (B, c, d), b (B, c)); lam is at the input of op
@@ -410,15 +418,11 @@ class _Input:
         if self.fused:
             lam_k = lam @ self.Wa  # (B, c, K)
             off = (lam * self.wb[:, None]).sum(-1)
-            xb = self.xb
         else:
             lam_k = lam.reshape(lam.shape[:2] + (-1,))
             off = 0.0
-            xb = self.dense
-        lp, ln = lam_k.clamp(min=0), lam_k.clamp(max=0)
-        A = lp @ xb.lA + ln @ xb.uA
-        b = (lp * xb.lb[:, None]).sum(-1) + (ln * xb.ub[:, None]).sum(-1) + off
-        return A, b
+        Ab = lam_k.clamp(min=0) @ self.low + lam_k.clamp(max=0) @ self.up  # (B, c, d + 1)
+        return Ab[..., :-1], Ab[..., -1] + off
 
     def intervals(self) -> tuple[Tensor, Tensor]:
         """Concrete bounds of the input of op `self.fused`."""
