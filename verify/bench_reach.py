@@ -152,6 +152,11 @@ def main(argv=None) -> None:
                 f"- {what}: {'met' if not bad else 'NOT met (' + ', '.join(bad) + ')'}, worst "
                 f"{max(r[key] for r in at100):.3f} s."
             )
+        lines += [
+            "",
+            "A step costs more once its box is wide: when the box covers whole rotations, every",
+            "pixel of the image is bounded and CROWN's first layer takes all of them.",
+        ]
     lines += [
         "",
         "Reproduce: `python verify/bench_reach.py` (uses the shipped results/policies/;",

@@ -33,6 +33,12 @@ _F32_UNIT = 2.0**-24  # unit roundoff of float32
 _F32_TINY = 2.0**-149  # smallest float32 subnormal: the absolute error floor
 
 
+# Up to this many elements, a relaxation evaluates all its candidate points (and slopes) as one
+# stacked tensor: small inputs (the dynamics, CROWN's layers) are bound by per-op overhead.
+# Larger ones loop over the candidates, which keeps the temporaries small.
+_STACK_MAX = 1 << 16
+
+
 def _clamp_into(p: Tensor, l: Tensor, u: Tensor) -> Tensor:
     """Clamp candidate points into [l, u]; NaN or infinite candidates become endpoints."""
     p = torch.nan_to_num(p, nan=0.0, posinf=math.inf, neginf=-math.inf)
@@ -105,12 +111,22 @@ class PointSlope(Relaxation):
         (|f''| <= 2 for every smooth entry; kinks are exact constants)."""
         shape = torch.broadcast_shapes(k.shape, l.shape, u.shape)
         cands = [l, u] + [_clamp_into(p, l, u) for p in self.critical(k, l, u)]
-        p = torch.stack([c.expand(shape) for c in cands])  # all candidate points at once
-        fv = self._f(p)
-        kp = k * p
-        h = fv - kp
-        pad = 8.0 * _EPS * (fv.abs() + kp.abs()) + 16.0 * _EPS**2 * p * p + 1e-300
-        return (h - pad).amin(0), (h + pad).amax(0)
+        stacked = len(cands) * math.prod(shape) <= _STACK_MAX
+        if stacked:
+            cands = [torch.stack([c.expand(shape) for c in cands])]  # all points at once
+        lo = hi = None
+        for p in cands:
+            fv = self._f(p)
+            kp = k * p
+            h = fv - kp
+            pad = 8.0 * _EPS * (fv.abs() + kp.abs()) + 16.0 * _EPS**2 * p * p + 1e-300
+            if stacked:
+                return (h - pad).amin(0), (h + pad).amax(0)
+            if lo is None:
+                lo, hi = h - pad, h + pad
+            else:
+                lo, hi = torch.minimum(lo, h - pad), torch.maximum(hi, h + pad)
+        return lo, hi
 
     def image(self, l: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
         self.check(l, u)
@@ -133,16 +149,30 @@ class PointSlope(Relaxation):
             bl, _ = self._extremes(kl, l, u)
             _, bu = self._extremes(ku, l, u)
             return kl, bl, ku, bu
-        # every candidate slope at once: (n_slopes, *shape); each side keeps the slope whose
-        # line is best at the midpoint (the first of equals)
-        ks = torch.stack(torch.broadcast_tensors(*self.candidate_slopes(l, u)))
-        bl, bu = self._extremes(ks, l, u)
+        # each side keeps the candidate slope whose line is best at the midpoint (the first of
+        # equals)
+        ks = torch.broadcast_tensors(*self.candidate_slopes(l, u))
         mid = 0.5 * (l + u)
-        vl = torch.nan_to_num(ks * mid + bl, nan=-math.inf)
-        vu = torch.nan_to_num(ks * mid + bu, nan=math.inf)
-        il, iu = vl.argmax(0, keepdim=True), vu.argmin(0, keepdim=True)
-        kl, bbl = ks.gather(0, il)[0], bl.gather(0, il)[0]
-        ku, bbu = ks.gather(0, iu)[0], bu.gather(0, iu)[0]
+        if len(ks) * ks[0].numel() <= _STACK_MAX:  # every slope at once: (n_slopes, *shape)
+            ks = torch.stack(ks)
+            bl, bu = self._extremes(ks, l, u)
+            vl = torch.nan_to_num(ks * mid + bl, nan=-math.inf)
+            vu = torch.nan_to_num(ks * mid + bu, nan=math.inf)
+            il, iu = vl.argmax(0, keepdim=True), vu.argmin(0, keepdim=True)
+            kl, bbl = ks.gather(0, il)[0], bl.gather(0, il)[0]
+            ku, bbu = ks.gather(0, iu)[0], bu.gather(0, iu)[0]
+            return kl, bbl, ku, bbu
+        best = None
+        for k in ks:
+            bl, bu = self._extremes(k, l, u)
+            vl, vu = k * mid + bl, k * mid + bu
+            if best is None:
+                kl, ku, bbl, bbu, best = k, k, bl, bu, (vl, vu)
+                continue
+            take_l, take_u = vl > best[0], vu < best[1]
+            kl, bbl = torch.where(take_l, k, kl), torch.where(take_l, bl, bbl)
+            ku, bbu = torch.where(take_u, k, ku), torch.where(take_u, bu, bbu)
+            best = (torch.maximum(best[0], vl), torch.minimum(best[1], vu))
         return kl, bbl, ku, bbu
 
 

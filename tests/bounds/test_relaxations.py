@@ -208,6 +208,27 @@ def test_relaxations_sound_for_any_slope():
         assert_within(f, kl * v + bl, ku * v + bu, what=f"{name} with fixed slopes")
 
 
+@pytest.mark.parametrize("name", ["sin", "cos", "tanh", "sigmoid", "relu", "abs", "square"])
+def test_stacked_and_looped_candidates_agree(name, monkeypatch):
+    """Small inputs evaluate all candidate points and slopes as one tensor, large ones loop
+    over them: the same bounds either way, bit for bit (so the soundness tests, run at small
+    sizes, cover both)."""
+    from certgym.bounds import relax
+
+    g = torch.Generator().manual_seed(3)
+    op = get_relaxation(name)
+    l = torch.randn(300, generator=g, dtype=DTYPE) * 3
+    u = l + torch.rand(300, generator=g, dtype=DTYPE) ** 3 * torch.tensor(
+        [0.0, 0.1, 2.0, 40.0]
+    ).repeat(75)
+    k = torch.randn(300, generator=g, dtype=DTYPE)
+    stacked = op.lines(l, u), op.lines(l, u, slopes=(k, -k)), op.image(l, u)
+    monkeypatch.setattr(relax, "_STACK_MAX", 0)
+    looped = op.lines(l, u), op.lines(l, u, slopes=(k, -k)), op.image(l, u)
+    for a, b in zip(stacked, looped, strict=True):
+        assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+
+
 # ------------------------------------------------------------------------------ tightness
 
 
