@@ -38,17 +38,16 @@ def _int(value, name: str, least: int = 1) -> int:
     return value
 
 
-def _pair(v, where: str) -> tuple[float, float]:
-    """[lo, hi] of finite numbers, or an AppError naming `where` and the value."""
+def _pair(v, where: str, finite: bool = True) -> tuple[float, float]:
+    """[lo, hi] of two numbers (finite ones unless not `finite`; never NaN), or an AppError
+    naming `where` and the value."""
     ok = isinstance(v, (list, tuple)) and len(v) == 2
-    try:
-        lo, hi = (float(v[0]), float(v[1])) if ok else (0.0, 0.0)
-    except (TypeError, ValueError):
-        ok = False
-    if not ok or isinstance(v[0], bool) or isinstance(v[1], bool):
+    ok = ok and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+    if not ok:
         raise AppError(f"{where} must be [lo, hi] of two numbers, got {v!r}")
-    if not (math.isfinite(lo) and math.isfinite(hi)):
-        raise AppError(f"{where} must be finite, got {v!r}")
+    lo, hi = float(v[0]), float(v[1])
+    if math.isnan(lo) or math.isnan(hi) or (finite and (math.isinf(lo) or math.isinf(hi))):
+        raise AppError(f"{where} must be {'finite' if finite else 'numbers, not NaN'}, got {v!r}")
     return lo, hi
 
 
@@ -56,15 +55,17 @@ def _properties_from(cfg_props, names) -> dict:
     props = OmegaConf.to_container(cfg_props, resolve=True) if cfg_props else {}
     if not isinstance(props, dict):
         raise AppError(f"env.properties must map state variables to [lo, hi], got {props!r}")
+    out = {}
     for n, v in props.items():
         if n not in names:
             raise AppError(
                 f"env.properties.{n}: unknown state variable; variables are {list(names)}"
             )
-        lo, hi = _pair(v, f"env.properties.{n}")
+        lo, hi = _pair(v, f"env.properties.{n}", finite=False)  # one-sided: [-inf, hi]
         if lo > hi:
             raise AppError(f"env.properties.{n} must be [lo, hi] with lo <= hi, got {v!r}")
-    return props
+        out[n] = (lo, hi)
+    return out
 
 
 def _write_atomic(path: Path, write) -> None:

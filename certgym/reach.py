@@ -211,6 +211,7 @@ class _Stepper:
                 C[n + r, i], C[n + r, j] = 1.0, -1.0
             self.C, self.pairs = C, rows
         self.t_obs = self.t_pol = self.t_dyn = 0.0
+        self.t_first = None  # the three stages of the first call (the step from the root box)
         self.possible: list[float] = []
 
     def __call__(self, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -250,6 +251,8 @@ class _Stepper:
         self.t_obs += t1 - t0
         self.t_pol += t2 - t1
         self.t_dyn += t3 - t2
+        if self.t_first is None:
+            self.t_first = t3 - t0
         return nlo, nhi
 
     def _dynamics(self, Z: Box, act) -> tuple[torch.Tensor, torch.Tensor]:
@@ -489,6 +492,7 @@ def reach(
         "dynamics": stepper.t_dyn,
         "total": total,
         "per_step": total / horizon,
+        "first_step": stepper.t_first,
     }
 
     # the soundness check and slackness on the real closed loop

@@ -126,6 +126,12 @@ def test_verify_writes_reach_json_and_png(policy, tmp_path):
             r"env.properties.theta_dot must be \[lo, hi\] of two numbers, got \['a', 1\]",
         ),
         (
+            ["env.properties.theta_dot=['-3','3']"],
+            r"env.properties.theta_dot must be \[lo, hi\] of two numbers",
+        ),
+        (["env.properties.theta_dot=[nan,1]"], "env.properties.theta_dot must be numbers, not NaN"),
+        (["env.initial_box.theta=[0,inf]"], "env.initial_box.theta must be finite"),
+        (
             ["env.initial_box.theta=[0,null]"],
             r"env.initial_box.theta must be \[lo, hi\] of two numbers, got \[0, None\]",
         ),

@@ -85,9 +85,7 @@ def main(argv=None) -> None:
                 if not trained:
                     policy = Path(tmp) / f"untrained_{name}_{size}px.zip"
                     untrained_policy(name, size, policy)
-                job = (Path(tmp), name, size, policy)
-                run, res = run_for(*job, args.horizon, args.samples)
-                first = run_for(*job, 1, 50)[1].timings_s  # the step from the initial box alone
+                run, res = run_for(Path(tmp), name, size, policy, args.horizon, args.samples)
                 if size == 25:  # the reachable-set figure of the main command's size
                     shutil.copy(run / "reach.png", Path(args.out) / f"reach_{name}_25px.png")
                 t = res.timings_s
@@ -104,10 +102,7 @@ def main(argv=None) -> None:
                         "policy_s": t["policy"] / T,
                         "dynamics_s": t["dynamics"] / T,
                         "step_s": t["total"] / T,
-                        "first_step_s": first["total"],
-                        "first_step_stages_s": {
-                            k: first[k] for k in ("observation", "policy", "dynamics")
-                        },
+                        "first_step_s": t["first_step"],
                         "paper_observation_s": PAPER_OBS_SECONDS[label][size],
                         "final_box": res.boxes[-1].tolist(),
                     }
@@ -118,11 +113,11 @@ def main(argv=None) -> None:
     lines = [
         "# Closed-loop reachability: seconds per step",
         "",
-        "One verified closed-loop step (observation bounds, CROWN through the shipped six-layer",
-        f"actor, dynamics), averaged over a {args.horizon}-step run from the env's default initial",
-        "box (conf/env/*.yaml) with the default verifier settings (conf/verify/default.yaml);",
-        "`first step` is the step from the initial box alone (a 1-step run). Later steps start",
-        "from wider boxes, whose bounds touch more pixels and cost more.",
+        "One verified closed-loop step (observation bounds, CROWN through the six-layer actor,",
+        f"dynamics), averaged over a {args.horizon}-step run from the env's default initial box",
+        "(conf/env/*.yaml) with the default verifier settings (conf/verify/default.yaml);",
+        "`first step` is the three stages of the same run's step from the initial box. The",
+        "actor is the shipped one, or an untrained one of the same architecture where marked.",
         "`paper obs.` is the paper's observation-bound time alone (its Table; i9 CPU + RTX 4090).",
         f"Soundness: `escapes` counts the {args.samples} sampled closed-loop trajectories (the",
         "wrapper's renderer, the SB3 policy, Gymnasium's step) that leave a box; it must be 0.",
@@ -154,8 +149,9 @@ def main(argv=None) -> None:
             )
         lines += [
             "",
-            "A step costs more once its box is wide: when the box covers whole rotations, every",
-            "pixel of the image is bounded and CROWN's first layer takes all of them.",
+            "A step costs more once its box is wide: Acrobot's boxes cover whole rotations after",
+            "about 5 steps, and then every pixel of the image is bounded and CROWN's first layer",
+            "takes all of them.",
         ]
     lines += [
         "",

@@ -363,8 +363,7 @@ class _Input:
                     f"crown: input bounds of shape {tuple(x.shape[1:])} for a network input of "
                     f"shape {net.input_shape}"
                 )
-            self.dense = x.reshape(x.shape[0], -1)
-            self._stack(self.dense)
+            self._stack(x.reshape(x.shape[0], -1))
         else:
             raise TypeError(
                 f"crown: input must be ObservationBounds or LinearBounds, got {type(x).__name__}"
@@ -378,8 +377,7 @@ class _Input:
                 self._fuse(net.ops[:k], net.ops[k])
                 self.fused = k + 1
             else:
-                self.dense = x.dense()
-                self._stack(self.dense)
+                self._stack(x.dense())
 
     def _fuse(self, pre: list[Op], op: LinearOp):
         """Fold leading flatten/identity/elementwise-affine ops into the first Linear, then keep
@@ -408,9 +406,11 @@ class _Input:
         self._stack(self.xb)
 
     def _stack(self, xb: LinearBounds) -> None:
-        """[A | b] of each side, (B, K, d + 1), so one product gives a bound's A and b."""
+        """[A | b] of each side, (B, K, d + 1), so one product gives a bound's A and b, and
+        the interval (the input of op 0 when nothing is fused)."""
         self.low = torch.cat([xb.lA, xb.lb[..., None]], -1)
         self.up = torch.cat([xb.uA, xb.ub[..., None]], -1)
+        self.interval = (xb.lo, xb.hi)
 
     def substitute(self, lam: Tensor) -> tuple[Tensor, Tensor]:
         """Lower bound of lam . x as (A (B, c, d), b (B, c)); lam is at the input of op
@@ -432,9 +432,9 @@ class _Input:
             mid = (self.Wa @ c[..., None])[..., 0] + self.wb
             rad = (self.Wa.abs() @ r[..., None])[..., 0]
             return mid - rad, mid + rad
-        B = self.dense.shape[0]
-        shape = (B,) + self.net.input_shape
-        return self.dense.lo.reshape(shape), self.dense.hi.reshape(shape)
+        lo, hi = self.interval
+        shape = (lo.shape[0],) + self.net.input_shape
+        return lo.reshape(shape), hi.reshape(shape)
 
 
 def _concrete_lower(A: Tensor, b: Tensor, box) -> Tensor:

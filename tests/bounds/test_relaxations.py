@@ -209,24 +209,31 @@ def test_relaxations_sound_for_any_slope():
 
 
 @pytest.mark.parametrize("name", ["sin", "cos", "tanh", "sigmoid", "relu", "abs", "square"])
-def test_stacked_and_looped_candidates_agree(name, monkeypatch):
+def test_stacked_and_looped_candidates_agree_and_are_sound(name, monkeypatch):
     """Small inputs evaluate all candidate points and slopes as one tensor, large ones loop
-    over them: the same bounds either way, bit for bit (so the soundness tests, run at small
-    sizes, cover both)."""
+    over them. The looped path is sound too (the property tests above run at small sizes,
+    so mostly stacked), and both agree to rounding (vectorised kernels may differ in the
+    last ulp)."""
     from certgym.bounds import relax
 
     g = torch.Generator().manual_seed(3)
     op = get_relaxation(name)
+    widths = torch.tensor([0.0, 0.1, 2.0, 40.0], dtype=DTYPE).repeat(75)
     l = torch.randn(300, generator=g, dtype=DTYPE) * 3
-    u = l + torch.rand(300, generator=g, dtype=DTYPE) ** 3 * torch.tensor(
-        [0.0, 0.1, 2.0, 40.0]
-    ).repeat(75)
+    u = l + torch.rand(300, generator=g, dtype=DTYPE) ** 3 * widths
     k = torch.randn(300, generator=g, dtype=DTYPE)
     stacked = op.lines(l, u), op.lines(l, u, slopes=(k, -k)), op.image(l, u)
     monkeypatch.setattr(relax, "_STACK_MAX", 0)
     looped = op.lines(l, u), op.lines(l, u, slopes=(k, -k)), op.image(l, u)
     for a, b in zip(stacked, looped, strict=True):
-        assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+        for x, y in zip(a, b, strict=True):
+            assert torch.allclose(x, y, rtol=1e-12, atol=1e-12)
+    t = torch.rand(1000, 1, generator=g, dtype=DTYPE)
+    v = torch.cat([l[None], u[None], l + t * (u - l)])
+    f = op.f(v)
+    for kl, bl, ku, bu in looped[:2]:
+        assert_within(f, kl * v + bl, ku * v + bu, what=f"{name} lines, looped")
+    assert_within(f, looped[2][0].expand_as(f), looped[2][1].expand_as(f), what=f"{name} image")
 
 
 # ------------------------------------------------------------------------------ tightness
