@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 
 from certgym.bounds import Box
+from certgym.perception import OBSERVATION_MODES as MODES
 from certgym.perception import observation_bounds
 from certgym.plotting import observation_bounds_figure, save_figure
 from certgym.scene import make_scene, render
@@ -40,7 +41,6 @@ PAPER_SECONDS = {  # the paper's Table (i9 CPU with an RTX 4090), seconds per ob
     "CartPole": {10: 2.48, 25: 4.83, 50: 5.96, 100: 17.28},
     "Acrobot": {10: 2.34, 25: 4.92, 50: 6.03, 100: 26.20},
 }
-MODES = ("state", "paper", "joint", "ibp")
 
 
 def measure(scene, box, mode, z, repeat):
