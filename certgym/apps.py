@@ -145,13 +145,29 @@ def _summary(result, names) -> str:
     return "\n".join(lines)
 
 
+def reach_config(section, where: str, **extra):
+    """A `ReachConfig` from a config section (`verify`, `train.cert`): the keys ReachConfig
+    knows (others are the app's own), then `extra`; a bad value is an AppError naming
+    `<where>.<key>`."""
+    from certgym.reach.config import ReachConfig
+
+    values = OmegaConf.to_container(section, resolve=True) if section is not None else {}
+    if "alpha_crown" in values and "alpha" not in values:  # its earlier name
+        values["alpha"] = values.pop("alpha_crown")
+    kwargs = {k: v for k, v in values.items() if k in ReachConfig.keys()}
+    kwargs.update(extra)
+    try:
+        return ReachConfig(**kwargs)
+    except (TypeError, ValueError) as err:
+        raise AppError(str(err).replace("ReachConfig: ", f"{where}.")) from err
+
+
 def verify(cfg: DictConfig, run_dir: Path):
     """Reachability of the configured policy; writes reach.json, reach.png and samples.npz in
     `run_dir` and returns the ReachResult."""
     from certgym.envs import make_env
-    from certgym.perception import OBSERVATION_MODES
     from certgym.plotting import reach_figure
-    from certgym.reach import REACH_MODES, ReachConfig, reach
+    from certgym.reach import reach
     from certgym.scene.builtin import make_scene
 
     # CHECKS (nothing is written until they all pass)
@@ -165,35 +181,8 @@ def verify(cfg: DictConfig, run_dir: Path):
     box = _box_from(cfg.env.initial_box, names)
     nuisance = OmegaConf.to_container(cfg.env.nuisance, resolve=True) if cfg.env.nuisance else None
     props = _properties_from(cfg.env.properties, names)
-    v = cfg.verify
-    if v.mode not in REACH_MODES:
-        raise AppError(f"verify.mode: unknown mode {v.mode!r}; choose one of {REACH_MODES}")
-    if v.partition not in ("uniform", "refine"):
-        raise AppError(f"verify.partition must be 'uniform' or 'refine', got {v.partition!r}")
-    if v.observation_mode not in OBSERVATION_MODES:
-        raise AppError(
-            f"verify.observation_mode: unknown mode {v.observation_mode!r}; choose one of "
-            f"{OBSERVATION_MODES}"
-        )
-    margin = v.float32_margin
-    if (
-        isinstance(margin, bool)
-        or not isinstance(margin, (int, float))
-        or not (math.isfinite(margin) and margin >= 0)
-    ):
-        raise AppError(f"verify.float32_margin must be a finite number >= 0, got {margin!r}")
     try:
-        rcfg = ReachConfig(
-            mode=v.mode,
-            partitions=_int(v.partitions, "verify.partitions"),
-            partition=v.partition,
-            observation_mode=v.observation_mode,
-            cells=_int(v.cells, "verify.cells"),
-            alpha=bool(v.alpha_crown),
-            n_samples=_int(v.n_samples, "verify.n_samples"),
-            seed=_int(v.seed, "verify.seed", 0),
-            float32_margin=float(margin),
-        )
+        rcfg = reach_config(cfg.verify, "verify")
         env = make_env(name, image_size=size, nuisance=nuisance)
         scene = make_scene(name, size, nuisance)
     except (ValueError, TypeError) as err:

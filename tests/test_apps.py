@@ -111,13 +111,16 @@ def test_verify_writes_reach_json_and_png(policy, tmp_path):
             r"env.initial_box.theta is inverted: lo=0.8 > hi=0.7",
         ),
         (["horizon=0"], "horizon must be an integer >= 1, got 0"),
-        (["verify.mode=loose"], "unknown mode 'loose'"),
+        (["verify.mode=loose"], r"verify.mode must be one of \('symbolic', 'tight', 'paper'\)"),
         (["verify.partitions=0"], "verify.partitions must be an integer >= 1, got 0"),
         (["verify.partitions=2.5"], "verify.partitions must be an integer >= 1, got 2.5"),
-        (["verify.observation_mode=exact"], "verify.observation_mode: unknown mode 'exact'"),
+        (
+            ["verify.observation_mode=exact"],
+            "verify.observation_mode must be one of .*, got 'exact'",
+        ),
         (
             ["verify.partition=random"],
-            "verify.partition must be 'uniform' or 'refine', got 'random'",
+            r"verify.partition must be one of \('uniform', 'refine'\), got 'random'",
         ),
         (["verify.float32_margin=-1"], "verify.float32_margin must be a finite number >= 0"),
         (["verify.float32_margin=nan"], "verify.float32_margin must be a finite number >= 0"),
@@ -246,7 +249,7 @@ def test_train_bad_input_is_named_before_training(tmp_path, overrides, message):
 
 def test_the_main_command_on_the_shipped_policy(tmp_path):
     """The README's main job, on the shipped CartPole policy (a short horizon to stay quick)."""
-    cfg = _cfg("verify_app", ["horizon=2", "verify.n_samples=200"])
+    cfg = _cfg("verify_app", ["horizon=2", "verify.n_samples=200", "verify.max_cells=16"])
     assert cfg.env.name == "cartpole" and cfg.image_size == 25
     result = verify(cfg, tmp_path)
     assert result.escapes == 0

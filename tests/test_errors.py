@@ -234,11 +234,11 @@ CROWN_CASES = {
     ),
     "spec-outputs": (
         lambda: crown(Network(nn.Linear(2, 3), (2,)), _X, C=torch.eye(2)),
-        r"crown: C of shape \(1, 2, 2\) for 3 outputs and batch 1",
+        r"crown: C must be \(c, 3\) or \(1, c, 3\) for 3 outputs and batch 1, got \(2, 2\)",
     ),
     "spec-batch": (
         lambda: crown(Network(nn.Linear(2, 3), (2,)), _X, C=torch.zeros(4, 1, 3)),
-        r"crown: C of shape \(4, 1, 3\) for 3 outputs and batch 1",
+        r"crown: C must be \(c, 3\) or \(1, c, 3\) for 3 outputs and batch 1, got \(4, 1, 3\)",
     ),
 }
 
@@ -386,17 +386,17 @@ REACH_CASES = {
     "partition": (
         lambda: _reach_with(ReachConfig(partition="grid")),
         ValueError,
-        "unknown partition 'grid'; choose 'uniform' or 'refine'",
+        "partition must be one of \\('uniform', 'refine'\\), got 'grid'",
     ),
     "partitions-zero": (
         lambda: _reach_with(ReachConfig(partitions=0)),
         ValueError,
-        "partitions must be a positive integer, got 0",
+        "ReachConfig: partitions must be an integer >= 1, got 0",
     ),
     "partitions-float": (
         lambda: _reach_with(ReachConfig(partitions=2.0)),
         ValueError,
-        "partitions must be a positive integer, got 2.0",
+        "ReachConfig: partitions must be an integer >= 1, got 2.0",
     ),
     "initial-box-missing": (
         lambda: reach(

@@ -1,11 +1,12 @@
 """Step functions of CartPole-v1, Pendulum-v1 and Acrobot-v1, written once (DESIGN §3.5).
 
-Holds `cartpole_step`, `pendulum_step`, `acrobot_step`, the `System` description of each
-environment (state names, action kind, how a discrete action maps to the dynamics' input, which
-angles Gymnasium wraps) and `get_system`. Every step function uses only `certgym.bounds.ops`
-and arithmetic, so the same code steps tensors (simulation, the tests against Gymnasium) and
-LinearBounds (verification). States are (B, n_x) and inputs (B,); angles are not wrapped
-(images and dynamics are 2 pi periodic in them), so compare with Gymnasium after unwrapping.
+Holds `cartpole_step`, `pendulum_step`, `acrobot_step`, the `System` of each environment
+(`SYSTEMS`: state names, action kind, how a discrete action maps to the dynamics' input, which
+angles Gymnasium wraps, the velocity limits) and `get_system`. Every step function uses only
+`certgym.bounds.ops` and arithmetic, so the same code steps tensors (simulation, the tests
+against Gymnasium) and LinearBounds (verification). States are (B, n_x) and inputs (B,);
+angles are not wrapped (images and dynamics are 2 pi periodic in them), so compare with
+Gymnasium after unwrapping.
 
 Each function mirrors Gymnasium 1.x's `step` (constants, integrator, clips). Two places are
 rearranged algebraically, exactly, for tighter bounds; the tests check the match to 1e-9:
@@ -18,10 +19,9 @@ rearranged algebraically, exactly, for tighter bounds; the tests check the match
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from dataclasses import dataclass
 
 from certgym.bounds import ops
+from certgym.dynamics.system import System
 
 # ---------------------------------------------------------------------------- CartPole-v1
 CP_GRAVITY = 9.8
@@ -136,52 +136,38 @@ def acrobot_step(x, torque):
 
 # ---------------------------------------------------------------------------- systems
 
-
-@dataclass(frozen=True)
-class System:
-    """What the verifier needs to know about an environment beyond its scene.
-
-    step: `step(x, input)` on (B, n_x) states and (B,) inputs.
-    action: "discrete" (the policy outputs logits) or "box" (it outputs the action).
-    inputs: for discrete actions, the dynamics input of each action index.
-    wrapped: indices of the state components Gymnasium wraps into [-pi, pi].
-    """
-
-    name: str
-    gym_id: str
-    state_names: tuple[str, ...]
-    step: Callable
-    action: str
-    inputs: tuple[float, ...] = ()
-    wrapped: tuple[int, ...] = ()
-
-    def action_input(self, a: int) -> float:
-        return self.inputs[a]
-
-
 SYSTEMS = {
     "cartpole": System(
-        "cartpole",
-        "CartPole-v1",
-        ("x", "x_dot", "theta", "theta_dot"),
-        cartpole_step,
-        "discrete",
+        name="cartpole",
+        gym_id="CartPole-v1",
+        state_names=("x", "x_dot", "theta", "theta_dot"),
+        step=cartpole_step,
+        action="discrete",
         inputs=(-CP_FORCE_MAG, CP_FORCE_MAG),
     ),
-    "pendulum": System("pendulum", "Pendulum-v1", ("theta", "theta_dot"), pendulum_step, "box"),
+    "pendulum": System(
+        name="pendulum",
+        gym_id="Pendulum-v1",
+        state_names=("theta", "theta_dot"),
+        step=pendulum_step,
+        action="box",
+        limits={"theta_dot": (-PD_MAX_SPEED, PD_MAX_SPEED)},
+    ),
     "acrobot": System(
-        "acrobot",
-        "Acrobot-v1",
-        ("theta1", "theta2", "dtheta1", "dtheta2"),
-        acrobot_step,
-        "discrete",
+        name="acrobot",
+        gym_id="Acrobot-v1",
+        state_names=("theta1", "theta2", "dtheta1", "dtheta2"),
+        step=acrobot_step,
+        action="discrete",
         inputs=(-1.0, 0.0, 1.0),
-        wrapped=(0, 1),
+        wrapped=("theta1", "theta2"),
+        limits={"dtheta1": (-AC_MAX_VEL_1, AC_MAX_VEL_1), "dtheta2": (-AC_MAX_VEL_2, AC_MAX_VEL_2)},
     ),
 }
 
 
 def get_system(name: str) -> System:
+    """The `System` of a built-in environment, by name or Gymnasium id."""
     from certgym.scene.builtin import canonical_name
 
     return SYSTEMS[canonical_name(name)]

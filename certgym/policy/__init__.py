@@ -5,17 +5,8 @@ computes; `Network(module, input_shape)` prepares it; `crown(net, obs_bounds, C)
 outputs as LinearBounds in the box variables.
 """
 
-from certgym.policy.crown import (
-    LAYERS,
-    Affine,
-    Clamp,
-    CrownConfig,
-    Network,
-    Op,
-    crown,
-    ibp,
-    register_layer,
-)
+from certgym.policy.crown import CrownConfig, crown, ibp
+from certgym.policy.layers import LAYERS, Affine, Clamp, Network, Op, register_layer
 from certgym.policy.sb3 import (
     NET_ARCH,
     CenteredExtractor,

@@ -1,17 +1,17 @@
 """CROWN through policy networks whose input is given as linear bounds (the paper's modified
 CROWN, Theorem lirpa; DESIGN §3.4).
 
-Holds `Network` (a plain torch module flattened into supported layers, in float64), the layer
-registry (`LAYERS`: module type -> factory of an `Op`, extended with `register_layer`),
-`CrownConfig`, `crown` (bounds of C @ f(x) as LinearBounds in the box variables) and `ibp`
-(interval propagation, the baseline). `Clamp` (SB3's action clip) and `Affine` (a constant
-elementwise `(x + pre_shift) * scale + shift`: image normalisation, `CenteredExtractor`) are
-the torch modules `certgym.policy.sb3.extract_actor` builds actors from: Affine is an exact
-affine layer for CROWN, Clamp an activation with its own relaxation.
+Holds `CrownConfig`, `crown` (bounds of C @ f(x) as LinearBounds in the box variables) and
+`ibp` (interval propagation, the baseline); the layers are in `certgym.policy.layers` and
+alpha-CROWN in `certgym.policy.alpha`.
 
 The input is `ObservationBounds` (sparse, from the perception stage) or dense `LinearBounds`.
 A sparse input is fused with the first Linear layer (and any Flatten/Affine before it), so
-only the columns of its weight that belong to bounded features are touched.
+only the columns of its weight that belong to bounded features are touched. With `outer`, the
+input's own box variables v are themselves bounded linearly in other variables z (a symbolic
+reach cell: the state, linear in the cell's initial states): every backward pass then
+substitutes those bounds at the very end, by the signs of the summed coefficients, and the
+result is linear in z.
 
 Backward CROWN from an output (or a layer's pre-activations) keeps a matrix Lambda of
 coefficients and walks back through the layers: a linear layer maps Lambda to Lambda W and adds
@@ -23,333 +23,112 @@ concretised before the dynamics. Pre-activation bounds of every activation come 
 backward pass started at that layer, intersected with interval propagation, so they are never
 looser than IBP. Upper bounds are lower bounds of -C.
 
-alpha-CROWN (optional, `CrownConfig(alpha=True)`) then optimises the slopes of every relaxation
-line used in the final pass by gradient steps; offsets stay exact for any slope, so every
-iterate is sound, and the best bound seen per output is kept, so it is never looser than CROWN.
+The specification C is folded into the network's trailing affine layers before any interval
+is taken: the interval part of the result is that of `(C W) h + C b` over the last hidden
+layer's interval h, never looser than C applied to the logits' interval.
+
+Rounding. Every backward pass carries, beside Lambda and the offset, a bound on what float64
+rounding can have lost: a product `Lambda W` with n-term dot products is within gamma_n
+|Lambda| |W| of the exact one (Higham, Lemma 3.1, for any summation order), and its effect on
+the bound is at most gamma_n |Lambda| (|W| m), where m bounds the layer input's magnitude (from
+the intervals computed front to back); likewise for the offsets, the relaxation lines, the
+input substitution and the outer composition. That bound is subtracted from the offset, so the
+returned affine functions bound the exact real-valued network. The float32 arithmetic of the
+deployed forward pass is not modelled (the reach loop's `float32_margin` covers it).
 
 The verified function is the real-valued network with the deployed (float32) weights converted
-to float64; float32 rounding inside the deployed forward pass is not modelled.
+to float64.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
-from torch import Tensor, nn
+from torch import Tensor
 
 from certgym.bounds import DTYPE, LinearBounds, ObservationBounds, concrete
-from certgym.bounds.relax import PointSlope, Relaxation, clamp, get_relaxation, leaky_relu
-
-
-class Clamp(nn.Module):
-    """`clamp(x, low, high)` with constant (per-element) limits: SB3's action clip."""
-
-    def __init__(self, low, high):
-        super().__init__()
-        self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32).reshape(-1))
-        self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32).reshape(-1))
-
-    def forward(self, x: Tensor) -> Tensor:
-        return torch.minimum(torch.maximum(x, self.low.to(x.dtype)), self.high.to(x.dtype))
-
-
-class Affine(nn.Module):
-    """`(x + pre_shift) * scale + shift` with constant (per-element) tensors: image
-    normalisation, or `CenteredExtractor`'s `(x - reference) * scale`, computed in the same
-    order so that the float32 module matches SB3's bit for bit."""
-
-    def __init__(self, scale=1.0, shift=0.0, pre_shift=0.0):
-        super().__init__()
-        self.register_buffer("scale", torch.as_tensor(scale, dtype=torch.float32))
-        self.register_buffer("shift", torch.as_tensor(shift, dtype=torch.float32))
-        self.register_buffer("pre_shift", torch.as_tensor(pre_shift, dtype=torch.float32))
-
-    def forward(self, x: Tensor) -> Tensor:
-        return (x + self.pre_shift.to(x.dtype)) * self.scale.to(x.dtype) + self.shift.to(x.dtype)
-
-
-# ---------------------------------------------------------------------------------- layers
-
-
-class Op:
-    """One layer of a `Network`. Affine ops map Lambda backwards; activations have a
-    relaxation."""
-
-    affine = True
-    relaxation: Relaxation | None = None
-
-    def __init__(self, in_shape: tuple[int, ...]):
-        self.in_shape = in_shape
-        self.out_shape = in_shape
-
-    def forward(self, x: Tensor) -> Tensor:
-        raise NotImplementedError
-
-    def back(self, lam: Tensor) -> Tensor:
-        """Lambda (B, c, *out_shape) -> Lambda W (B, c, *in_shape)."""
-        raise NotImplementedError
-
-    def bias(self, lam: Tensor) -> Tensor:
-        """Lambda . b, shape (B, c)."""
-        return torch.zeros(lam.shape[:2], dtype=lam.dtype, device=lam.device)
-
-    def interval(self, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor]:
-        c, r = 0.5 * (lo + hi), 0.5 * (hi - lo)
-        c2 = self.forward(c)
-        r2 = self.forward_abs(r)
-        return c2 - r2, c2 + r2
-
-    def forward_abs(self, r: Tensor) -> Tensor:
-        """|W| r (no bias)."""
-        raise NotImplementedError
-
-
-class LinearOp(Op):
-    def __init__(self, m: nn.Linear, in_shape):
-        super().__init__(in_shape)
-        if in_shape != (m.in_features,):
-            raise ValueError(f"Linear layer {m} receives an input of shape {in_shape}")
-        self.W = m.weight.detach().to(DTYPE)
-        self.b = None if m.bias is None else m.bias.detach().to(DTYPE)
-        self.out_shape = (m.out_features,)
-
-    def forward(self, x):
-        return F.linear(x, self.W, self.b)
-
-    def forward_abs(self, r):
-        return F.linear(r, self.W.abs())
-
-    def back(self, lam):
-        return lam @ self.W
-
-    def bias(self, lam):
-        return super().bias(lam) if self.b is None else lam @ self.b
-
-
-class ConvOp(Op):
-    def __init__(self, m: nn.Conv2d, in_shape):
-        super().__init__(in_shape)
-        if len(in_shape) != 3 or in_shape[0] != m.in_channels:
-            raise ValueError(f"Conv2d layer {m} receives an input of shape {in_shape}")
-        if m.padding_mode != "zeros" or isinstance(m.padding, str):
-            raise ValueError(f"Unsupported Conv2d padding {m.padding!r}/{m.padding_mode!r} in {m}")
-        self.W = m.weight.detach().to(DTYPE)
-        self.b = None if m.bias is None else m.bias.detach().to(DTYPE)
-        self.kw = dict(stride=m.stride, padding=m.padding, dilation=m.dilation, groups=m.groups)
-        probe = F.conv2d(torch.zeros((1,) + in_shape, dtype=DTYPE), self.W, None, **self.kw)
-        self.out_shape = tuple(probe.shape[1:])
-        # output_padding so that conv_transpose2d returns exactly the input size
-        self.opad = tuple(
-            in_shape[1 + k]
-            - (
-                (self.out_shape[1 + k] - 1) * m.stride[k]
-                - 2 * m.padding[k]
-                + m.dilation[k] * (m.kernel_size[k] - 1)
-                + 1
-            )
-            for k in range(2)
-        )
-
-    def forward(self, x):
-        return F.conv2d(x, self.W, self.b, **self.kw)
-
-    def forward_abs(self, r):
-        return F.conv2d(r, self.W.abs(), None, **self.kw)
-
-    def back(self, lam):
-        B, c = lam.shape[:2]
-        out = F.conv_transpose2d(
-            lam.reshape((B * c,) + self.out_shape),
-            self.W,
-            None,
-            output_padding=self.opad,
-            **self.kw,
-        )
-        return out.reshape((B, c) + self.in_shape)
-
-    def bias(self, lam):
-        if self.b is None:
-            return super().bias(lam)
-        return (lam.sum((-2, -1)) * self.b).sum(-1)
-
-
-class FlattenOp(Op):
-    def __init__(self, m: nn.Flatten, in_shape):
-        super().__init__(in_shape)
-        if m.start_dim != 1 or m.end_dim != -1:
-            raise ValueError(f"Only Flatten(start_dim=1, end_dim=-1) is supported, got {m}")
-        self.out_shape = (math.prod(in_shape),)
-
-    def forward(self, x):
-        return x.reshape(x.shape[0], -1)
-
-    def forward_abs(self, r):
-        return self.forward(r)
-
-    def back(self, lam):
-        return lam.reshape(lam.shape[:2] + self.in_shape)
-
-
-class IdentityOp(Op):
-    def forward(self, x):
-        return x
-
-    def forward_abs(self, r):
-        return r
-
-    def back(self, lam):
-        return lam
-
-
-class AffineOp(Op):
-    def __init__(self, m: Affine, in_shape):
-        super().__init__(in_shape)
-        self.s = m.scale.detach().to(DTYPE)
-        # (x + p) s + t = x s + (p s + t); the product of two float32 numbers is exact in float64
-        self.t = m.pre_shift.detach().to(DTYPE) * self.s + m.shift.detach().to(DTYPE)
-
-    def forward(self, x):
-        return x * self.s + self.t
-
-    def forward_abs(self, r):
-        return r * self.s.abs()
-
-    def back(self, lam):
-        return lam * self.s
-
-    def bias(self, lam):
-        return (lam * self.t.expand(self.in_shape)).reshape(lam.shape[:2] + (-1,)).sum(-1)
-
-
-class ActOp(Op):
-    affine = False
-
-    def __init__(self, relaxation: Relaxation, in_shape):
-        super().__init__(in_shape)
-        self.relaxation = relaxation
-
-    def forward(self, x):
-        return self.relaxation.f(x)
-
-    def interval(self, lo, hi):
-        return self.relaxation.image(lo, hi)
-
-
-class ClampOp(ActOp):
-    """A per-element clamp (the action clip): `clamp`'s relaxation with one (low, high) pair
-    per element, its kinks."""
-
-    def __init__(self, m: Clamp, in_shape):
-        low = m.low.detach().to(DTYPE).expand(in_shape).reshape(-1)
-        high = m.high.detach().to(DTYPE).expand(in_shape).reshape(-1)
-        rel = PointSlope(
-            "clamp",
-            lambda v: torch.minimum(torch.maximum(v, low), high),
-            lambda v: ((v > low) & (v < high)).to(v.dtype),
-            lambda k, l, u: [low.expand_as(k), high.expand_as(k)],
-            low,
-            high,
-        )
-        super().__init__(rel, in_shape)
-
-
-def _act(name):
-    return lambda m, shape: ActOp(get_relaxation(name), shape)
-
-
-# module type -> factory(module, input shape) -> Op
-LAYERS: dict[type, Callable[[nn.Module, tuple[int, ...]], Op]] = {
-    nn.Linear: LinearOp,
-    nn.Conv2d: ConvOp,
-    nn.Flatten: FlattenOp,
-    nn.Identity: lambda m, shape: IdentityOp(shape),
-    nn.Dropout: lambda m, shape: IdentityOp(shape),  # identity in eval mode
-    Affine: AffineOp,
-    nn.ReLU: _act("relu"),
-    nn.Tanh: _act("tanh"),
-    nn.Sigmoid: _act("sigmoid"),
-    nn.LeakyReLU: lambda m, shape: ActOp(leaky_relu(m.negative_slope), shape),
-    nn.Hardtanh: lambda m, shape: ActOp(clamp(m.min_val, m.max_val), shape),
-    Clamp: ClampOp,
-}
-
-
-def register_layer(module_type: type, factory: Callable[[nn.Module, tuple[int, ...]], Op]) -> None:
-    """Teach CROWN a new module type: `factory(module, input_shape)` returns an `Op`."""
-    LAYERS[module_type] = factory
-
-
-def _flatten_modules(module: nn.Module) -> list[nn.Module]:
-    if isinstance(module, nn.Sequential):
-        return [m for child in module for m in _flatten_modules(child)]
-    return [module]
-
-
-class Network:
-    """A torch module as a list of supported layers, in float64.
-
-    Args:
-        module: an `nn.Sequential` (nested ones are flattened) or a single supported layer.
-        input_shape: the shape of one input (without the batch dimension).
-    """
-
-    def __init__(self, module: nn.Module, input_shape: tuple[int, ...]):
-        self.input_shape = tuple(input_shape)
-        self.ops: list[Op] = []
-        shape = self.input_shape
-        for m in _flatten_modules(module):
-            factory = LAYERS.get(type(m))
-            if factory is None:
-                raise ValueError(
-                    f"Unsupported layer for CROWN: {m!r} ({type(m).__name__}); add it with "
-                    "certgym.policy.register_layer(module_type, factory)"
-                )
-            op = factory(m, shape)
-            self.ops.append(op)
-            shape = op.out_shape
-        self.output_shape = shape
-
-    def forward(self, x: Tensor) -> Tensor:
-        x = x.to(DTYPE)
-        for op in self.ops:
-            x = op.forward(x)
-        return x
-
-    __call__ = forward
-
-
-# ---------------------------------------------------------------------------------- bounds
+from certgym.policy.layers import (
+    AffineOp,
+    FlattenOp,
+    IdentityOp,
+    LinearOp,
+    Network,
+    gamma,
+)
+
+_U = 2.0**-53
+_INF = math.inf
 
 
 @dataclass
 class CrownConfig:
     """Options of `crown`.
 
-    alpha: optimise the relaxation slopes of the final pass (alpha-CROWN).
-    alpha_steps, alpha_lr: Adam iterations and learning rate of alpha-CROWN.
+    alpha: "off" (CROWN), "final" (alpha-CROWN: the relaxation slopes of the final pass
+        optimised by gradient steps) or "full" (the slopes behind every layer's pre-activation
+        bounds optimised too, as auto_LiRPA's optimised CROWN does); True means "final".
+    alpha_steps, alpha_lr: at most this many Adam iterations, and their learning rate.
+    patience: alpha-CROWN stops once the bound has not improved by a relative 1e-4 for this
+        many iterations.
     chunk: how many neurons' pre-activation bounds one backward pass computes (memory).
+    fold: fold the specification C into the trailing affine layers for the interval part.
+    intermediate: where the backward passes for pre-activation bounds end: "input" (at the
+        network input, by the signs per input feature: tightest) or "first" (at the first
+        layer's own linear bounds, by the signs per neuron: much cheaper for wide sparse
+        inputs, a little looser). The final pass always ends at the input.
     """
 
-    alpha: bool = False
+    alpha: bool | str = False
     alpha_steps: int = 30
     alpha_lr: float = 0.1
+    patience: int = 5
     chunk: int = 512
+    fold: bool = True
+    intermediate: str = "input"
+
+    def __post_init__(self):
+        if self.alpha is True or self.alpha is False:
+            self.alpha = "final" if self.alpha else "off"
+        if self.alpha not in ("off", "final", "full"):
+            raise ValueError(
+                f"CrownConfig: alpha must be 'off', 'final' or 'full', got {self.alpha!r}"
+            )
+        if self.intermediate not in ("input", "first"):
+            raise ValueError(
+                f"CrownConfig: intermediate must be 'input' or 'first', got {self.intermediate!r}"
+            )
+
+
+def _enclose(lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor]:
+    """Centre and radius whose interval contains [lo, hi] in exact arithmetic."""
+    c = 0.5 * lo + 0.5 * hi
+    r = torch.nextafter(torch.maximum(c - lo, hi - c), torch.tensor(_INF, dtype=lo.dtype))
+    return c, r
+
+
+def _mag(lo: Tensor, hi: Tensor) -> Tensor:
+    return torch.maximum(lo.abs(), hi.abs())
+
+
+def _absdot(lam: Tensor, v: Tensor) -> Tensor:
+    """sum over the trailing dims of |lam| * v for lam (B, c, *S) and v (B, *S): (B, c)."""
+    B, c = lam.shape[:2]
+    return torch.bmm(lam.abs().reshape(B, c, -1), v.reshape(B, -1, 1))[..., 0]
 
 
 class _Input:
     """The network input as linear bounds in z, either sparse (ObservationBounds) or dense
-    (LinearBounds over the flattened input). Sparse inputs are fused with a leading Linear
-    layer: only the bounded features' columns of its weight are ever touched."""
+    (LinearBounds over the flattened input), optionally composed with `outer`. Sparse inputs
+    are fused with a leading Linear layer: only the bounded features' columns of its weight are
+    ever touched."""
 
-    def __init__(self, x, net: Network):
+    def __init__(self, x, net: Network, outer: LinearBounds | None = None):
         self.net = net
         if isinstance(x, ObservationBounds):
             self.sparse = x
-            self.box = x.bounds.box
+            inner = x.bounds.box
             if x.features != math.prod(net.input_shape):
                 raise ValueError(
                     f"crown: the observation has {x.features} features but the network expects "
@@ -357,17 +136,43 @@ class _Input:
                 )
         elif isinstance(x, LinearBounds):
             self.sparse = None
-            self.box = x.box
+            inner = x.box
             if math.prod(x.shape[1:]) != math.prod(net.input_shape):
                 raise ValueError(
                     f"crown: input bounds of shape {tuple(x.shape[1:])} for a network input of "
                     f"shape {net.input_shape}"
                 )
-            self._stack(x.reshape(x.shape[0], -1))
         else:
             raise TypeError(
                 f"crown: input must be ObservationBounds or LinearBounds, got {type(x).__name__}"
             )
+        self.inner = inner
+        self.outer = outer
+        if outer is not None:
+            if not isinstance(outer, LinearBounds) or tuple(outer.shape) != (
+                inner.batch,
+                inner.dim,
+            ):
+                got = tuple(outer.shape) if isinstance(outer, LinearBounds) else type(outer)
+                raise ValueError(
+                    f"crown: outer must be LinearBounds of shape ({inner.batch}, {inner.dim}) "
+                    f"(one per input box variable), got {got}"
+                )
+            mz = _mag(outer.box.lo, outer.box.hi)  # (B, d_z)
+            vz = torch.bmm(outer.lA.abs() + outer.uA.abs(), mz[..., None])[..., 0]
+            self.vout = vz + outer.lb.abs() + outer.ub.abs()  # (B, d_v)
+            self.box = outer.box
+        else:
+            self.box = inner
+        self._mz = torch.cat(
+            [
+                _mag(inner.lo, inner.hi),
+                torch.ones(inner.batch, 1, dtype=DTYPE, device=inner.device),
+            ],
+            1,
+        )  # magnitudes of [v, 1]
+        if self.sparse is None:
+            self._stack(x.reshape(x.shape[0], -1))
         self.fused = 0  # number of leading ops fused into the input
         if self.sparse is not None:
             k = 0
@@ -379,7 +184,7 @@ class _Input:
             else:
                 self._stack(x.dense())
 
-    def _fuse(self, pre: list[Op], op: LinearOp):
+    def _fuse(self, pre: list, op: LinearOp):
         """Fold leading flatten/identity/elementwise-affine ops into the first Linear, then keep
         only the bounded features' columns: W (s x + t) + b = (W diag s) x + (W t + b)."""
         x = self.sparse
@@ -401,9 +206,19 @@ class _Input:
         # (index F) zeroes a sink column, never a real feature
         base = torch.cat([x.base, torch.zeros_like(x.base[:, :1])], 1)
         base.scatter_(1, x.index, 0.0)
-        self.wb = base[:, :F_] @ W.t() + b  # (B, h)
+        base = base[:, :F_]
+        self.wb = base @ W.t() + b  # (B, h)
+        # what rounding can have moved the fused constants by: W s and t (a few roundings per
+        # entry), then F-term dot products
+        Wabs = op.W.abs() * s.abs()
+        self.wb_err = gamma(F_ + 2 * len(pre) + 4) * (
+            base.abs() @ Wabs.t() + op.W.abs() @ t.abs() + (0.0 if op.b is None else op.b.abs())
+        )
         self.xb = x.bounds  # LinearBounds (B, K)
         self._stack(self.xb)
+        mx = _mag(self.xb.lo, self.xb.hi)  # (B, K)
+        self.va = (self.Wa.abs() @ mx[..., None])[..., 0]  # (B, h): |Wa| |x|
+        self.h = op.W.shape[0]
 
     def _stack(self, xb: LinearBounds) -> None:
         """[A | b] of each side, (B, K, d + 1), so one product gives a bound's A and b, and
@@ -411,27 +226,77 @@ class _Input:
         self.low = torch.cat([xb.lA, xb.lb[..., None]], -1)
         self.up = torch.cat([xb.uA, xb.ub[..., None]], -1)
         self.interval = (xb.lo, xb.hi)
+        self.K = self.low.shape[1]
+        # |[A | b]| @ [|v|, 1] per feature (both sides), for the substitution's rounding bound
+        self.vin = torch.bmm(self.low.abs() + self.up.abs(), self._mz[..., None])[..., 0]
 
-    def substitute(self, lam: Tensor) -> tuple[Tensor, Tensor]:
-        """Lower bound of lam . x as (A (B, c, d), b (B, c)); lam is at the input of op
-        `self.fused` ((B, c, h) for a fused input, (B, c, *input_shape) otherwise)."""
+    def _first(self):
+        """The fused first layer's output as linear bounds in the box variables ("forward
+        mode"): [A | b] of its lower and upper bounds, (B, h, d + 1) each, and their rounding
+        bound (B, h). Computed once per call."""
+        if getattr(self, "_first_cache", None) is None:
+            Wp, Wn = self.Wa.clamp(min=0), self.Wa.clamp(max=0)
+            lo = Wp @ self.low + Wn @ self.up
+            hi = Wp @ self.up + Wn @ self.low
+            lo[..., -1] += self.wb
+            hi[..., -1] += self.wb
+            err = gamma(self.K + 2) * (self.Wa.abs() @ self.vin[..., None])[..., 0]
+            err = err + self.wb_err + 2 * _U * self.wb.abs()
+            vh = torch.bmm(lo.abs() + hi.abs(), self._mz[..., None])[..., 0]
+            self._first_cache = (lo, hi, err, vh)
+        return self._first_cache
+
+    def substitute(self, lam: Tensor, shallow: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+        """Lower bound of lam . x as (A (B, c, d), b (B, c), err (B, c)), valid as
+        A z + b - err; lam is at the input of op `self.fused` ((B, c, h) for a fused input,
+        (B, c, *input_shape) otherwise). `shallow` substitutes the first layer's own linear
+        bounds (by the signs of lam per neuron, not per input feature): looser, and far cheaper
+        for wide inputs."""
+        if self.fused and shallow:
+            lo, hi, e1, vh = self._first()
+            Ab = lam.clamp(min=0) @ lo + lam.clamp(max=0) @ hi
+            err = gamma(self.h + 2) * _absdot(lam, vh) + _absdot(lam, e1)
+            A, b = Ab[..., :-1], Ab[..., -1]
+            off = torch.zeros_like(b)
+            return self._outer_compose(A, b, err, off)
         if self.fused:
             lam_k = lam @ self.Wa  # (B, c, K)
             off = (lam * self.wb[:, None]).sum(-1)
+            err = gamma(self.h + 2) * _absdot(lam, self.va + self.wb.abs()) + _absdot(
+                lam, self.wb_err
+            )
         else:
             lam_k = lam.reshape(lam.shape[:2] + (-1,))
-            off = 0.0
+            off = torch.zeros(lam.shape[:2], dtype=DTYPE, device=lam.device)
+            err = torch.zeros_like(off)
         Ab = lam_k.clamp(min=0) @ self.low + lam_k.clamp(max=0) @ self.up  # (B, c, d + 1)
-        return Ab[..., :-1], Ab[..., -1] + off
+        err = err + gamma(self.K + 1) * _absdot(lam_k, self.vin)
+        A, b = Ab[..., :-1], Ab[..., -1] + off
+        return self._outer_compose(A, b, err, off)
+
+    def _outer_compose(self, A, b, err, off):
+        if self.outer is not None:
+            o = self.outer
+            Ap, An = A.clamp(min=0), A.clamp(max=0)
+            b = b + (Ap @ o.lb[..., None] + An @ o.ub[..., None])[..., 0]
+            A = Ap @ o.lA + An @ o.uA
+            err = err + gamma(o.shape[1] + 2) * _absdot(Ap - An, self.vout)
+        err = err + 4 * _U * (b.abs() + off.abs())
+        return A, b, err
 
     def intervals(self) -> tuple[Tensor, Tensor]:
-        """Concrete bounds of the input of op `self.fused`."""
+        """Concrete bounds of the input of op `self.fused`, rounded outward."""
         if self.fused:
-            c = 0.5 * (self.xb.lo + self.xb.hi)
-            r = 0.5 * (self.xb.hi - self.xb.lo)
+            c, r = _enclose(self.xb.lo, self.xb.hi)
             mid = (self.Wa @ c[..., None])[..., 0] + self.wb
             rad = (self.Wa.abs() @ r[..., None])[..., 0]
-            return mid - rad, mid + rad
+            pad = (
+                gamma(self.K + 3)
+                * ((self.Wa.abs() @ (c.abs() + r)[..., None])[..., 0] + self.wb.abs())
+                + self.wb_err
+                + 1e-300
+            )
+            return mid - rad - pad, mid + rad + pad
         lo, hi = self.interval
         shape = (lo.shape[0],) + self.net.input_shape
         return lo.reshape(shape), hi.reshape(shape)
@@ -442,12 +307,27 @@ def _concrete_lower(A: Tensor, b: Tensor, box) -> Tensor:
 
 
 class _Pass:
-    """State shared by the backward passes of one `crown` call."""
+    """State shared by the backward passes of one `crown` call: the pre-activation bounds, the
+    relaxation lines, and per op the magnitude bounds its rounding terms need."""
 
     def __init__(self, net: Network, inp: _Input):
         self.net, self.inp = net, inp
         self.pre: dict[int, tuple[Tensor, Tensor]] = {}  # op index -> bounds of its input
         self.lines: dict[int, tuple[Tensor, Tensor, Tensor, Tensor]] = {}
+        self.ivs: dict[int, tuple[Tensor, Tensor]] = {}  # op index -> interval of its input
+        self.vabs: dict[int, Tensor] = {}  # affine op -> |W| m + |b|, (B, *out_shape)
+        self.mag: dict[int, Tensor] = {}  # activation -> |input| bound, (B, n)
+        self.out: tuple[Tensor, Tensor] | None = None  # interval of the network's output
+
+    def record(self, j: int, lo: Tensor, hi: Tensor) -> None:
+        """The interval of op j's input, and the magnitude terms derived from it."""
+        op = self.net.ops[j]
+        self.ivs[j] = (lo, hi)
+        m = _mag(lo, hi)
+        if not op.affine:
+            self.mag[j] = m.reshape(m.shape[0], -1)
+        elif not op.exact:
+            self.vabs[j] = op.forward_abs(m) + op.bias_abs()
 
     def lines_of(self, j: int):
         if j not in self.lines:
@@ -455,28 +335,52 @@ class _Pass:
             self.lines[j] = self.net.ops[j].relaxation.lines(l, u)
         return self.lines[j]
 
-    def backward(self, k: int, C: Tensor, slopes: dict | None = None) -> tuple[Tensor, Tensor]:
-        """Lower bound of C . (output of op k) as an affine function of z. C is
-        (B, c, *out_shape of op k). `slopes` {j: (kl, ku)} overrides relaxation slopes."""
+    def back(self, k: int, C: Tensor, stop: int, slopes=None, pre=None):
+        """Walk C (B, c, *out_shape of op k) back to the input of op `stop`: returns (Lambda,
+        offset, rounding bound). `slopes` {j: (kl, ku)} overrides relaxation slopes, fitted on
+        `pre` {j: (l, u)} when given (alpha-CROWN)."""
         lam = C
         off = torch.zeros(C.shape[:2], dtype=DTYPE, device=C.device)
-        for j in range(k, self.inp.fused - 1, -1):
+        err = torch.zeros_like(off)
+        for j in range(k, stop - 1, -1):
             op = self.net.ops[j]
             if op.affine:
-                off = off + op.bias(lam)
+                if op.exact:
+                    lam = op.back(lam)
+                    continue
+                t = op.bias(lam)
+                err = err + gamma(op.terms) * _absdot(lam, self.vabs[j])
+                off = off + t
+                err = err + 2 * _U * off.abs()
                 lam = op.back(lam)
                 continue
             flat = lam.reshape(lam.shape[:2] + (-1,))
             if slopes is not None and j in slopes:
-                l, u = self.pre[j]
+                l, u = (pre or self.pre)[j]
                 kl, bl, ku, bu = op.relaxation.lines(l[:, None], u[:, None], slopes[j])
+            elif pre is not None and j in pre:
+                l, u = pre[j]
+                kl, bl, ku, bu = (t[:, None] for t in op.relaxation.lines(l, u))
             else:
                 kl, bl, ku, bu = (t[:, None] for t in self.lines_of(j))
             lp, ln = flat.clamp(min=0), flat.clamp(max=0)
-            off = off + (lp * bl).sum(-1) + (ln * bu).sum(-1)
-            lam = (lp * kl + ln * ku).reshape(lam.shape)
-        A, b = self.inp.substitute(lam)
-        return A, b + off
+            tl, tu = lp * bl, ln * bu
+            new = lp * kl + ln * ku
+            n = flat.shape[-1]
+            off = off + tl.sum(-1) + tu.sum(-1)
+            err = err + gamma(n + 2) * (tl.abs().sum(-1) + tu.abs().sum(-1))
+            err = err + _U * (new.abs() * self.mag[j][:, None]).sum(-1) + 2 * _U * off.abs()
+            lam = new.reshape(lam.shape)
+        return lam, off, err
+
+    def backward(self, k: int, C: Tensor, slopes: dict | None = None, pre=None, shallow=False):
+        """Lower bound of C . (output of op k) as an affine function (A, b) of z, with every
+        rounding loss already taken off b."""
+        lam, off, err = self.back(k, C, self.inp.fused, slopes, pre)
+        A, b, e = self.inp.substitute(lam, shallow)
+        b = b + off
+        total = (err + e) * (1.0 + 8 * _U) + 4 * _U * b.abs() + 1e-300
+        return A, b - total
 
 
 def ibp(net: Network, x) -> list[tuple[Tensor, Tensor]]:
@@ -493,12 +397,12 @@ def ibp(net: Network, x) -> list[tuple[Tensor, Tensor]]:
     return out
 
 
-def _crown_layer(p: _Pass, k: int, chunk: int) -> tuple[Tensor, Tensor]:
+def _crown_layer(p: _Pass, k: int, chunk: int, shallow=False) -> tuple[Tensor, Tensor]:
     """Concrete CROWN bounds of every neuron of op k's output, (B, *shape) each, computed
     `chunk` neurons (times two: lower and upper) per backward pass."""
     box = p.inp.box
     B = box.batch
-    shape = p.net.ops[k].out_shape
+    shape = p.net.ops[k].out_shape if k >= 0 else p.net.input_shape
     n = math.prod(shape)
     los, his = [], []
     for s in range(0, n, chunk):
@@ -506,15 +410,47 @@ def _crown_layer(p: _Pass, k: int, chunk: int) -> tuple[Tensor, Tensor]:
         eye = torch.zeros(e - s, n, dtype=DTYPE, device=box.device)
         eye[torch.arange(e - s), torch.arange(s, e)] = 1.0
         rows = torch.cat([eye, -eye]).reshape((2 * (e - s),) + shape)
-        A, b = p.backward(k, rows.expand((B,) + rows.shape))
+        A, b = p.backward(k, rows.expand((B,) + rows.shape), shallow=shallow)
         low = _concrete_lower(A, b, box)
         los.append(low[:, : e - s])
         his.append(-low[:, e - s :])
     return torch.cat(los, 1).reshape((B,) + shape), torch.cat(his, 1).reshape((B,) + shape)
 
 
+def _spec_interval(p: _Pass, rows: Tensor) -> Tensor:
+    """Lower bounds of rows . (network output) from intervals alone, with the rows folded into
+    the trailing affine layers first: Lambda is walked back to the input of the first of them
+    and bounded over that input's interval. (B, R)."""
+    ops = p.net.ops
+    last = len(ops) - 1
+    stop = last + 1
+    while stop - 1 >= p.inp.fused and ops[stop - 1].affine:
+        stop -= 1
+    if stop == last + 1:  # the network ends with an activation: its output interval
+        lo, hi = p.out
+        lam, off, err = rows, 0.0, 0.0
+    else:
+        lam, off, err = p.back(last, rows, stop)
+        lo, hi = p.ivs[stop] if stop in p.ivs else p.inp.intervals()
+    B, R = lam.shape[:2]
+    flat = lam.reshape(B, R, -1)
+    lo, hi = lo.reshape(B, -1, 1), hi.reshape(B, -1, 1)
+    v = torch.bmm(flat.clamp(min=0), lo)[..., 0] + torch.bmm(flat.clamp(max=0), hi)[..., 0]
+    n = flat.shape[-1]
+    v = v + off
+    pad = gamma(n + 3) * _absdot(lam, _mag(lo, hi)[..., 0]) + err + 4 * _U * v.abs() + 1e-300
+    if stop == last + 1:  # rows that pick one output (+-1 at one place) select it exactly
+        pick = (flat.abs().sum(-1) == 1) & ((flat != 0).sum(-1) == 1)
+        pad = torch.where(pick, 0.0, pad)
+    return v - pad
+
+
 def crown(
-    net: Network, x, C: Tensor | None = None, config: CrownConfig | None = None
+    net: Network,
+    x,
+    C: Tensor | None = None,
+    config: CrownConfig | None = None,
+    outer: LinearBounds | None = None,
 ) -> LinearBounds:
     """Bounds of `C @ net(x)` as LinearBounds (B, c) in the box variables.
 
@@ -524,20 +460,26 @@ def crown(
             `LinearBounds` of shape (B, *input_shape) or (B, prod(input_shape)).
         C: specification matrix (c, n_out) or (B, c, n_out); the identity by default. Rows
             such as e_i - e_j give bounds on logit differences directly.
-        config: `CrownConfig` (alpha-CROWN and memory options).
+        config: `CrownConfig` (alpha-CROWN, folding and memory options).
+        outer: LinearBounds (B, d) of the input box's d variables in other variables; the
+            result is then linear in those (over `outer.box`).
     """
     config = config or CrownConfig()
-    inp = _Input(x, net)
+    inp = _Input(x, net, outer)
     box = inp.box
     B = box.batch
     n_out = math.prod(net.output_shape)
     if C is None:
         C = torch.eye(n_out, dtype=DTYPE, device=box.device)
     C = torch.as_tensor(C, dtype=DTYPE, device=box.device)
+    given = tuple(C.shape)
     if C.ndim == 2:
         C = C.expand(B, -1, -1)
-    if C.shape[0] != B or C.shape[-1] != n_out:
-        raise ValueError(f"crown: C of shape {tuple(C.shape)} for {n_out} outputs and batch {B}")
+    if C.ndim != 3 or C.shape[0] != B or C.shape[-1] != n_out:
+        raise ValueError(
+            f"crown: C must be (c, {n_out}) or ({B}, c, {n_out}) for {n_out} outputs and batch "
+            f"{B}, got {given}"
+        )
     p = _Pass(net, inp)
     # Front to back: interval propagation, where each activation's input bounds are first
     # tightened by a CROWN pass started at that layer (so they are never looser than IBP).
@@ -545,65 +487,29 @@ def crown(
     for j in range(inp.fused, len(net.ops)):
         op = net.ops[j]
         if not op.affine:
-            if j > 0:
-                lo, hi = _crown_layer(p, j - 1, config.chunk)
-                cur = (torch.maximum(cur[0], lo), torch.minimum(cur[1], hi))
+            lo, hi = _crown_layer(p, j - 1, config.chunk, config.intermediate == "first")
+            cur = (torch.maximum(cur[0], lo), torch.minimum(cur[1], hi))
             p.pre[j] = (cur[0].reshape(B, -1), cur[1].reshape(B, -1))
+        p.record(j, *cur)
         cur = op.interval(*cur)
+    p.out = cur
     # the final pass on [C; -C]
     c = C.shape[1]
     rows = torch.cat([C, -C], 1).reshape((B, 2 * c) + net.output_shape)
     last = len(net.ops) - 1
     A, b = p.backward(last, rows)
-    if config.alpha:
-        A, b = _alpha(p, last, rows, A, b, config)
-    olo, ohi = cur[0].reshape(B, -1), cur[1].reshape(B, -1)
-    Cp, Cn = C.clamp(min=0), C.clamp(max=0)
-    ilo = (Cp @ olo[..., None] + Cn @ ohi[..., None])[..., 0]
-    ihi = (Cp @ ohi[..., None] + Cn @ olo[..., None])[..., 0]
+    if config.alpha != "off":
+        from certgym.policy.alpha import optimise
+
+        A, b = optimise(p, last, rows, A, b, config)
+    if config.fold:
+        iv = _spec_interval(p, rows)
+        ilo, ihi = iv[:, :c], -iv[:, c:]
+    else:  # C applied to the output's interval (before issue 17; kept for comparisons)
+        olo, ohi = cur[0].reshape(B, -1), cur[1].reshape(B, -1)
+        Cp, Cn = C.clamp(min=0), C.clamp(max=0)
+        ilo = (Cp @ olo[..., None] + Cn @ ohi[..., None])[..., 0]
+        ihi = (Cp @ ohi[..., None] + Cn @ olo[..., None])[..., 0]
+        pad = gamma(n_out + 2) * (C.abs() @ _mag(olo, ohi)[..., None])[..., 0] + 1e-300
+        ilo, ihi = ilo - pad, ihi + pad
     return LinearBounds(A[:, :c], b[:, :c], -A[:, c:], -b[:, c:], box, ilo, ihi)
-
-
-def _alpha(p: _Pass, last: int, rows: Tensor, A0: Tensor, b0: Tensor, config: CrownConfig):
-    """alpha-CROWN: Adam on every activation's line slopes (one pair per output row and
-    neuron) in the final pass, keeping per row the best sound bound seen."""
-    box = p.inp.box
-    acts = [j for j, op in enumerate(p.net.ops) if not op.affine and j >= p.inp.fused]
-    if not acts:
-        return A0, b0
-    R = rows.shape[1]
-    params, ranges = {}, {}
-    for j in acts:
-        kl, _, ku, _ = p.lines_of(j)
-        l, u = p.pre[j]
-        rel = p.net.ops[j].relaxation
-        d = [kl, ku]
-        if hasattr(rel, "df"):
-            d += [rel.df(l), rel.df(u), rel.df(0.5 * (l + u))]
-        lo_k = torch.stack(d).amin(0)[:, None].expand(-1, R, -1)
-        hi_k = torch.stack(d).amax(0)[:, None].expand(-1, R, -1)
-        ranges[j] = (lo_k, hi_k)
-        params[j] = (
-            kl[:, None].expand(-1, R, -1).clone().requires_grad_(True),
-            ku[:, None].expand(-1, R, -1).clone().requires_grad_(True),
-        )
-    opt = torch.optim.Adam([t for pair in params.values() for t in pair], lr=config.alpha_lr)
-    best_A, best_b = A0.clone(), b0.clone()
-    best_v = _concrete_lower(A0, b0, box)
-    for _ in range(config.alpha_steps):
-        opt.zero_grad()
-        A, b = p.backward(last, rows, slopes={j: params[j] for j in acts})
-        v = _concrete_lower(A, b, box)
-        if torch.isfinite(v).all():
-            better = v > best_v
-            best_A = torch.where(better[..., None], A.detach(), best_A)
-            best_b = torch.where(better, b.detach(), best_b)
-            best_v = torch.maximum(best_v, v.detach())
-            (-v.sum()).backward()
-            opt.step()
-        with torch.no_grad():
-            for j in acts:
-                lo_k, hi_k = ranges[j]
-                for t in params[j]:
-                    t.copy_(torch.minimum(torch.maximum(t, lo_k), hi_k))
-    return best_A, best_b

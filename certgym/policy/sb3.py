@@ -10,7 +10,7 @@ Holds
   `tiny` (one tanh layer of 16, for tests), and `policy_kwargs(preset, activation, center)`
   that turns one into SB3 `policy_kwargs`;
 - `extract_actor` (the module that computes exactly what `model.predict(obs,
-  deterministic=True)` computes, built from `certgym.policy.crown`'s `Affine` and `Clamp` so
+  deterministic=True)` computes, built from `certgym.policy.layers`' `Affine` and `Clamp` so
   CROWN takes it as is) and `action_kind` ("box" or "discrete");
 - `ship_model`: save a model with the critic and optimizer state zeroed, compressed.
 
@@ -34,7 +34,7 @@ from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor, NatureCNN
 from torch import nn
 
-from certgym.policy.crown import Affine, Clamp
+from certgym.policy.layers import Affine, Clamp
 
 
 class CenteredExtractor(BaseFeaturesExtractor):

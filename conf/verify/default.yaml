@@ -1,10 +1,16 @@
 # How the verifier works (see certgym.reach.ReachConfig).
-mode: tight              # tight (actions linear in the state) | paper (actions as intervals)
-partitions: 1            # cells the initial box is cut into
-partition: uniform       # uniform | refine (halve the cell with the widest result)
+mode: symbolic           # symbolic (cells linear in their initial states) | tight (boxes, actions linear in the state) | paper (boxes, actions as intervals)
+max_cells: 256           # the cell budget K per step; above it the cells whose hull grows least merge
+split_depth: 8           # cuts of a cell whose action is undecided, per step (0: no splitting)
+action_tol: 1.0e-3       # continuous actions: split cells whose action bound is wider than this
+partitions: 1            # cells the initial box is cut into (exactly this many)
+partition: uniform       # uniform | refine (halve the cell farthest from deciding the properties)
 observation_mode: state  # state | paper | joint | ibp (certgym.perception.observation_bounds)
-cells: 32                # grid-cell budget per entity for the pixel bounds, shared over its variables
-alpha_crown: false       # gradient-optimised relaxation slopes in the policy
+cells: 32                # pixel-bound grid budget per entity (not the reach set's cells)
+alpha: "off"             # off | final | full (alpha-CROWN on the final pass, or on every layer)
+alpha_steps: 30          # iterations of alpha-CROWN
 n_samples: 2000          # sampled closed-loop trajectories (corners first) for the soundness check
 float32_margin: 1.0e-4   # widening of the policy outputs for its float32 evaluation
+budget_s: null           # stop at the first step boundary after this many seconds
+batch_cells: 256         # cells per batched bound computation (memory)
 seed: 0

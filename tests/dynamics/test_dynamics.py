@@ -55,7 +55,7 @@ def test_step_matches_gymnasium(name):
         ours = system.step(torch.tensor(s[None], dtype=DTYPE), torch.tensor([u], dtype=DTYPE))[
             0
         ].numpy()
-        for k in system.wrapped:
+        for k in system.wrapped_index:
             ref[k] += 2 * math.pi * round((ours[k] - ref[k]) / (2 * math.pi))
         worst = max(worst, float(np.abs(ours - ref).max()))
     assert worst <= 1e-9, worst
@@ -78,7 +78,7 @@ def test_step_matches_gymnasium_along_trajectories(name):
             ours = system.step(ours, torch.tensor([u], dtype=DTYPE))
             ref = np.asarray(env.state, dtype=np.float64)
             got = ours[0].numpy().copy()
-            for k in system.wrapped:
+            for k in system.wrapped_index:
                 ref[k] += 2 * math.pi * round((got[k] - ref[k]) / (2 * math.pi))
             assert np.abs(got - ref).max() <= 1e-9
 

@@ -1,0 +1,11 @@
+"""The choices of certgym's string options, in one torch-free module.
+
+The apps check a configuration against these before anything heavy is imported, so a bad value
+is reported at once; the modules that implement each option import its tuple from here.
+"""
+
+OBSERVATION_MODES = ("state", "paper", "joint", "ibp")  # certgym.perception.observation_bounds
+REACH_MODES = ("symbolic", "tight", "paper")  # certgym.reach.ReachConfig.mode
+PARTITIONS = ("uniform", "refine")  # ReachConfig.partition
+ALPHA_MODES = ("off", "final", "full")  # ReachConfig.alpha
+WORKERS = ("none", "joblib", "ray")  # ReachConfig.workers

@@ -1,0 +1,131 @@
+"""alpha-CROWN: relaxation slopes chosen by gradient steps instead of by a fixed rule.
+
+Holds `optimise`, which `certgym.policy.crown.crown` calls when `CrownConfig.alpha` is "final"
+or "full". Offsets stay exact (the relaxation table computes them for any slope), so every
+iterate is a sound bound, and the best bound seen per output row is kept: never looser than
+CROWN.
+
+- "final": one pair of slopes (lower, upper line) per output row and neuron, in the final pass.
+- "full" (auto_LiRPA's optimised CROWN): also one pair per *pre-activation bound* and neuron of
+  every earlier layer, so the intermediate bounds that set each relaxation tighten too. Each
+  iterate recomputes every activation's input bounds with its own slopes (intersected with the
+  best bounds found so far, which are all sound), then the final pass on them; the gradient of
+  the summed final bound reaches every slope through those intermediate bounds.
+
+Slopes are kept within the range of the relaxation's derivatives on the initial input bounds
+(for ReLU: [0, 1]), Adam runs at most `alpha_steps` iterations and stops early once the bound
+has not improved by a relative 1e-4 for `patience` iterations.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from certgym.bounds import DTYPE, concrete
+
+
+def _lower(A: Tensor, b: Tensor, box) -> Tensor:
+    return concrete(A, b, box)[0]
+
+
+def _slope_range(p, j: int):
+    """The range of sensible slopes for activation j: its derivative over the input bounds
+    (and the slopes CROWN chose)."""
+    kl, _, ku, _ = p.lines_of(j)
+    l, u = p.pre[j]
+    rel = p.net.ops[j].relaxation
+    d = [kl, ku]
+    if hasattr(rel, "df"):
+        d += [rel.df(l), rel.df(u), rel.df(0.5 * l + 0.5 * u)]
+    d = torch.stack(d)
+    return d.amin(0), d.amax(0)
+
+
+def _params(p, acts: list[int], R: int):
+    """Slopes (kl, ku) per row and neuron for the given activations, from CROWN's, and their
+    clamping ranges: {j: ((kl, ku), (lo, hi))}, tensors (B, R, n_j)."""
+    out = {}
+    for j in acts:
+        kl, _, ku, _ = p.lines_of(j)
+        lo, hi = _slope_range(p, j)
+        out[j] = (
+            (
+                kl[:, None].expand(-1, R, -1).clone().requires_grad_(True),
+                ku[:, None].expand(-1, R, -1).clone().requires_grad_(True),
+            ),
+            (lo[:, None], hi[:, None]),
+        )
+    return out
+
+
+def _clamp_(params: dict) -> None:
+    with torch.no_grad():
+        for (kl, ku), (lo, hi) in params.values():
+            kl.copy_(torch.minimum(torch.maximum(kl, lo), hi))
+            ku.copy_(torch.minimum(torch.maximum(ku, lo), hi))
+
+
+def optimise(p, last: int, rows: Tensor, A0: Tensor, b0: Tensor, config):
+    """Optimised slopes for the final pass (and, for "full", every intermediate pass); returns
+    the best (A, b) per row."""
+    box = p.inp.box
+    ops = p.net.ops
+    acts = [j for j, op in enumerate(ops) if not op.affine and j >= p.inp.fused]
+    if not acts:
+        return A0, b0
+    R = rows.shape[1]
+    final = _params(p, acts, R)
+    inter: dict[int, dict] = {}  # start activation s -> params of the activations before it
+    rows_of: dict[int, Tensor] = {}
+    if config.alpha == "full":
+        B = box.batch
+        for s in acts:
+            before = [j for j in acts if j < s]
+            if not before:
+                continue
+            shape = ops[s - 1].out_shape if s >= 1 else p.net.input_shape
+            n = math.prod(shape)
+            eye = torch.eye(n, dtype=DTYPE, device=box.device)
+            rows_of[s] = torch.cat([eye, -eye]).reshape((2 * n,) + shape).expand((B, 2 * n) + shape)
+            inter[s] = _params(p, before, 2 * n)
+    tensors = [t for par in [final, *inter.values()] for pair, _ in par.values() for t in pair]
+    opt = torch.optim.Adam(tensors, lr=config.alpha_lr)
+    best_A, best_b = A0.clone(), b0.clone()
+    best_v = _lower(A0, b0, box)
+    best_pre = {j: (p.pre[j][0].clone(), p.pre[j][1].clone()) for j in acts}
+    ref, stale = float(best_v.sum()), 0
+    for _ in range(config.alpha_steps):
+        opt.zero_grad()
+        pre = dict(best_pre)
+        for s, par in inter.items():  # the starts in network order
+            n = rows_of[s].shape[1] // 2
+            A, b = p.backward(s - 1, rows_of[s], {j: par[j][0] for j in par}, pre)
+            low = _lower(A, b, box)
+            l = torch.maximum(low[:, :n].reshape(best_pre[s][0].shape), best_pre[s][0])
+            u = torch.minimum(-low[:, n:].reshape(best_pre[s][1].shape), best_pre[s][1])
+            pre[s] = (l, u)
+            best_pre[s] = (l.detach(), u.detach())
+        A, b = p.backward(last, rows, {j: final[j][0] for j in acts}, pre)
+        v = _lower(A, b, box)
+        if not bool(torch.isfinite(v).all()):
+            break
+        better = v > best_v
+        best_A = torch.where(better[..., None], A.detach(), best_A)
+        best_b = torch.where(better, b.detach(), best_b)
+        best_v = torch.maximum(best_v, v.detach())
+        (-v.sum()).backward()
+        opt.step()
+        _clamp_(final)
+        for par in inter.values():
+            _clamp_(par)
+        total = float(best_v.sum())
+        if total > ref + 1e-4 * max(abs(ref), 1.0):
+            ref, stale = total, 0
+        else:
+            stale += 1
+            if stale >= config.patience:
+                break
+    return best_A, best_b

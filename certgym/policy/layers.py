@@ -1,0 +1,349 @@
+"""The layers CROWN understands: a torch module flattened into `Op`s, in float64.
+
+Holds `Network` (a plain torch module as a list of supported layers), the layer registry
+(`LAYERS`: module type -> factory of an `Op`, extended with `register_layer`), the `Op`s
+themselves (affine ops map a backward coefficient matrix Lambda to Lambda W; activations carry
+a relaxation from `certgym.bounds.relax`), and two torch modules of certgym's own: `Clamp`
+(SB3's action clip, an activation with its own relaxation) and `Affine` (a constant elementwise
+`(x + pre_shift) * scale + shift`: image normalisation, `CenteredExtractor`; an exact affine
+layer). `certgym.policy.sb3.extract_actor` builds actors from them.
+
+Every op's interval propagation (`Op.interval`, the IBP half of CROWN's pre-activation bounds)
+is rounded outward: a d-term dot product computed in float64 is within gamma_d = d u / (1 - d u)
+(u = 2^-53) of its magnitude sum, whatever the summation order, so each interval is widened by
+gamma of the magnitudes involved.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from certgym.bounds import DTYPE
+from certgym.bounds.relax import PointSlope, Relaxation, clamp, get_relaxation, leaky_relu
+
+_U = 2.0**-53  # unit roundoff of float64
+
+
+def gamma(n: int) -> float:
+    """gamma_n = n u / (1 - n u): the relative error bound of an n-term float64 sum of products
+    (Higham, Accuracy and Stability of Numerical Algorithms, Lemma 3.1), for any order."""
+    return n * _U / (1.0 - n * _U)
+
+
+class Clamp(nn.Module):
+    """`clamp(x, low, high)` with constant (per-element) limits: SB3's action clip."""
+
+    def __init__(self, low, high):
+        super().__init__()
+        self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32).reshape(-1))
+        self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32).reshape(-1))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return torch.minimum(torch.maximum(x, self.low.to(x.dtype)), self.high.to(x.dtype))
+
+
+class Affine(nn.Module):
+    """`(x + pre_shift) * scale + shift` with constant (per-element) tensors: image
+    normalisation, or `CenteredExtractor`'s `(x - reference) * scale`, computed in the same
+    order so that the float32 module matches SB3's bit for bit."""
+
+    def __init__(self, scale=1.0, shift=0.0, pre_shift=0.0):
+        super().__init__()
+        self.register_buffer("scale", torch.as_tensor(scale, dtype=torch.float32))
+        self.register_buffer("shift", torch.as_tensor(shift, dtype=torch.float32))
+        self.register_buffer("pre_shift", torch.as_tensor(pre_shift, dtype=torch.float32))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return (x + self.pre_shift.to(x.dtype)) * self.scale.to(x.dtype) + self.shift.to(x.dtype)
+
+
+# ---------------------------------------------------------------------------------- layers
+
+
+class Op:
+    """One layer of a `Network`. Affine ops map Lambda backwards; activations have a
+    relaxation.
+
+    `exact` ops (reshapes) lose nothing to rounding; for the others `fan` is the number of
+    terms of one output's dot product (for the forward rounding pad) and `terms` an upper bound
+    on the number of terms of one entry of `back(lam)` and of `bias(lam)`.
+    """
+
+    affine = True
+    exact = False
+    relaxation: Relaxation | None = None
+
+    def __init__(self, in_shape: tuple[int, ...]):
+        self.in_shape = in_shape
+        self.out_shape = in_shape
+        self.fan = 1
+
+    @property
+    def terms(self) -> int:
+        return math.prod(self.out_shape) + 1
+
+    def forward(self, x: Tensor) -> Tensor:
+        raise NotImplementedError
+
+    def back(self, lam: Tensor) -> Tensor:
+        """Lambda (B, c, *out_shape) -> Lambda W (B, c, *in_shape)."""
+        raise NotImplementedError
+
+    def bias(self, lam: Tensor) -> Tensor:
+        """Lambda . b, shape (B, c)."""
+        return torch.zeros(lam.shape[:2], dtype=lam.dtype, device=lam.device)
+
+    def bias_abs(self) -> Tensor | float:
+        """|b|, broadcastable to the output (0 without a bias)."""
+        return 0.0
+
+    def interval(self, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor]:
+        """Interval propagation, rounded outward: centre c and radius r enclose [lo, hi] (r is
+        rounded up), and the image c' +- r' is widened by gamma_(fan + 3) of the magnitudes
+        |W| (|c| + r) + |b| that its dot products sum."""
+        c = 0.5 * lo + 0.5 * hi
+        r = torch.nextafter(torch.maximum(c - lo, hi - c), torch.tensor(math.inf, dtype=lo.dtype))
+        c2 = self.forward(c)
+        r2 = self.forward_abs(r)
+        if self.exact:
+            return c2 - r2, c2 + r2
+        pad = gamma(self.fan + 3) * (self.forward_abs(c.abs() + r) + self.bias_abs()) + 1e-300
+        return c2 - r2 - pad, c2 + r2 + pad
+
+    def forward_abs(self, r: Tensor) -> Tensor:
+        """|W| r (no bias)."""
+        raise NotImplementedError
+
+
+class LinearOp(Op):
+    def __init__(self, m: nn.Linear, in_shape):
+        super().__init__(in_shape)
+        if in_shape != (m.in_features,):
+            raise ValueError(f"Linear layer {m} receives an input of shape {in_shape}")
+        self.W = m.weight.detach().to(DTYPE)
+        self.b = None if m.bias is None else m.bias.detach().to(DTYPE)
+        self.out_shape = (m.out_features,)
+        self.fan = m.in_features + 1
+
+    def forward(self, x):
+        return F.linear(x, self.W, self.b)
+
+    def forward_abs(self, r):
+        return F.linear(r, self.W.abs())
+
+    def back(self, lam):
+        return lam @ self.W
+
+    def bias(self, lam):
+        return super().bias(lam) if self.b is None else lam @ self.b
+
+    def bias_abs(self):
+        return 0.0 if self.b is None else self.b.abs()
+
+
+class ConvOp(Op):
+    def __init__(self, m: nn.Conv2d, in_shape):
+        super().__init__(in_shape)
+        if len(in_shape) != 3 or in_shape[0] != m.in_channels:
+            raise ValueError(f"Conv2d layer {m} receives an input of shape {in_shape}")
+        if m.padding_mode != "zeros" or isinstance(m.padding, str):
+            raise ValueError(f"Unsupported Conv2d padding {m.padding!r}/{m.padding_mode!r} in {m}")
+        self.W = m.weight.detach().to(DTYPE)
+        self.b = None if m.bias is None else m.bias.detach().to(DTYPE)
+        self.kw = dict(stride=m.stride, padding=m.padding, dilation=m.dilation, groups=m.groups)
+        probe = F.conv2d(torch.zeros((1,) + in_shape, dtype=DTYPE), self.W, None, **self.kw)
+        self.out_shape = tuple(probe.shape[1:])
+        self.fan = m.in_channels // m.groups * math.prod(m.kernel_size) + 1
+        # output_padding so that conv_transpose2d returns exactly the input size
+        self.opad = tuple(
+            in_shape[1 + k]
+            - (
+                (self.out_shape[1 + k] - 1) * m.stride[k]
+                - 2 * m.padding[k]
+                + m.dilation[k] * (m.kernel_size[k] - 1)
+                + 1
+            )
+            for k in range(2)
+        )
+
+    def forward(self, x):
+        return F.conv2d(x, self.W, self.b, **self.kw)
+
+    def forward_abs(self, r):
+        return F.conv2d(r, self.W.abs(), None, **self.kw)
+
+    def back(self, lam):
+        B, c = lam.shape[:2]
+        out = F.conv_transpose2d(
+            lam.reshape((B * c,) + self.out_shape),
+            self.W,
+            None,
+            output_padding=self.opad,
+            **self.kw,
+        )
+        return out.reshape((B, c) + self.in_shape)
+
+    def bias(self, lam):
+        if self.b is None:
+            return super().bias(lam)
+        return (lam.sum((-2, -1)) * self.b).sum(-1)
+
+    def bias_abs(self):
+        return 0.0 if self.b is None else self.b.abs()[:, None, None]
+
+
+class FlattenOp(Op):
+    exact = True
+
+    def __init__(self, m: nn.Flatten, in_shape):
+        super().__init__(in_shape)
+        if m.start_dim != 1 or m.end_dim != -1:
+            raise ValueError(f"Only Flatten(start_dim=1, end_dim=-1) is supported, got {m}")
+        self.out_shape = (math.prod(in_shape),)
+
+    def forward(self, x):
+        return x.reshape(x.shape[0], -1)
+
+    def forward_abs(self, r):
+        return self.forward(r)
+
+    def back(self, lam):
+        return lam.reshape(lam.shape[:2] + self.in_shape)
+
+
+class IdentityOp(Op):
+    exact = True
+
+    def forward(self, x):
+        return x
+
+    def forward_abs(self, r):
+        return r
+
+    def back(self, lam):
+        return lam
+
+
+class AffineOp(Op):
+    def __init__(self, m: Affine, in_shape):
+        super().__init__(in_shape)
+        self.s = m.scale.detach().to(DTYPE)
+        # (x + p) s + t = x s + (p s + t); the product of two float32 numbers is exact in float64
+        self.t = m.pre_shift.detach().to(DTYPE) * self.s + m.shift.detach().to(DTYPE)
+
+    def forward(self, x):
+        return x * self.s + self.t
+
+    def forward_abs(self, r):
+        return r * self.s.abs()
+
+    def back(self, lam):
+        return lam * self.s
+
+    def bias(self, lam):
+        return (lam * self.t.expand(self.in_shape)).reshape(lam.shape[:2] + (-1,)).sum(-1)
+
+    def bias_abs(self):
+        return self.t.abs()
+
+
+class ActOp(Op):
+    affine = False
+
+    def __init__(self, relaxation: Relaxation, in_shape):
+        super().__init__(in_shape)
+        self.relaxation = relaxation
+
+    def forward(self, x):
+        return self.relaxation.f(x)
+
+    def interval(self, lo, hi):
+        return self.relaxation.image(lo, hi)  # sound and rounded outward by the relaxation
+
+
+class ClampOp(ActOp):
+    """A per-element clamp (the action clip): `clamp`'s relaxation with one (low, high) pair
+    per element, its kinks."""
+
+    def __init__(self, m: Clamp, in_shape):
+        low = m.low.detach().to(DTYPE).expand(in_shape).reshape(-1)
+        high = m.high.detach().to(DTYPE).expand(in_shape).reshape(-1)
+        rel = PointSlope(
+            "clamp",
+            lambda v: torch.minimum(torch.maximum(v, low), high),
+            lambda v: ((v > low) & (v < high)).to(v.dtype),
+            lambda k, l, u: [low.expand_as(k), high.expand_as(k)],
+            low,
+            high,
+        )
+        super().__init__(rel, in_shape)
+
+
+def _act(name):
+    return lambda m, shape: ActOp(get_relaxation(name), shape)
+
+
+# module type -> factory(module, input shape) -> Op
+LAYERS: dict[type, Callable[[nn.Module, tuple[int, ...]], Op]] = {
+    nn.Linear: LinearOp,
+    nn.Conv2d: ConvOp,
+    nn.Flatten: FlattenOp,
+    nn.Identity: lambda m, shape: IdentityOp(shape),
+    nn.Dropout: lambda m, shape: IdentityOp(shape),  # identity in eval mode
+    Affine: AffineOp,
+    nn.ReLU: _act("relu"),
+    nn.Tanh: _act("tanh"),
+    nn.Sigmoid: _act("sigmoid"),
+    nn.LeakyReLU: lambda m, shape: ActOp(leaky_relu(m.negative_slope), shape),
+    nn.Hardtanh: lambda m, shape: ActOp(clamp(m.min_val, m.max_val), shape),
+    Clamp: ClampOp,
+}
+
+
+def register_layer(module_type: type, factory: Callable[[nn.Module, tuple[int, ...]], Op]) -> None:
+    """Teach CROWN a new module type: `factory(module, input_shape)` returns an `Op`."""
+    LAYERS[module_type] = factory
+
+
+def _flatten_modules(module: nn.Module) -> list[nn.Module]:
+    if isinstance(module, nn.Sequential):
+        return [m for child in module for m in _flatten_modules(child)]
+    return [module]
+
+
+class Network:
+    """A torch module as a list of supported layers, in float64.
+
+    Args:
+        module: an `nn.Sequential` (nested ones are flattened) or a single supported layer.
+        input_shape: the shape of one input (without the batch dimension).
+    """
+
+    def __init__(self, module: nn.Module, input_shape: tuple[int, ...]):
+        self.input_shape = tuple(input_shape)
+        self.ops: list[Op] = []
+        shape = self.input_shape
+        for m in _flatten_modules(module):
+            factory = LAYERS.get(type(m))
+            if factory is None:
+                raise ValueError(
+                    f"Unsupported layer for CROWN: {m!r} ({type(m).__name__}); add it with "
+                    "certgym.policy.register_layer(module_type, factory)"
+                )
+            op = factory(m, shape)
+            self.ops.append(op)
+            shape = op.out_shape
+        self.output_shape = shape
+
+    def forward(self, x: Tensor) -> Tensor:
+        x = x.to(DTYPE)
+        for op in self.ops:
+            x = op.forward(x)
+        return x
+
+    __call__ = forward

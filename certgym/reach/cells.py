@@ -1,0 +1,386 @@
+"""Reach sets as unions of cells: the cells, and how they are cut, wrapped, clipped and merged.
+
+Holds `Cells` (a batch of cells of one step), `partition_box` (an exact number of equal cells
+of a box), `edges` (the cut points of an interval, from one monotone formula), `bisect`,
+`wrap_angles` (periodic angles as arcs), `clip` (intersection with limits or an enveloping
+box), `merge` (down to a cell budget), and the arc helpers `arc_hull` and `arc_frame` that
+reports and checks use.
+
+A cell is a set of states bounded by linear functions of the cell's own *root* variables z,
+which range over a box:
+
+    lA z + lb  <=  x  <=  uA z + ub     for some z in [root_lo, root_hi],   and lo <= x <= hi.
+
+A *box cell* has the identity map (root = [lo, hi]); in the `tight` and `paper` modes every
+cell is re-rooted to a box cell after each step. In the `symbolic` mode the root variables stay
+the initial states of the cell's trajectories (the paper's one-shot multi-step bounds): the
+linear functions are composed step after step, and only their concretisation `[lo, hi]` feeds
+the pixel-bound grid and the reports. Merged cells become box cells.
+
+Angles that the environment wraps are kept as arcs: `lo` in [-pi, pi) and `hi - lo` below 2 pi
+(the angle lies in [lo, hi] modulo 2 pi; `hi` may pass pi), or the whole circle [-pi, pi].
+Images and dynamics are 2 pi-periodic in them, so shifting a cell by a multiple of 2 pi loses
+nothing.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from certgym.bounds import DTYPE, Box, concrete
+
+TWO_PI = 2.0 * math.pi
+PI_UP = math.nextafter(math.pi, math.inf)  # above the real pi (math.pi lies below it)
+_EPS = 2.0**-52
+
+
+@dataclass
+class Cells:
+    """A batch of B cells over n_x state variables (see the module docstring).
+
+    root_lo, root_hi: (B, n) root boxes; lA, uA: (B, n_x, n); lb, ub, lo, hi: (B, n_x);
+    w_lo, w_hi: (B, n_w), the nuisance box of the current step (a step may split it);
+    leaf: (B,) the initial partition cell each cell descends from.
+    """
+
+    root_lo: Tensor
+    root_hi: Tensor
+    lA: Tensor
+    lb: Tensor
+    uA: Tensor
+    ub: Tensor
+    lo: Tensor
+    hi: Tensor
+    w_lo: Tensor
+    w_hi: Tensor
+    leaf: Tensor
+
+    @classmethod
+    def boxes(cls, lo: Tensor, hi: Tensor, w_lo: Tensor, w_hi: Tensor, leaf: Tensor) -> Cells:
+        """Box cells: the identity map over [lo, hi]."""
+        B, n = lo.shape
+        eye = torch.eye(n, dtype=DTYPE).expand(B, n, n).clone()
+        zero = torch.zeros(B, n, dtype=DTYPE)
+        return cls(
+            lo.clone(),
+            hi.clone(),
+            eye,
+            zero,
+            eye.clone(),
+            zero.clone(),
+            lo.clone(),
+            hi.clone(),
+            w_lo.clone(),
+            w_hi.clone(),
+            leaf.clone(),
+        )
+
+    @property
+    def batch(self) -> int:
+        return self.lo.shape[0]
+
+    def __getitem__(self, key) -> Cells:
+        return Cells(**{f.name: getattr(self, f.name)[key] for f in fields(self)})
+
+    @staticmethod
+    def cat(items: list[Cells]) -> Cells:
+        items = [c for c in items if c.batch]
+        return Cells(
+            **{f.name: torch.cat([getattr(c, f.name) for c in items]) for f in fields(Cells)}
+        )
+
+    def reroot(self) -> Cells:
+        """The same cells as box cells over their concrete boxes."""
+        return Cells.boxes(self.lo, self.hi, self.w_lo, self.w_hi, self.leaf)
+
+    def with_box(self, lo: Tensor, hi: Tensor) -> Cells:
+        c = Cells(**{f.name: getattr(self, f.name) for f in fields(self)})
+        c.lo, c.hi = lo, hi
+        return c
+
+    def variables_box(self) -> Box:
+        """The box of the step's variables: the root variables, then the nuisance."""
+        return Box(torch.cat([self.root_lo, self.w_lo], 1), torch.cat([self.root_hi, self.w_hi], 1))
+
+    def state_box(self, names=None) -> Box:
+        """The concrete state box, then the nuisance: what the pixel bounds are gridded over."""
+        return Box(torch.cat([self.lo, self.w_lo], 1), torch.cat([self.hi, self.w_hi], 1), names)
+
+
+# ------------------------------------------------------------------------------ cutting
+
+
+def edges(lo: float, hi: float, n: int) -> np.ndarray:
+    """n + 1 cut points of [lo, hi]: exactly lo first and hi last, `lo + (hi - lo) k / n`
+    between (monotone in k, so neighbouring cells share their end points and cover [lo, hi])."""
+    k = np.arange(n + 1, dtype=np.float64)
+    e = lo + (hi - lo) * (k / n)
+    e[0], e[-1] = lo, hi
+    return np.minimum(np.maximum.accumulate(e), hi)
+
+
+def _factor_counts(widths: np.ndarray, k: int) -> list[int]:
+    """Cells per variable with product exactly k: k's prime factors, largest first, each to the
+    live variable whose cells are then widest."""
+    counts = [1] * len(widths)
+    live = [j for j in range(len(widths)) if widths[j] > 0]
+    factors, m, p = [], k, 2
+    while m > 1:
+        while m % p == 0:
+            factors.append(p)
+            m //= p
+        p += 1
+    for f in sorted(factors, reverse=True):
+        j = max(live, key=lambda i: (widths[i] / counts[i], -i))
+        counts[j] *= f
+    return counts
+
+
+def partition_box(lo: np.ndarray, hi: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Cut a box into exactly k equal cells over its non-degenerate variables. Returns (k, n)
+    lower and upper corners; a ValueError says why when k cells are impossible."""
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise ValueError(f"partition_box: the number of cells must be an integer >= 1, got {k!r}")
+    widths = hi - lo
+    if k > 1 and not (widths > 0).any():
+        raise ValueError(
+            f"partition_box: cannot cut a box of zero width in every variable into {k} cells"
+        )
+    counts = _factor_counts(widths, int(k)) if k > 1 else [1] * len(lo)
+    axes = [edges(lo[j], hi[j], counts[j]) for j in range(len(lo))]
+    grids = np.meshgrid(*[np.arange(c) for c in counts], indexing="ij")
+    idx = np.stack([g.reshape(-1) for g in grids], 1)
+    clo = np.stack([axes[j][idx[:, j]] for j in range(len(lo))], 1)
+    chi = np.stack([axes[j][idx[:, j] + 1] for j in range(len(lo))], 1)
+    return clo, chi
+
+
+def bisect(cells: Cells, dim: Tensor) -> Cells:
+    """Halve each cell along its variable `dim` (B,): an index into the root variables, then
+    the nuisance. Returns 2B cells: every first half, then every second half."""
+    n = cells.root_lo.shape[1]
+    B = cells.batch
+    rows = torch.arange(B)
+    halves = []
+    for first in (True, False):
+        c = Cells(**{f.name: getattr(cells, f.name).clone() for f in fields(cells)})
+        on_root = dim < n
+        r, j = rows[on_root], dim[on_root]
+        if len(r):
+            a, b = c.root_lo[r, j], c.root_hi[r, j]
+            mid = torch.clamp(0.5 * a + 0.5 * b, a, b)  # no overflow; inside [a, b]
+            if first:
+                c.root_hi[r, j] = mid
+            else:
+                c.root_lo[r, j] = mid
+        r, j = rows[~on_root], dim[~on_root] - n
+        if len(r):
+            a, b = c.w_lo[r, j], c.w_hi[r, j]
+            mid = torch.clamp(0.5 * a + 0.5 * b, a, b)
+            if first:
+                c.w_hi[r, j] = mid
+            else:
+                c.w_lo[r, j] = mid
+        halves.append(c)
+    out = Cells.cat(halves)
+    # each half's state box: the linear functions concretised over the half's root, inside the
+    # parent's box
+    box = Box(out.root_lo, out.root_hi)
+    lo, _ = concrete(out.lA, out.lb, box)
+    _, hi = concrete(out.uA, out.ub, box)
+    out.lo = torch.maximum(out.lo, lo)
+    out.hi = torch.minimum(out.hi, hi)
+    return out
+
+
+# ------------------------------------------------------------------------------ angles
+
+
+def _shift_pad(v: Tensor, n: Tensor) -> Tensor:
+    """A sound pad for `v - 2 pi n` computed in float64: the rounding of the product and the
+    difference, and the gap between 2 * math.pi and the real 2 pi (under 2.5e-16 per turn)."""
+    return 4.0 * _EPS * (v.abs() + TWO_PI * n.abs()) + 2.5e-16 * n.abs() + 1e-300
+
+
+def wrap_angles(cells: Cells, dims: tuple[int, ...]) -> Cells:
+    """Angles as arcs: each wrapped variable is shifted by a multiple of 2 pi so that its lower
+    end lies in [-pi, pi); an arc of 2 pi or more becomes the whole circle [-pi, pi]."""
+    if not dims or not cells.batch:
+        return cells
+    c = Cells(**{f.name: getattr(cells, f.name).clone() for f in fields(cells)})
+    for k in dims:
+        lo, hi = c.lo[:, k], c.hi[:, k]
+        full = (hi - lo) >= TWO_PI
+        n = torch.floor((lo + math.pi) / TWO_PI)
+        n = torch.where(full, torch.zeros_like(n), n)
+        s = TWO_PI * n
+        pad_l, pad_u = _shift_pad(lo, n), _shift_pad(hi, n)
+        c.lo[:, k] = torch.where(full, -PI_UP, lo - s - pad_l)
+        c.hi[:, k] = torch.where(full, PI_UP, hi - s + pad_u)
+        pb_l, pb_u = _shift_pad(c.lb[:, k], n), _shift_pad(c.ub[:, k], n)
+        c.lb[:, k] = torch.where(full, -PI_UP, c.lb[:, k] - s - pb_l)
+        c.ub[:, k] = torch.where(full, PI_UP, c.ub[:, k] - s + pb_u)
+        c.lA[:, k] = torch.where(full[:, None], 0.0, c.lA[:, k])
+        c.uA[:, k] = torch.where(full[:, None], 0.0, c.uA[:, k])
+        # the shift can leave lo just below -pi by its pad: still a valid arc start
+    return c
+
+
+def _arc_meet(a, b, c, d):
+    """Hull of the intersection of arcs [a, b] and [c, d] (tensors); where they miss, [a, b]
+    (the cell is then unreachable, and keeping it is merely conservative)."""
+    full = (d - c) >= TWO_PI
+    lo = torch.full_like(a, math.inf)
+    hi = torch.full_like(a, -math.inf)
+    pad = 8.0 * _EPS * (c.abs() + d.abs() + TWO_PI) + 1e-15
+    for s in (-TWO_PI, 0.0, TWO_PI):
+        pl, pu = torch.maximum(a, c + s - pad), torch.minimum(b, d + s + pad)
+        ok = pl <= pu
+        lo = torch.where(ok, torch.minimum(lo, pl), lo)
+        hi = torch.where(ok, torch.maximum(hi, pu), hi)
+    keep = full | ~torch.isfinite(lo)
+    return torch.where(keep, a, lo), torch.where(keep, b, hi)
+
+
+def clip(cells: Cells, lo: Tensor, hi: Tensor, wrapped: tuple[int, ...] = ()) -> Cells:
+    """Intersect every cell's box with [lo, hi] (n_x,) or (B, n_x) (the state's limits, or an
+    enveloping box known to hold every reachable state); wrapped variables meet as arcs.
+    A variable whose intersection is empty is left as it was (that cell is unreachable)."""
+    lo = lo.expand_as(cells.lo)
+    hi = hi.expand_as(cells.hi)
+    nlo = torch.maximum(cells.lo, lo)
+    nhi = torch.minimum(cells.hi, hi)
+    empty = nlo > nhi
+    nlo = torch.where(empty, cells.lo, nlo)
+    nhi = torch.where(empty, cells.hi, nhi)
+    for k in wrapped:
+        nlo[:, k], nhi[:, k] = _arc_meet(cells.lo[:, k], cells.hi[:, k], lo[:, k], hi[:, k])
+    return cells.with_box(nlo, nhi)
+
+
+def arc_hull(lo: np.ndarray, hi: np.ndarray) -> tuple[float, float]:
+    """The smallest arc covering arcs [lo_i, hi_i] (each with lo in [-pi, pi) or the whole
+    circle), as (start in [-pi, pi), end); the whole circle is (-pi, pi)."""
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    if (hi - lo >= TWO_PI).any():
+        return -PI_UP, PI_UP
+    order = np.argsort(lo)
+    merged: list[list[float]] = []
+    for a, b in zip(lo[order], hi[order], strict=True):
+        if merged and a <= merged[-1][1]:
+            merged[-1][1] = max(merged[-1][1], b)
+        else:
+            merged.append([a, b])
+    # gaps between consecutive arcs, and the one across the circle's seam
+    gaps = [merged[i + 1][0] - merged[i][1] for i in range(len(merged) - 1)]
+    seam = merged[0][0] + TWO_PI - merged[-1][1]
+    if seam <= 0 and not gaps:
+        return -PI_UP, PI_UP
+    best = int(np.argmax(gaps)) if gaps else -1
+    if not gaps or seam >= gaps[best]:
+        if seam <= 0:
+            return -PI_UP, PI_UP
+        return float(merged[0][0]), float(merged[-1][1])
+    if gaps[best] <= 0:
+        return -PI_UP, PI_UP
+    start, end = merged[best + 1][0], merged[best][1] + TWO_PI
+    if end - start >= TWO_PI:
+        return -PI_UP, PI_UP
+    return float(start), float(end)
+
+
+def arc_frame(values: np.ndarray, lo: np.ndarray | float) -> np.ndarray:
+    """Angles shifted by multiples of 2 pi into [lo, lo + 2 pi): the frame in which an arc
+    starting at lo is an ordinary interval."""
+    return lo + np.mod(values - lo, TWO_PI)
+
+
+# ------------------------------------------------------------------------------ merging
+
+
+def _hull_pair(alo, ahi, blo, bhi, wrapped):
+    """Box hull of cell pairs (arcs for wrapped variables): (P, n_x) each."""
+    lo, hi = torch.minimum(alo, blo), torch.maximum(ahi, bhi)
+    for k in wrapped:
+        best_lo, best_hi = lo[:, k], hi[:, k]
+        for s in (-TWO_PI, TWO_PI):
+            l2 = torch.minimum(alo[:, k], blo[:, k] + s)
+            h2 = torch.maximum(ahi[:, k], bhi[:, k] + s)
+            better = (h2 - l2) < (best_hi - best_lo)
+            best_lo = torch.where(better, l2, best_lo)
+            best_hi = torch.where(better, h2, best_hi)
+        full = (best_hi - best_lo) >= TWO_PI
+        # back into the arc convention (lo in [-pi, pi)); a shift by 2 pi is padded as above
+        n = torch.floor((best_lo + math.pi) / TWO_PI)
+        lo[:, k] = torch.where(full, -PI_UP, best_lo - TWO_PI * n - _shift_pad(best_lo, n))
+        hi[:, k] = torch.where(full, PI_UP, best_hi - TWO_PI * n + _shift_pad(best_hi, n))
+    return lo, hi
+
+
+def merge(cells: Cells, budget: int, wrapped: tuple[int, ...] = ()) -> tuple[Cells, int]:
+    """Merge cells until at most `budget` remain: in rounds, the pairs (of one initial leaf)
+    whose hull grows least, each merged pair becoming a box cell over the hull. Growth is the
+    hull's size minus the larger part's, size being the sum of widths scaled by the step's
+    spread per variable. Returns the cells and the number of merges."""
+    merges = 0
+    while cells.batch > budget:
+        B = cells.batch
+        need = B - budget
+        lo, hi = cells.lo, cells.hi
+        scale = (hi.amax(0) - lo.amin(0)).clamp(min=1e-300)
+        for k in wrapped:
+            scale[k] = min(float(scale[k]), TWO_PI)
+        size = ((hi - lo) / scale).sum(1)
+        # pairwise growth (B, B), chunked over rows to bound memory
+        cost = torch.empty(B, B, dtype=DTYPE)
+        for s in range(0, B, 512):
+            e = min(B, s + 512)
+            a_lo, a_hi = lo[s:e, None].expand(-1, B, -1), hi[s:e, None].expand(-1, B, -1)
+            b_lo, b_hi = lo[None].expand(e - s, -1, -1), hi[None].expand(e - s, -1, -1)
+            h_lo, h_hi = _hull_pair(
+                a_lo.reshape(-1, lo.shape[1]),
+                a_hi.reshape(-1, lo.shape[1]),
+                b_lo.reshape(-1, lo.shape[1]),
+                b_hi.reshape(-1, lo.shape[1]),
+                wrapped,
+            )
+            hs = ((h_hi - h_lo) / scale).sum(1).view(e - s, B)
+            cost[s:e] = hs - torch.maximum(size[s:e, None], size[None])
+        other_leaf = cells.leaf[:, None] != cells.leaf[None]
+        cost.masked_fill_(other_leaf, math.inf)
+        cost.fill_diagonal_(math.inf)
+        best = cost.argmin(1)
+        best_cost = cost.gather(1, best[:, None])[:, 0]
+        i = torch.arange(B)
+        mutual = (best[best] == i) & (i < best) & torch.isfinite(best_cost)
+        pairs = i[mutual]
+        if not len(pairs):
+            flat = int(cost.argmin())
+            if not math.isfinite(float(cost.view(-1)[flat])):
+                break  # every remaining cell is alone in its leaf
+            pairs = torch.tensor([min(flat // B, flat % B)])
+            partner = torch.tensor([max(flat // B, flat % B)])
+        else:
+            order = torch.argsort(best_cost[pairs])[:need]
+            pairs = pairs[order]
+            partner = best[pairs]
+        h_lo, h_hi = _hull_pair(lo[pairs], hi[pairs], lo[partner], hi[partner], wrapped)
+        merged = Cells.boxes(
+            h_lo,
+            h_hi,
+            torch.minimum(cells.w_lo[pairs], cells.w_lo[partner]),
+            torch.maximum(cells.w_hi[pairs], cells.w_hi[partner]),
+            cells.leaf[pairs],
+        )
+        keep = torch.ones(B, dtype=torch.bool)
+        keep[pairs] = False
+        keep[partner] = False
+        cells = Cells.cat([cells[keep], merged])
+        merges += len(pairs)
+    return cells, merges

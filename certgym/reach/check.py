@@ -1,0 +1,165 @@
+"""The sampled check of a reach run: the real closed loop, escapes, slackness and properties.
+
+Holds `simulate` (roll sampled initial states through the real closed loop: the wrapper's own
+renderer, the deployed policy, and the environment's own `step`, set to each state through the
+`System`), `initial_samples` (the box's corners, then uniform points), `escapes` (trajectories
+that leave every cell of some step), `slackness` (the paper's Eq. slack and the width ratio)
+and `properties` (verified, violated with a counterexample, or unknown, with the step at which
+the boxes left the property).
+
+Samples are in the environment's own coordinates (Acrobot-v1's angles wrapped into [-pi, pi]).
+Reach boxes of wrapped angles are arcs; to compare, a sampled angle is shifted into the frame
+[lo, lo + 2 pi) of the arc it is compared with (`certgym.reach.cells.arc_frame`).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+
+from certgym.reach.cells import arc_frame
+
+# Gymnasium's float64 step and the real-valued model the bounds hold for differ by rounding;
+# a sampled state counts as inside a box within this absolute tolerance.
+CHECK_TOL = 1e-9
+
+
+def initial_samples(lo: np.ndarray, hi: np.ndarray, n: int, rng) -> np.ndarray:
+    """The distinct corners of the box first, then uniform points; n in all (at least the
+    corners)."""
+    d = lo.shape[0]
+    live = [j for j in range(d) if hi[j] > lo[j]]
+    corners = []
+    for bits in range(2 ** len(live)):
+        c = lo.copy()
+        for k, j in enumerate(live):
+            if bits >> k & 1:
+                c[j] = hi[j]
+        corners.append(c)
+    corners = np.array(corners)
+    rest = max(n - len(corners), 0)
+    return np.concatenate([corners, lo + rng.random((rest, d)) * (hi - lo)])[: max(n, len(corners))]
+
+
+def _live_env(wrapper):
+    """A private copy of the wrapper's inner environment to step from set states (so the
+    caller's environment keeps its own state)."""
+    inner = wrapper.unwrapped
+    try:
+        env = copy.deepcopy(inner)
+    except Exception:  # noqa: BLE001 (an env that cannot be copied is stepped as it is)
+        env = inner
+    if getattr(env, "np_random", None) is None or getattr(env, "state", None) is None:
+        try:
+            env.reset(seed=0)
+        except Exception:  # noqa: BLE001
+            pass
+    return env
+
+
+def simulate(pol, system, wrapper, x0: np.ndarray, horizon: int, rng: np.random.Generator):
+    """Roll states x0 (N, n_x) through the real closed loop: the wrapper's renderer (with fresh
+    nuisance draws at every step), the policy (`Deployed.act`, SB3's predict), and the
+    environment's own `step`, set to each state with `system.set_state` and read with
+    `system.get_state`. Returns the states (T + 1, N, n_x) in the environment's coordinates."""
+    env = _live_env(wrapper)
+    scene = wrapper.scene
+    N = x0.shape[0]
+    nuis_lo = np.array([scene.nuisance[k][0] for k in scene.nuisance_names])
+    nuis_hi = np.array([scene.nuisance[k][1] for k in scene.nuisance_names])
+    xs = [x0.astype(np.float64)]
+    discrete = system.action == "discrete"
+    for _ in range(horizon):
+        x = xs[-1]
+        nuis = None
+        if scene.nuisance_names:
+            nuis = nuis_lo + rng.random((N, nuis_lo.size)) * (nuis_hi - nuis_lo)
+        actions = pol.act(wrapper.observe(x, nuis))
+        nxt = np.empty_like(x)
+        for i in range(N):
+            system.set_state(env, x[i])
+            env.step(int(actions[i]) if discrete else actions[i])
+            nxt[i] = system.get_state(env)
+        xs.append(nxt)
+    return np.stack(xs)
+
+
+def _in_frames(samples: np.ndarray, boxes: np.ndarray, wrapped) -> np.ndarray:
+    """samples (T + 1, N, n_x) with wrapped angles moved into each step's arc frame
+    [lo - CHECK_TOL, lo - CHECK_TOL + 2 pi)."""
+    s = samples.copy()
+    for k in wrapped:
+        s[:, :, k] = arc_frame(s[:, :, k], boxes[:, None, k, 0] - CHECK_TOL)
+    return s
+
+
+def escapes(cell_boxes: list, samples: np.ndarray, wrapped, chunk: int = 2048) -> np.ndarray:
+    """Which sampled trajectories leave every cell of some step: (N,) booleans. A state is in a
+    cell when each variable lies in the cell's interval (for wrapped angles: the angle, or it
+    plus or minus 2 pi), within CHECK_TOL."""
+    T1, N, n = samples.shape
+    bad = np.zeros(N, dtype=bool)
+    two_pi = 2 * np.pi
+    for t in range(T1):
+        b = torch.as_tensor(np.asarray(cell_boxes[t]))  # (K, n, 2)
+        lo, hi = b[None, :, :, 0] - CHECK_TOL, b[None, :, :, 1] + CHECK_TOL
+        for s in range(0, N, chunk):
+            x = torch.as_tensor(samples[t, s : s + chunk])[:, None, :]  # (M, 1, n)
+            ok = (x >= lo) & (x <= hi)  # (M, K, n)
+            for k in wrapped:
+                xk = x[..., k]
+                for shift in (two_pi, -two_pi):
+                    ok[..., k] |= (xk + shift >= lo[..., k]) & (xk + shift <= hi[..., k])
+            bad[s : s + chunk] |= ~ok.all(-1).any(1).numpy()
+    return bad
+
+
+def slackness(boxes: np.ndarray, samples: np.ndarray, wrapped=()) -> tuple[list, list, list]:
+    """The paper's Eq. slack per step, and the width ratio per step and variable.
+
+    boxes (T + 1, n_x, 2), samples (T + 1, N, n_x). Upper slackness at step t is
+    sum_k min_samples (hi[t, k] - x[t, k]); lower likewise with x - lo. The width ratio is the
+    box's width over the samples' range (None where the samples do not spread). Wrapped
+    angles are compared in their arc's frame.
+    """
+    samples = _in_frames(samples, boxes, wrapped)
+    upper, lower, ratio = [], [], []
+    for t in range(boxes.shape[0]):
+        upper.append(float(np.sum(np.min(boxes[t, :, 1][None] - samples[t], axis=0))))
+        lower.append(float(np.sum(np.min(samples[t] - boxes[t, :, 0][None], axis=0))))
+        spread = samples[t].max(0) - samples[t].min(0)
+        width = boxes[t, :, 1] - boxes[t, :, 0]
+        ratio.append([float(w / r) if r > 0 else None for w, r in zip(width, spread, strict=True)])
+    return upper, lower, ratio
+
+
+def properties(props: dict, names, boxes: np.ndarray, samples: np.ndarray, x0: np.ndarray) -> list:
+    """Each property {name: (lo, hi)} over steps 0..t: "verified" (every step's box inside),
+    "violated" (a sampled trajectory leaves it; with the counterexample) or "unknown" (the
+    box leaves it at step `lost_at`, and no sample does). Samples are in the environment's
+    coordinates, boxes of wrapped angles are arcs: an arc passing pi is not inside [lo, hi]
+    for any hi <= pi, as it should not be."""
+    out = []
+    for name, (lo, hi) in props.items():
+        k = names.index(name)
+        inside = (boxes[:, k, 0] >= lo) & (boxes[:, k, 1] <= hi)
+        bad = (samples[:, :, k] < lo) | (samples[:, :, k] > hi)
+        rec = {"variable": name, "bounds": [float(lo), float(hi)]}
+        if bool(inside.all()):
+            rec["status"] = "verified"
+        elif bad.any():
+            t, i = map(int, np.argwhere(bad)[0])
+            rec["status"] = "violated"
+            rec["counterexample"] = {
+                "initial_state": x0[i].tolist(),
+                "step": t,
+                "value": float(samples[t, i, k]),
+            }
+        else:
+            rec["status"] = "unknown"
+        if not bool(inside.all()):
+            rec["lost_at"] = int(np.argmin(inside))
+        out.append(rec)
+    return out

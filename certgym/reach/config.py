@@ -1,0 +1,126 @@
+"""`ReachConfig`: the options of the reach loop, validated when built.
+
+This module imports neither torch nor the rest of certgym (only `certgym.options`), so the apps
+can check a configuration, and report a bad value in one line, before any heavy import.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+from certgym.options import ALPHA_MODES, OBSERVATION_MODES, PARTITIONS, REACH_MODES, WORKERS
+
+
+@dataclass
+class ReachConfig:
+    """Options of `certgym.reach.reach`.
+
+    How a step's reachable set is represented and propagated:
+        mode: "symbolic" (each cell's state stays linear in that cell's initial variables across
+            steps, and is concretised to a box only for the pixel-bound grid and for reports),
+            "tight" (each cell is a box at every step; actions stay linear in the state through
+            the dynamics) or "paper" (a box per cell, actions concretised to an interval first,
+            as in the paper).
+        max_cells: the cell budget K: at most this many cells per step. Above it, the pairs of
+            cells whose hull grows least are merged (into box cells).
+        split_depth: how many times a step may bisect a cell whose action is undecided (more
+            than one discrete action possible, or a continuous action's bound wider than
+            `action_tol`) before it is propagated with every possible action; 0 turns splitting
+            off.
+        action_tol: continuous actions: bound width below which a cell is not split.
+        partitions, partition: cut the initial box into `partitions` cells, "uniform"ly (exactly
+            that many: the count is factored over the box's non-degenerate variables) or by
+            "refine" (repeatedly halve the initial cell whose reach is farthest from deciding the
+            properties, or the widest without properties; stops early once all are decided).
+    Policy and observation bounds:
+        observation_mode, cells: passed to `certgym.perception.observation_bounds` (`cells` is
+            its grid budget per entity, not the reach set's cells).
+        alpha: "off" (CROWN), "final" (alpha-CROWN on the final pass) or "full" (alpha-CROWN on
+            every layer's bounds, run only on cells whose action CROWN leaves undecided);
+            True and False mean "final" and "off".
+        alpha_steps: gradient steps of alpha-CROWN.
+        float32_margin: the deployed actor runs in float32 while CROWN bounds the real-valued
+            network; its outputs are widened by this much (times 1 + |bound|), and a discrete
+            action is ruled out only when another logit is larger by more than it times 1 + the
+            largest |logit|. An engineering margin for float32 evaluation, not a proof of it.
+    The run:
+        n_samples: sampled initial states (all corners first) for slackness and soundness.
+        seed: of the samples and nuisance draws.
+        budget_s: stop at the first step boundary after this many seconds (None: no budget);
+            the result then holds the steps completed (`horizon_done`).
+        batch_cells: cells evaluated per batched tensor computation (memory).
+        workers, n_workers: "none" (this process), "joblib" (local processes) or "ray" (Ray
+            tasks) for the cells of a step, in batches of `batch_cells`.
+        progress: progress bars on stderr.
+    """
+
+    mode: str = "symbolic"
+    max_cells: int = 256
+    split_depth: int = 8
+    action_tol: float = 1e-3
+    partitions: int = 1
+    partition: str = "uniform"
+    observation_mode: str = "state"
+    cells: int = 32
+    alpha: str = "off"
+    alpha_steps: int = 30
+    float32_margin: float = 1e-4
+    n_samples: int = 2000
+    seed: int = 0
+    budget_s: float | None = None
+    batch_cells: int = 256
+    workers: str = "none"
+    n_workers: int = 2
+    progress: bool = True
+
+    def __post_init__(self):
+        def choice(name, options):
+            v = getattr(self, name)
+            if v not in options:
+                raise ValueError(f"ReachConfig: {name} must be one of {options}, got {v!r}")
+
+        def integer(name, least):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < least:
+                raise ValueError(f"ReachConfig: {name} must be an integer >= {least}, got {v!r}")
+
+        def number(name, positive=False, optional=False):
+            v = getattr(self, name)
+            if optional and v is None:
+                return
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            if not ok or v < 0 or (positive and v == 0):
+                kind = "positive" if positive else ">= 0"
+                raise ValueError(f"ReachConfig: {name} must be a finite number {kind}, got {v!r}")
+
+        if self.alpha is True or self.alpha is False:
+            self.alpha = "final" if self.alpha else "off"
+        choice("mode", REACH_MODES)
+        choice("partition", PARTITIONS)
+        choice("alpha", ALPHA_MODES)
+        choice("workers", WORKERS)
+        choice("observation_mode", OBSERVATION_MODES)
+        integer("max_cells", 1)
+        integer("split_depth", 0)
+        integer("partitions", 1)
+        integer("cells", 1)
+        integer("alpha_steps", 1)
+        integer("n_samples", 1)
+        integer("seed", 0)
+        integer("batch_cells", 1)
+        integer("n_workers", 1)
+        number("action_tol")
+        number("float32_margin")
+        number("budget_s", positive=True, optional=True)
+        if self.partitions > self.max_cells:
+            raise ValueError(
+                f"ReachConfig: partitions={self.partitions} exceeds the cell budget "
+                f"max_cells={self.max_cells}; raise max_cells or lower partitions"
+            )
+        if not isinstance(self.progress, bool):
+            raise ValueError(f"ReachConfig: progress must be true or false, got {self.progress!r}")
+
+    @classmethod
+    def keys(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))

@@ -1,0 +1,303 @@
+"""The reach loop: T verified steps over a union of cells, with splitting, merging and refining.
+
+Holds `Trace` (the cells of every step of one run, with per-step counts), `run` (T steps from
+given initial cells), `envelope` (the single-box run that every cell of a finer run is
+intersected with) and `refine` (property-driven refinement of the initial partition).
+
+One step (DESIGN §3.6, "reach sets as unions of cells"):
+1. the policy is bounded on every cell; a cell whose action is undecided is bisected along the
+   variable that most moves the undecided quantity (a logit difference's CROWN coefficient
+   times the cell's width), and its halves are bounded again, recursively, until each part is
+   decided, `split_depth` cuts are spent or the cell budget would be exceeded (the most
+   variable cells are cut first);
+2. every part goes through the dynamics with each of its possible actions, each pair a
+   successor cell (decided parts: one);
+3. successors are wrapped (periodic angles as arcs), clipped to the state's limits and to the
+   enveloping single-box run, and re-rooted to boxes except in the symbolic mode;
+4. above the budget K, the pairs whose hull grows least are merged.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from certgym.bounds import DTYPE
+from certgym.reach.cells import Cells, arc_hull, bisect, clip, merge, wrap_angles
+from certgym.reach.step import Stepper
+from certgym.utils import progress
+
+
+@dataclass
+class Trace:
+    """The cells of steps 0..t of one run, and per step how many cells were split, merged
+    and how many discrete actions were possible on average."""
+
+    cells: list[Cells]
+    splits: list[int] = field(default_factory=list)
+    merges: list[int] = field(default_factory=list)
+    possible: list[float] = field(default_factory=list)
+
+    @property
+    def steps(self) -> int:
+        return len(self.cells) - 1
+
+    def union(self, wrapped: tuple[int, ...], leaf: int | None = None) -> np.ndarray:
+        """The box (arcs for wrapped variables) of each step's union of cells (optionally of
+        one leaf's cells): (t + 1, n_x, 2)."""
+        out = []
+        for c in self.cells:
+            lo, hi = c.lo, c.hi
+            if leaf is not None:
+                keep = c.leaf == leaf
+                lo, hi = lo[keep], hi[keep]
+            lo, hi = lo.numpy(), hi.numpy()
+            box = np.stack([lo.min(0), hi.max(0)], -1)
+            for k in wrapped:
+                box[k] = arc_hull(lo[:, k], hi[:, k])
+            out.append(box)
+        return np.stack(out)
+
+
+def _limits(system) -> tuple[torch.Tensor, torch.Tensor]:
+    lo, hi = system.limit_arrays()
+    return torch.as_tensor(lo, dtype=DTYPE), torch.as_tensor(hi, dtype=DTYPE)
+
+
+def run(
+    stepper: Stepper,
+    cells0: Cells,
+    horizon: int,
+    *,
+    mode: str,
+    max_cells: int,
+    split_depth: int,
+    envelope: np.ndarray | None = None,
+    deadline: float | None = None,
+    desc: str = "reach",
+    show: bool = True,
+) -> Trace:
+    """T steps from `cells0`; stops early at a step boundary past `deadline` (perf_counter)."""
+    system, cfg = stepper.system, stepper.cfg
+    wrapped = system.wrapped_index
+    lim_lo, lim_hi = _limits(system)
+    trace = Trace([cells0])
+    bar = progress(range(1, horizon + 1), desc=desc, enabled=show and cfg.progress)
+    for t in bar:
+        if deadline is not None and time.perf_counter() > deadline:
+            break
+        cells = trace.cells[-1]
+        # DECIDE, splitting undecided cells (within the depth and the evaluation cap)
+        parts, dec, splits, evals = _decide(stepper, cells, split_depth, 4 * max_cells)
+        if dec.possible is not None:
+            trace.possible.append(float(dec.possible.sum(1).double().mean()))
+        # SUCCESSORS, wrapped, clipped, re-rooted, merged
+        nxt = stepper.successors(parts, dec)
+        nxt = wrap_angles(nxt, wrapped)
+        nxt = clip(nxt, lim_lo, lim_hi)
+        if envelope is not None:
+            e = torch.as_tensor(envelope[t], dtype=DTYPE)
+            nxt = clip(nxt, e[:, 0], e[:, 1], wrapped)
+        if mode != "symbolic":
+            nxt = nxt.reroot()
+        nxt, merges = merge(nxt, max_cells, wrapped)
+        trace.cells.append(nxt)
+        trace.splits.append(splits)
+        trace.merges.append(merges)
+        if hasattr(bar, "set_postfix"):
+            bar.set_postfix(cells=nxt.batch, split=splits, merged=merges)
+    return trace
+
+
+def _decide(stepper: Stepper, cells: Cells, depth_max: int, cap: int):
+    """Bound the policy on every cell, bisecting undecided ones (each half first tries its
+    parent's bounds over its own box) until decided, `depth_max` cuts deep, or `cap` parts
+    evaluated in all (the most variable cells are cut first). Then, for discrete actions, the
+    two halves of a cut that turned out to allow the very same actions are joined back into
+    their parent (sound: every state of the parent lies in one of them). Returns the parts,
+    their decisions, and the numbers of cuts and of parts evaluated."""
+    rounds = []  # (cells, decision, cut mask) per depth
+    todo, inherit, depth, total, cuts = cells, None, 0, 0, 0
+    full = stepper.cfg.alpha == "full"
+    while True:
+        dec = stepper.decide(todo, inherit)
+        total += todo.batch
+        can = dec.undecided & (depth < depth_max)
+        room = (cap - total) // 2
+        if int(can.sum()) > room:
+            order = torch.argsort(torch.where(can, dec.score, -math.inf), descending=True)
+            keep = torch.zeros_like(can)
+            keep[order[: max(room, 0)]] = True
+            can = can & keep
+        if full:  # the last resort before a cell is propagated with several actions
+            last = (dec.undecided & ~can).nonzero()[:, 0]
+            if len(last):
+                from certgym.reach.step import _replace
+
+                dec = _replace(dec, last, stepper.decide(todo[last], full_alpha=True))
+        rounds.append((todo, dec, can))
+        if not bool(can.any()):
+            break
+        cuts += int(can.sum())
+        todo, inherit = bisect(todo[can], dec.dim[can]), dec[can].twice()
+        depth += 1
+    parts, decs = _collapse(rounds, discrete=dec.possible is not None)
+    return parts, decs, cuts, total
+
+
+def _collapse(rounds, discrete: bool):
+    """The parts of a bisection tree to propagate: its leaves, except that (discrete actions)
+    a cut whose halves allow the same actions is undone, bottom-up."""
+    from certgym.reach.step import Decision
+
+    # per round: which entries end as one part with `poss` (leaf), which are inner nodes
+    R = len(rounds)
+    leaf = [None] * R
+    poss = [None] * R
+    for r in range(R - 1, -1, -1):
+        cells, dec, can = rounds[r]
+        lf = ~can
+        p = dec.possible.clone() if discrete else None
+        if bool(can.any()) and discrete and r + 1 < R:
+            idx = can.nonzero()[:, 0]
+            m = len(idx)
+            kids_leaf, kids_p = leaf[r + 1], poss[r + 1]
+            a, b = torch.arange(m), torch.arange(m) + m
+            same = kids_leaf[a] & kids_leaf[b] & (kids_p[a] == kids_p[b]).all(1)
+            lf[idx[same]] = True
+            p[idx[same]] = kids_p[a[same]]
+        leaf[r], poss[r] = lf, p
+    # emit top-down: a leaf whose parent is an inner node (or a root)
+    out_cells, out_dec = [], []
+    emit = leaf[0]
+    for r in range(R):
+        cells, dec, can = rounds[r]
+        if bool(emit.any()):
+            d = dec[emit]
+            if discrete:
+                d.possible = poss[r][emit]
+            out_cells.append(cells[emit])
+            out_dec.append(d)
+        if r + 1 < R:
+            inner = can & ~leaf[r]
+            m = int(can.sum())
+            # children of inner nodes: their positions among the cut cells, both halves
+            cut_inner = inner[can]
+            child = torch.cat([cut_inner, cut_inner])
+            emit = child & leaf[r + 1]
+            assert child.shape[0] == 2 * m
+    return Cells.cat(out_cells), Decision.cat(out_dec)
+
+
+def envelope(stepper: Stepper, cells0: Cells, horizon: int, deadline=None) -> np.ndarray:
+    """The single-box `tight` run from the hull of `cells0` (today's single-box reach, whose
+    boxes every finer run's cells are intersected with): (t + 1, n_x, 2)."""
+    lo, hi = cells0.lo.amin(0, keepdim=True), cells0.hi.amax(0, keepdim=True)
+    root = Cells.boxes(lo, hi, cells0.w_lo[:1], cells0.w_hi[:1], torch.zeros(1, dtype=torch.long))
+    mode = stepper.cfg.mode
+    stepper.cfg.mode = "tight" if mode == "symbolic" else mode
+    try:
+        tr = run(
+            stepper,
+            root,
+            horizon,
+            mode=stepper.cfg.mode,
+            max_cells=1,
+            split_depth=0,
+            deadline=deadline,
+            desc="reach (single box)",
+        )
+    finally:
+        stepper.cfg.mode = mode
+    return tr.union(stepper.system.wrapped_index)
+
+
+def _excess(boxes: np.ndarray, props: dict, names) -> float:
+    """How far a leaf's boxes are from deciding the properties: summed over steps and
+    properties, the part of the box outside the property's bounds, relative to its width."""
+    total = 0.0
+    for name, (a, b) in props.items():
+        k = names.index(name)
+        lo, hi = boxes[:, k, 0], boxes[:, k, 1]
+        w = np.maximum(hi - lo, 1e-300)
+        out = np.maximum(hi - b, 0.0) + np.maximum(a - lo, 0.0)
+        total += float(np.sum(np.minimum(out / w, 1.0)))
+    return total
+
+
+def refine(
+    stepper: Stepper,
+    box_lo: torch.Tensor,
+    box_hi: torch.Tensor,
+    horizon: int,
+    k: int,
+    props: dict,
+    names,
+    env_boxes: np.ndarray | None,
+    deadline=None,
+) -> tuple[list[Trace], list[tuple[np.ndarray, np.ndarray]], str]:
+    """Property-driven refinement: start from the whole box; repeatedly halve the leaf whose
+    boxes are farthest from the (undecided) properties, or the widest leaf without
+    properties, along its widest initial variable (relative to the whole box), and rerun its
+    halves inside the leaf's own boxes. Stops at k leaves, or once every property is verified
+    on every leaf. Returns the leaves' traces, their initial boxes, and why it stopped."""
+    cfg = stepper.cfg
+    wrapped = stepper.system.wrapped_index
+    per_leaf = max(1, cfg.max_cells // k)
+    w0 = (box_hi - box_lo).clamp(min=1e-300)
+    W, Wl = stepper.w_lo[None], stepper.w_hi[None]
+
+    def go(lo, hi, parent):
+        cells = Cells.boxes(lo[None], hi[None], W, Wl, torch.zeros(1, dtype=torch.long))
+        return run(
+            stepper,
+            cells,
+            horizon,
+            mode=cfg.mode,
+            max_cells=per_leaf,
+            split_depth=cfg.split_depth,
+            envelope=parent,
+            deadline=deadline,
+            show=False,
+        )
+
+    leaves = [(box_lo, box_hi, go(box_lo, box_hi, env_boxes))]
+    why = f"{k} cells"
+    bar = progress(range(k - 1), desc="refine", enabled=cfg.progress)
+    for _ in bar:
+        if deadline is not None and time.perf_counter() > deadline:
+            why = "the time budget"
+            break
+        boxes = [tr.union(wrapped) for _, _, tr in leaves]
+        if props:
+            scores = [_excess(b, props, names) for b in boxes]
+            if max(scores) == 0.0:
+                why = "every property verified"
+                break
+        else:
+            ref = boxes[0][-1]
+            scores = [
+                float(
+                    ((b[-1, :, 1] - b[-1, :, 0]) / np.maximum(ref[:, 1] - ref[:, 0], 1e-12)).sum()
+                )
+                for b in boxes
+            ]
+        i = int(np.argmax(scores))
+        lo, hi, tr = leaves[i]
+        rel = (hi - lo) / w0
+        if float(rel.max()) <= 0:
+            why = "the cells are points"
+            break
+        j = int(rel.argmax())
+        mid = torch.clamp(0.5 * lo[j] + 0.5 * hi[j], lo[j], hi[j])
+        a_hi, b_lo = hi.clone(), lo.clone()
+        a_hi[j], b_lo[j] = mid, mid
+        parent = tr.union(wrapped)
+        leaves[i : i + 1] = [(lo, a_hi, go(lo, a_hi, parent)), (b_lo, hi, go(b_lo, hi, parent))]
+    traces = [tr for _, _, tr in leaves]
+    cells0 = [(lo.numpy(), hi.numpy()) for lo, hi, _ in leaves]
+    return traces, cells0, why

@@ -1,0 +1,343 @@
+"""One verified closed-loop step for a batch of cells: the policy's decision, then the dynamics.
+
+Holds `Deployed` (the deployed policy two ways: the module CROWN bounds, and the function the
+real closed loop calls), `Decision` (what the policy bounds say on each cell: the possible
+discrete actions, or the continuous action's linear bounds, and where a cell is best cut when
+its action is undecided) and `Stepper` (`decide` and `successors` for a batch of cells).
+
+On a batch of cells, with z the step's variables (each cell's root variables, then the
+nuisance):
+1. the pixel bounds are gridded over each cell's concrete state box and are linear in the
+   state x and the nuisance w;
+2. CROWN bounds the actor's outputs from them, and substitutes the cell's linear bounds of x in
+   z at the very end of every backward pass (so a symbolic cell's outputs are linear in its
+   initial states, with the signs of the summed coefficients, which is tighter than composing
+   pixel by pixel);
+3. a discrete action is impossible on a cell when another logit is provably larger (logit
+   differences are bounded directly); the dynamics then run once per (cell, possible action)
+   pair, all pairs in one batch, each pair a successor cell of its own (the `paper` mode joins
+   the possible inputs into one interval instead). A continuous action stays linear in z
+   (`paper`: concretised first);
+4. the nuisance variables of the step are eliminated from the next state's linear bounds (the
+   next step draws the nuisance anew).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, fields
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from certgym.bounds import DTYPE, Box, LinearBounds
+from certgym.perception import flat_observation, observation_bounds
+from certgym.policy import CrownConfig, Network, action_kind, crown, extract_actor
+from certgym.reach.cells import Cells
+from certgym.reach.config import ReachConfig
+
+_EPS = 2.0**-52
+
+
+class Deployed:
+    """The deployed policy: `module` (what CROWN bounds) and `act` (what the real closed loop
+    calls: SB3's `predict(deterministic=True)`, or the module itself in float32)."""
+
+    def __init__(self, policy, action: str | None):
+        if hasattr(policy, "predict") and hasattr(policy, "policy"):
+            self.module = extract_actor(policy)
+            self.kind = action_kind(policy)
+            self._model = policy
+        elif isinstance(policy, nn.Module):
+            if action not in ("box", "discrete"):
+                raise ValueError(
+                    f"reach: a torch policy needs action='box' or action='discrete', got {action!r}"
+                )
+            self.module = policy.eval()
+            self.kind = action
+            self._model = None
+        else:
+            raise TypeError(
+                f"reach: policy must be an SB3 model or a torch module, got {type(policy).__name__}"
+            )
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        if self._model is not None:
+            return self._model.predict(obs, deterministic=True)[0]
+        with torch.no_grad():
+            out = self.module(torch.as_tensor(obs, dtype=torch.float32))
+        return out.argmax(-1).numpy() if self.kind == "discrete" else out.numpy()
+
+
+@dataclass
+class Decision:
+    """The policy bounds on a batch of cells.
+
+    out: the policy bounds as tensors (lA, lb, uA, ub, lo, hi) over the step's variables, each
+        (B, c, ...): the logits and then their differences (discrete: the rows of `Stepper.C`),
+        or the action widened by the float32 margin (continuous). A half of a bisected cell
+        inherits them: concretised over the half's smaller box they may already decide it.
+    possible: (B, n_a) discrete actions that may be taken (None for continuous actions);
+    undecided: (B,) more than one action possible, or the action's bound wider than the
+        tolerance; score (B,): how much the undecided quantity varies over the cell; dim (B,):
+        the variable to bisect (root variables, then nuisance).
+    fresh: (B,) whether CROWN ran on this very cell (else the bounds are its parent's).
+    """
+
+    out: tuple
+    possible: Tensor | None
+    undecided: Tensor
+    score: Tensor
+    dim: Tensor
+    fresh: Tensor
+
+    def __getitem__(self, key) -> Decision:
+        def take(v):
+            if v is None:
+                return None
+            if isinstance(v, tuple):
+                return tuple(t[key] for t in v)
+            return v[key]
+
+        return Decision(**{f.name: take(getattr(self, f.name)) for f in fields(self)})
+
+    @staticmethod
+    def cat(items: list[Decision]) -> Decision:
+        def join(vs):
+            if vs[0] is None:
+                return None
+            if isinstance(vs[0], tuple):
+                return tuple(torch.cat([v[k] for v in vs]) for k in range(len(vs[0])))
+            return torch.cat(vs)
+
+        return Decision(
+            **{f.name: join([getattr(d, f.name) for d in items]) for f in fields(Decision)}
+        )
+
+    def twice(self) -> Decision:
+        """Each row twice, in the order `bisect` gives halves (all first halves, then all
+        second halves)."""
+        return Decision.cat([self, self])
+
+
+def _drop_nuisance(A: Tensor, b: Tensor, n: int, w_lo: Tensor, w_hi: Tensor, lower: bool):
+    """Eliminate the nuisance columns (after the first n) of a linear bound A z + b: its worst
+    value over the nuisance box goes into the offset, rounded outward."""
+    Aw = A[..., n:]
+    if Aw.shape[-1] == 0:
+        return A, b
+    lo, hi = w_lo[:, None], w_hi[:, None]
+    ext = torch.minimum(Aw * lo, Aw * hi) if lower else torch.maximum(Aw * lo, Aw * hi)
+    s = ext.sum(-1)
+    pad = (Aw.shape[-1] + 2) * _EPS * (b.abs() + ext.abs().sum(-1)) + 1e-300
+    return A[..., :n], (b + s - pad) if lower else (b + s + pad)
+
+
+class Stepper:
+    """Verified steps of the closed loop for batches of cells."""
+
+    def __init__(self, pol: Deployed, scene, system, env, cfg: ReachConfig):
+        self.pol, self.scene, self.system, self.cfg = pol, scene, system, cfg
+        self.velocities = tuple(getattr(env, "velocities", ()))
+        self.net = Network(pol.module, tuple(env.observation_space.shape))
+        self.n_x = len(scene.state_names)
+        nuis = scene.nuisance
+        self.w_lo = torch.tensor([nuis[k][0] for k in scene.nuisance_names], dtype=DTYPE)
+        self.w_hi = torch.tensor([nuis[k][1] for k in scene.nuisance_names], dtype=DTYPE)
+        self.crown_cfg = CrownConfig(alpha=cfg.alpha == "final", alpha_steps=cfg.alpha_steps)
+        self.full_cfg = CrownConfig(alpha="full", alpha_steps=cfg.alpha_steps)
+        if pol.kind == "discrete":
+            n = len(system.inputs)
+            # the logits themselves (for the margin's scale), then every difference e_i - e_j
+            rows = [(i, j) for i in range(n) for j in range(n) if i != j]
+            C = torch.zeros(n + len(rows), n, dtype=DTYPE)
+            C[:n] = torch.eye(n, dtype=DTYPE)
+            for r, (i, j) in enumerate(rows):
+                C[n + r, i], C[n + r, j] = 1.0, -1.0
+            self.C, self.pairs = C, rows
+        self.t_obs = self.t_pol = self.t_dyn = 0.0
+
+    # ------------------------------------------------------------------ helpers
+    def _state(self, cells: Cells, Z: Box) -> LinearBounds:
+        """The cells' states as LinearBounds (B, n_x) over the step's variables Z."""
+        pad = torch.zeros(cells.batch, self.n_x, Z.dim - cells.lA.shape[2], dtype=DTYPE)
+        return LinearBounds(
+            torch.cat([cells.lA, pad], 2),
+            cells.lb,
+            torch.cat([cells.uA, pad], 2),
+            cells.ub,
+            Z,
+            cells.lo,
+            cells.hi,
+        )
+
+    def _outer(self, cells: Cells, Z: Box) -> LinearBounds | None:
+        """The pixel bounds' variables (state, nuisance) as LinearBounds in Z: None when every
+        cell is a box cell (then they are Z itself)."""
+        if self.cfg.mode != "symbolic":
+            return None
+        x = self._state(cells, Z)
+        w = LinearBounds.variables(Z)[:, cells.root_lo.shape[1] :]
+        return LinearBounds.cat([x, w], 1)
+
+    def timed(self, which: str, t0: float) -> float:
+        t = time.perf_counter()
+        setattr(self, which, getattr(self, which) + t - t0)
+        return t
+
+    # ------------------------------------------------------------------ the policy
+    def decide(self, cells: Cells, inherit: Decision | None = None, full_alpha=False) -> Decision:
+        """The policy bounds on every cell. With `inherit` (the parents' decisions, one row
+        per cell), the inherited bounds are tried first over each cell's own box, and CROWN
+        runs only where they leave the action undecided; then the tighter of the two counts."""
+        if inherit is None:
+            return self._fresh(cells, full_alpha)
+        dec = self._judge(inherit.out, cells.variables_box())
+        dec.fresh = torch.zeros_like(dec.undecided)
+        redo = dec.undecided.nonzero()[:, 0]
+        if not len(redo):
+            return dec
+        new = self._fresh(cells[redo], full_alpha)
+        old = tuple(t[redo] for t in dec.out)
+        both = new.out[:4] + (torch.maximum(new.out[4], old[4]), torch.minimum(new.out[5], old[5]))
+        new = self._judge(both, cells[redo].variables_box())
+        new.fresh = torch.ones_like(new.undecided)
+        return _replace(dec, redo, new)
+
+    def _fresh(self, cells: Cells, full_alpha: bool) -> Decision:
+        """CROWN on every cell, in batches of `batch_cells`."""
+        k = self.cfg.batch_cells
+        parts = [self._crown(cells[s : s + k], full_alpha) for s in range(0, cells.batch, k)]
+        return Decision.cat(parts)
+
+    def _crown(self, cells: Cells, full_alpha: bool) -> Decision:
+        t0 = time.perf_counter()
+        Z = cells.variables_box()
+        img = observation_bounds(
+            self.scene,
+            cells.state_box(self.scene.variables),
+            mode=self.cfg.observation_mode,
+            cells=self.cfg.cells,
+            deployed=True,
+        )
+        obs = flat_observation(img, self.velocities)
+        t0 = self.timed("t_obs", t0)
+        outer = self._outer(cells, Z)
+        cfg = self.full_cfg if full_alpha else self.crown_cfg
+        if self.pol.kind == "discrete":
+            out = crown(self.net, obs, C=self.C, config=cfg, outer=outer)
+            raw = (out.lA, out.lb, out.uA, out.ub, out.lo, out.hi)
+        else:
+            out = crown(self.net, obs, config=cfg, outer=outer)
+            m = self.cfg.float32_margin
+            pad_l = m * (1.0 + out.lower().abs())
+            pad_u = m * (1.0 + out.upper().abs())
+            raw = (out.lA, out.lb - pad_l, out.uA, out.ub + pad_u, out.lo - pad_l, out.hi + pad_u)
+        dec = self._judge(raw, Z)
+        dec.fresh = torch.ones_like(dec.undecided)
+        self.timed("t_pol", t0)
+        return dec
+
+    def _judge(self, raw: tuple, Z: Box) -> Decision:
+        """The decision that policy bounds `raw` give over the boxes Z."""
+        L = LinearBounds(*raw[:4], Z, raw[4], raw[5])
+        raw = (L.lA, L.lb, L.uA, L.ub, L.lo, L.hi)
+        B = Z.batch
+        width = (Z.hi - Z.lo)[:, None]  # (B, 1, d)
+        low = L.lo
+        if self.pol.kind == "discrete":
+            n = len(self.system.inputs)
+            scale = torch.maximum(low[:, :n].abs(), L.hi[:, :n].abs()).amax(1)
+            margin = self.cfg.float32_margin * (1.0 + scale)  # float32 errors grow with logits
+            possible = torch.ones(B, n, dtype=torch.bool)
+            for r, (_, j) in enumerate(self.pairs):
+                possible[:, j] &= ~(low[:, n + r] > margin)
+            possible[~possible.any(1)] = True  # (never happens for a sound bound; stay safe)
+            # an undecided pair (i, j): both possible; what moves its lower bound is its
+            # coefficients times the cell's widths
+            both = torch.stack([possible[:, i] & possible[:, j] for i, j in self.pairs], 1)
+            var = L.lA[:, n:].abs() * width  # (B, R, d)
+            var = torch.where(both[..., None], var, 0.0).amax(1)  # (B, d)
+            undecided = possible.sum(1) > 1
+            return Decision(raw, possible, undecided, var.sum(1), var.argmax(1), undecided)
+        gap = (L.hi - L.lo).amax(1)
+        var = (torch.maximum(L.lA.abs(), L.uA.abs()) * width).amax(1)  # (B, d)
+        undecided = gap > self.cfg.action_tol
+        return Decision(raw, None, undecided, gap, var.argmax(1), undecided)
+
+    # ------------------------------------------------------------------ the dynamics
+    def successors(self, cells: Cells, dec: Decision) -> Cells:
+        """The next step's cells: one per (cell, possible action) for discrete actions (one per
+        cell in `paper` mode), one per cell for continuous ones; in batches."""
+        t0 = time.perf_counter()
+        k = self.cfg.batch_cells
+        if self.pol.kind == "discrete" and self.cfg.mode != "paper":
+            cell, action = dec.possible.nonzero(as_tuple=True)
+            parts = []
+            for s in range(0, len(cell), k):
+                c, a = cell[s : s + k], action[s : s + k]
+                inputs = torch.tensor(self.system.inputs, dtype=DTYPE)[a]
+                parts.append(self._advance(cells[c], lambda Z, B, u=inputs: u))
+            out = Cells.cat(parts) if parts else cells[:0]
+        else:
+            parts = []
+            for s in range(0, cells.batch, k):
+                parts.append(self._advance(cells[s : s + k], self._input_of(dec[s : s + k])))
+            out = Cells.cat(parts)
+        self.timed("t_dyn", t0)
+        return out
+
+    def _input_of(self, dec: Decision):
+        """The dynamics input of each cell as a function of its step's box Z."""
+        if self.pol.kind == "discrete":  # paper mode: the possible inputs joined
+            inputs = torch.tensor(self.system.inputs, dtype=DTYPE)
+            u_lo = torch.where(dec.possible, inputs, math.inf).amin(1)
+            u_hi = torch.where(dec.possible, inputs, -math.inf).amax(1)
+            return lambda Z, B: LinearBounds.from_interval(u_lo, u_hi, Z)
+        lA, lb, uA, ub, lo, hi = dec.out
+        if self.cfg.mode == "paper":
+            return lambda Z, B: LinearBounds.from_interval(lo[:, 0], hi[:, 0], Z)
+        return lambda Z, B: LinearBounds(
+            lA[:, 0], lb[:, 0], uA[:, 0], ub[:, 0], Z, lo[:, 0], hi[:, 0]
+        )
+
+    def _advance(self, cells: Cells, input_fn) -> Cells:
+        """Step the cells' states through the dynamics with the given input; the result is
+        linear in each cell's root variables (the step's nuisance eliminated)."""
+        Z = cells.variables_box()
+        u = input_fn(Z, cells.batch)
+        nb = self.system.step(self._state(cells, Z), u)
+        n = cells.root_lo.shape[1]
+        lA, lb = _drop_nuisance(nb.lA, nb.lb, n, cells.w_lo, cells.w_hi, lower=True)
+        uA, ub = _drop_nuisance(nb.uA, nb.ub, n, cells.w_lo, cells.w_hi, lower=False)
+        B = cells.batch
+        return Cells(
+            cells.root_lo,
+            cells.root_hi,
+            lA,
+            lb,
+            uA,
+            ub,
+            nb.lower(),
+            nb.upper(),
+            self.w_lo.expand(B, -1).clone(),
+            self.w_hi.expand(B, -1).clone(),
+            cells.leaf,
+        )
+
+
+def _replace(dec: Decision, idx: Tensor, new: Decision) -> Decision:
+    """dec with rows idx replaced by new's rows."""
+    out = dec[torch.arange(dec.undecided.shape[0])]  # a copy
+    for f in fields(Decision):
+        a, b = getattr(out, f.name), getattr(new, f.name)
+        if a is None:
+            continue
+        if isinstance(a, tuple):
+            for x, y in zip(a, b, strict=True):
+                x[idx] = y
+        else:
+            a[idx] = b
+    return out

@@ -1,0 +1,308 @@
+"""Closed-loop reachability: sound on the real closed loop in every mode (splitting, merging,
+periodic angles, symbolic bounds), never looser than the single box, and the result as
+documented."""
+
+from __future__ import annotations
+
+import json
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import PPO
+
+from certgym.envs import make_env
+from certgym.policy import policy_kwargs
+from certgym.reach import ReachConfig, reach, slackness
+from certgym.scene import make_scene
+
+warnings.filterwarnings("ignore", category=UserWarning)
+d2r = math.radians
+
+BOXES = {
+    "pendulum": [[d2r(30), d2r(45)], [-0.2, 0.2]],
+    "cartpole": [[-0.1, 0.1], [-0.1, 0.1], [-0.06, 0.06], [-0.1, 0.1]],
+    "acrobot": [[d2r(40), d2r(50)], [d2r(5), d2r(13)], [-0.1, 0.1], [0.0, 0.0]],
+}
+SIZE = 10
+SINGLE = dict(mode="tight", max_cells=1, split_depth=0)  # today's single-box reach
+
+
+def tiny_policy(name, seed=0, sharpen=4.0):
+    """A small SB3 policy with random, sharpened weights, so its action changes inside the
+    boxes (and discrete actions are often undecided)."""
+    env = make_env(name, image_size=SIZE)
+    model = PPO(
+        "MlpPolicy",
+        env,
+        policy_kwargs=policy_kwargs("tiny", center=env),
+        device="cpu",
+        seed=seed,
+        n_steps=64,
+    )
+    with torch.no_grad():
+        for p in model.policy.mlp_extractor.policy_net.parameters():
+            p.mul_(sharpen)
+        for p in model.policy.action_net.parameters():
+            p.mul_(sharpen)
+    return model
+
+
+@pytest.fixture(scope="module", params=sorted(BOXES))
+def case(request):
+    name = request.param
+    return name, tiny_policy(name), make_scene(name, SIZE)
+
+
+def _cfg(**kw):
+    return ReachConfig(progress=False, **{"n_samples": 2000, **kw})
+
+
+def _inside(inner, outer, tol=0.0):
+    return bool(
+        (inner[..., 0] >= outer[..., 0] - tol).all()
+        and (inner[..., 1] <= outer[..., 1] + tol).all()
+    )
+
+
+def test_every_mode_sound_and_never_looser_than_the_single_box(case):
+    """Splitting, merging (a budget of 6 cells forces merges) and the symbolic mode: 0 of 2000
+    sampled trajectories leave every cell of a step, and each step's union box lies inside
+    the single-box reach."""
+    name, model, scene = case
+    single = reach(model, scene, 3, BOXES[name], config=_cfg(n_samples=300, **SINGLE))
+    assert single.escapes == 0
+    for mode in ("symbolic", "tight", "paper"):
+        r = reach(model, scene, 3, BOXES[name], config=_cfg(mode=mode, max_cells=6, split_depth=4))
+        assert r.escapes == 0, f"{mode}: {r.escapes} sampled trajectories escape"
+        assert max(r.cells_per_step) <= 6
+        if mode != "paper":
+            assert _inside(r.boxes, single.boxes), f"{mode} looser than the single box"
+        # the union box holds every cell
+        for t, cb in enumerate(r.cell_boxes):
+            assert cb.shape[1:] == (len(scene.state_names), 2)
+            if not r.wrapped:
+                assert _inside(cb, r.boxes[t][None])
+
+
+def test_splitting_is_used_and_merges_are_reported():
+    name = "cartpole"
+    model, scene = tiny_policy(name, seed=1), make_scene(name, SIZE)
+    r = reach(model, scene, 3, BOXES[name], config=_cfg(max_cells=4, split_depth=6))
+    assert r.escapes == 0
+    assert sum(r.splits) > 0 and sum(r.merges) > 0
+    assert len(r.splits) == len(r.merges) == r.horizon_done == 3
+    assert r.cells_per_step[0] == 1 and max(r.cells_per_step) <= 4
+
+
+def test_symbolic_never_looser_than_tight_single_box_on_pendulum():
+    """The symbolic mode keeps Pendulum's state linear in the initial angle: tighter boxes
+    than the single tight box at every step."""
+    name = "pendulum"
+    model, scene = tiny_policy(name), make_scene(name, SIZE)
+    single = reach(model, scene, 4, BOXES[name], config=_cfg(n_samples=500, **SINGLE))
+    sym = reach(
+        model, scene, 4, BOXES[name], config=_cfg(mode="symbolic", max_cells=1, split_depth=0)
+    )
+    assert sym.escapes == 0
+    assert _inside(sym.boxes, single.boxes)
+    w_sym = sym.boxes[-1, :, 1] - sym.boxes[-1, :, 0]
+    w_single = single.boxes[-1, :, 1] - single.boxes[-1, :, 0]
+    assert (w_sym <= w_single).all() and (w_sym < w_single).any()
+
+
+def test_periodic_angles_are_arcs_and_sound():
+    """Acrobot spun fast: its angles cover whole turns within three steps. The boxes stay
+    finite arcs (start in [-pi, pi), at most one turn long), the velocities inside
+    Gymnasium's clips, and no sampled trajectory (in Gymnasium's wrapped coordinates)
+    escapes."""
+    name = "acrobot"
+    model, scene = tiny_policy(name, seed=2), make_scene(name, SIZE)
+    box = [[3.0, 3.1], [-0.2, 0.2], [9.0, 10.0], [-20.0, -18.0]]
+    for mode in ("symbolic", "tight"):
+        r = reach(model, scene, 3, box, config=_cfg(mode=mode, max_cells=8, split_depth=3))
+        assert r.escapes == 0, mode
+        for t in range(1, 4):
+            for k in (0, 1):
+                lo, hi = r.boxes[t, k]
+                assert -math.pi - 1e-9 <= lo < math.pi and hi - lo <= 2 * math.pi + 1e-9
+            assert abs(r.boxes[t, 2]).max() <= 4 * math.pi + 1e-9
+            assert abs(r.boxes[t, 3]).max() <= 9 * math.pi + 1e-9
+        assert np.abs(r.samples[..., :2]).max() <= math.pi
+
+
+def test_nuisance_and_alpha_crown_sound():
+    name = "cartpole"
+    model = tiny_policy(name, seed=3)
+    scene = make_scene(name, SIZE)
+    nuis = {"camera_dx": (-0.5, 0.5), "camera_rot": (-0.02, 0.02), "brightness": (-0.03, 0.03)}
+    for alpha in ("final", "full"):
+        r = reach(
+            model,
+            scene,
+            2,
+            BOXES[name],
+            nuisance=nuis,
+            config=_cfg(alpha=alpha, alpha_steps=5, n_samples=1000, max_cells=8),
+        )
+        assert r.escapes == 0
+        assert r.nuisance == {k: list(v) for k, v in nuis.items()}
+
+
+def test_partitions_exact_count_and_refine_by_properties(case):
+    name, model, scene = case
+    for partition, k in (("uniform", 4), ("uniform", 3), ("refine", 3)):
+        r = reach(
+            model,
+            scene,
+            2,
+            BOXES[name],
+            config=_cfg(partitions=k, partition=partition, max_cells=8, split_depth=2),
+        )
+        assert r.escapes == 0
+        assert r.partitions == k == r.cells_initial.shape[0]
+        # the initial cells cover the box exactly
+        lo, hi = np.asarray(BOXES[name]).T
+        assert (r.cells_initial[..., 0] >= lo).all() and (r.cells_initial[..., 1] <= hi).all()
+    # refinement stops as soon as every property is verified
+    r = reach(
+        model,
+        scene,
+        2,
+        BOXES[name],
+        config=_cfg(partitions=8, partition="refine", max_cells=8, split_depth=0),
+        properties={scene.state_names[0]: (-100.0, 100.0)},
+    )
+    assert r.partitions == 1 and r.stopped == "every property verified"
+
+
+def test_time_budget_stops_at_a_step_boundary():
+    name = "cartpole"
+    model, scene = tiny_policy(name), make_scene(name, SIZE)
+    r = reach(model, scene, 50, BOXES[name], config=_cfg(budget_s=0.01, n_samples=100))
+    assert 0 <= r.horizon_done < 50 and r.boxes.shape[0] == r.horizon_done + 1
+    assert r.samples.shape[0] == r.horizon_done + 1 and "time budget" in r.stopped
+
+
+def test_slackness_on_a_hand_built_case():
+    """Two steps of a 2-variable system with three samples, worked out by hand."""
+    boxes = np.array([[[0.0, 1.0], [0.0, 2.0]], [[-1.0, 3.0], [0.0, 1.0]]])
+    samples = np.array(
+        [
+            [[0.2, 0.5], [0.9, 1.0], [0.5, 1.9]],
+            [[0.0, 0.5], [2.0, 0.5], [1.0, 0.25]],
+        ]
+    )
+    up, lo, ratio = slackness(boxes, samples)
+    # step 0: min(1 - x) = 0.1, min(2 - y) = 0.1; min(x - 0) = 0.2, min(y - 0) = 0.5
+    assert up[0] == pytest.approx(0.2) and lo[0] == pytest.approx(0.7)
+    # step 1: min(3 - x) = 1, min(1 - y) = 0.5; min(x + 1) = 1, min(y) = 0.25
+    assert up[1] == pytest.approx(1.5) and lo[1] == pytest.approx(1.25)
+    assert ratio[1] == [pytest.approx(4.0 / 2.0), pytest.approx(1.0 / 0.25)]
+
+
+def test_slackness_of_an_arc_in_its_frame():
+    """An arc [3.0, 3.4] (it passes pi) against wrapped samples 3.1 and -3.0 (= 3.283)."""
+    boxes = np.array([[[3.0, 3.4]]])
+    samples = np.array([[[3.1], [-3.0]]])
+    up, lo, ratio = slackness(boxes, samples, wrapped=(0,))
+    assert up[0] == pytest.approx(3.4 - (2 * math.pi - 3.0))
+    assert lo[0] == pytest.approx(0.1)
+
+
+def test_result_is_json_serialisable(case):
+    name, model, scene = case
+    r = reach(model, scene, 2, BOXES[name], config=_cfg(n_samples=300, max_cells=4))
+    rec = json.loads(json.dumps(r.to_json()))
+    assert len(rec["slackness_upper"]) == 3 and len(rec["width_ratio"]) == 3
+    assert rec["boxes"] == r.boxes.tolist()
+    assert len(rec["cell_boxes"]) == 3 and rec["cells_per_step"] == r.cells_per_step
+    assert rec["horizon_done"] == 2
+
+
+def test_properties_verified_violated_unknown():
+    name = "pendulum"
+    model = tiny_policy(name)
+    scene = make_scene(name, SIZE)
+    r = reach(
+        model,
+        scene,
+        2,
+        BOXES[name],
+        config=_cfg(n_samples=300),
+        properties={"theta": (0.3, 1.2), "theta_dot": (-0.3, 0.3)},
+    )
+    status = {p["variable"]: p for p in r.properties}
+    # theta: the boxes stay inside [0.3, 1.2] for two steps (the box grows by under 0.1)
+    assert status["theta"]["status"] == "verified" and "lost_at" not in status["theta"]
+    # theta_dot: gravity alone adds about 15 sin(0.6) 0.05 = 0.4 rad/s in one step
+    assert status["theta_dot"]["status"] == "violated"
+    assert abs(status["theta_dot"]["counterexample"]["value"]) > 0.3
+    assert status["theta_dot"]["lost_at"] >= 1
+    # a property the boxes break but no sample does is "unknown", with the step it was lost
+    hi = float(r.samples[:, :, 0].max())
+    r = reach(
+        model,
+        scene,
+        2,
+        BOXES[name],
+        config=_cfg(n_samples=300),
+        properties={"theta": (0.0, hi + 1e-12)},
+    )
+    assert r.properties[0]["status"] == "unknown" and r.properties[0]["lost_at"] >= 1
+    # a property the initial box itself breaks is never "verified"
+    r = reach(
+        model,
+        scene,
+        1,
+        BOXES[name],
+        config=_cfg(n_samples=50),
+        properties={"theta": (d2r(40), 10.0)},
+    )
+    p = r.properties[0]
+    assert p["status"] == "violated" and p["counterexample"]["step"] == 0 and p["lost_at"] == 0
+
+
+def test_random_torch_policy_is_accepted():
+    name = "acrobot"
+    env = make_env(name, image_size=SIZE)
+    torch.manual_seed(0)
+    actor = torch.nn.Sequential(
+        torch.nn.Linear(env.observation_space.shape[0], 8), torch.nn.ReLU(), torch.nn.Linear(8, 3)
+    )
+    r = reach(
+        actor,
+        make_scene(name, SIZE),
+        2,
+        BOXES[name],
+        action="discrete",
+        config=_cfg(n_samples=500, max_cells=8),
+    )
+    assert r.escapes == 0
+
+
+def test_bad_input_is_named_before_any_bound():
+    model = tiny_policy("pendulum")
+    scene = make_scene("pendulum", SIZE)
+    with pytest.raises(ValueError, match="horizon must be an integer >= 1, got 0"):
+        reach(model, scene, 0, BOXES["pendulum"])
+    with pytest.raises(ValueError, match=r"inverted interval for dimension 0 \('theta'\)"):
+        reach(model, scene, 2, [[0.5, 0.4], [0.0, 0.0]])
+    with pytest.raises(ValueError, match="initial box must be"):
+        reach(model, scene, 2, [[0.5, 0.6]])
+    with pytest.raises(ValueError, match="mode must be one of .*, got 'loose'"):
+        reach(model, scene, 2, BOXES["pendulum"], config=ReachConfig(mode="loose"))
+    with pytest.raises(
+        ValueError, match="takes observations of 301 features but pendulum at 12 px"
+    ):
+        reach(model, make_scene("pendulum", 12), 2, BOXES["pendulum"])
+    with pytest.raises(ValueError, match="has box actions but cartpole has discrete"):
+        reach(model, make_scene("cartpole", SIZE), 2, BOXES["cartpole"])
+    with pytest.raises(ValueError, match="property on unknown state variable 'omega'"):
+        reach(model, scene, 1, BOXES["pendulum"], properties={"omega": (0, 1)})
+    with pytest.raises(ValueError, match=r"property 'theta' must be \(lo, hi\) with lo <= hi"):
+        reach(model, scene, 1, BOXES["pendulum"], properties={"theta": (1.0, 0.0)})
+    with pytest.raises(ValueError, match="partitions=9 exceeds the cell budget max_cells=8"):
+        ReachConfig(partitions=9, max_cells=8)
