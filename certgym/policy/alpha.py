@@ -8,9 +8,10 @@ CROWN.
 - "final": one pair of slopes (lower, upper line) per output row and neuron, in the final pass.
 - "full" (auto_LiRPA's optimised CROWN): also one pair per *pre-activation bound* and neuron of
   every earlier layer, so the intermediate bounds that set each relaxation tighten too. Each
-  iterate recomputes every activation's input bounds with its own slopes (intersected with the
-  best bounds found so far, which are all sound), then the final pass on them; the gradient of
-  the summed final bound reaches every slope through those intermediate bounds.
+  iterate recomputes the input bounds of every neuron CROWN left unstable with its own slopes
+  (met with CROWN's; the other neurons' relaxations are exact whatever their bounds), then
+  the final pass on them; the gradient of the summed final bound reaches every slope through
+  those intermediate bounds (straight through the intersection).
 
 Slopes are kept within the range of the relaxation's derivatives on the initial input bounds
 (for ReLU: [0, 1]), Adam runs at most `alpha_steps` iterations and stops early once the bound
@@ -18,8 +19,6 @@ has not improved by a relative 1e-4 for `patience` iterations.
 """
 
 from __future__ import annotations
-
-import math
 
 import torch
 from torch import Tensor
@@ -86,28 +85,45 @@ def optimise(p, last: int, rows: Tensor, A0: Tensor, b0: Tensor, config):
             before = [j for j in acts if j < s]
             if not before:
                 continue
+            # only the neurons CROWN left unstable: the others' relaxations are exact whatever
+            # their bounds, which stay CROWN's
+            l, u = p.pre[s]
+            need = ops[s].inexact(l, u)  # (B, n)
+            count = need.sum(1)
+            R = int(count.max()) if B else 0
+            if R == 0:
+                continue
+            order = torch.argsort((~need).to(torch.int8), dim=1, stable=True)[:, :R]
+            n = need.shape[1]
+            onehot = torch.zeros(B, R, n, dtype=DTYPE, device=box.device)
+            onehot.scatter_(2, order[..., None], 1.0)
             shape = ops[s - 1].out_shape if s >= 1 else p.net.input_shape
-            n = math.prod(shape)
-            eye = torch.eye(n, dtype=DTYPE, device=box.device)
-            rows_of[s] = torch.cat([eye, -eye]).reshape((2 * n,) + shape).expand((B, 2 * n) + shape)
-            inter[s] = _params(p, before, 2 * n)
+            rows_of[s] = (torch.cat([onehot, -onehot], 1).reshape((B, 2 * R) + shape), order)
+            inter[s] = _params(p, before, 2 * R)
     tensors = [t for par in [final, *inter.values()] for pair, _ in par.values() for t in pair]
     opt = torch.optim.Adam(tensors, lr=config.alpha_lr)
     best_A, best_b = A0.clone(), b0.clone()
     best_v = _lower(A0, b0, box)
-    best_pre = {j: (p.pre[j][0].clone(), p.pre[j][1].clone()) for j in acts}
+    # Each iterate's intermediate bounds are met with CROWN's (sound for every iterate); a plain
+    # intersection would cut the gradient wherever CROWN's is the tighter and let the slopes
+    # drift, so the gradient passes straight through to the iterate's own bounds.
+    init_pre = {j: (p.pre[j][0].clone(), p.pre[j][1].clone()) for j in acts}
     ref, stale = float(best_v.sum()), 0
     for _ in range(config.alpha_steps):
         opt.zero_grad()
-        pre = dict(best_pre)
+        pre = dict(init_pre)
         for s, par in inter.items():  # the starts in network order
-            n = rows_of[s].shape[1] // 2
-            A, b = p.backward(s - 1, rows_of[s], {j: par[j][0] for j in par}, pre)
+            rows_s, order = rows_of[s]
+            R = order.shape[1]
+            A, b = p.backward(s - 1, rows_s, {j: par[j][0] for j in par}, pre)
             low = _lower(A, b, box)
-            l = torch.maximum(low[:, :n].reshape(best_pre[s][0].shape), best_pre[s][0])
-            u = torch.minimum(-low[:, n:].reshape(best_pre[s][1].shape), best_pre[s][1])
-            pre[s] = (l, u)
-            best_pre[s] = (l.detach(), u.detach())
+            l0, u0 = init_pre[s]
+            l, u = low[:, :R], -low[:, R:]
+            # met with CROWN's bounds for their value, with the gradient of the iterate's own
+            # (straight through), so the slopes keep being pulled toward tighter bounds
+            l = l + (torch.maximum(l, l0.gather(1, order)) - l).detach()
+            u = u + (torch.minimum(u, u0.gather(1, order)) - u).detach()
+            pre[s] = (l0.scatter(1, order, l), u0.scatter(1, order, u))
         A, b = p.backward(last, rows, {j: final[j][0] for j in acts}, pre)
         v = _lower(A, b, box)
         if not bool(torch.isfinite(v).all()):

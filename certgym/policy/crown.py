@@ -217,8 +217,23 @@ class _Input:
         self.xb = x.bounds  # LinearBounds (B, K)
         self._stack(self.xb)
         mx = _mag(self.xb.lo, self.xb.hi)  # (B, K)
-        self.va = (self.Wa.abs() @ mx[..., None])[..., 0]  # (B, h): |Wa| |x|
         self.h = op.W.shape[0]
+        Wabs = self.Wa.abs()
+        va = (Wabs @ mx[..., None])[..., 0]  # (B, h): |Wa| |x|
+        # per unit of |lam| at the fused layer's output, all that `substitute` can lose: the
+        # product lam Wa and its offset (|lam_k| <= |lam| |Wa|), the input's [A | b]
+        # substitution, and the fused constants
+        self.lam_err = (
+            gamma(self.h + 2) * (va + self.wb.abs())
+            + self.wb_err
+            + gamma(self.K + 3) * (Wabs @ self.vin[..., None])[..., 0]
+        )
+        # lam Wa mid in one small product: (lam Wa) mid = lam (Wa mid); the reassociation
+        # changes the rounding only, covered by gamma_(h + K + 3) of the same magnitudes
+        self.Wmid = self.Wa @ self.mid  # (B, h, d + 1)
+        self.lam_err = (
+            self.lam_err + gamma(self.h + self.K + 3) * (Wabs @ self.vin[..., None])[..., 0]
+        )
 
     def _stack(self, xb: LinearBounds) -> None:
         """[A | b] of each side, (B, K, d + 1), so one product gives a bound's A and b, and
@@ -227,6 +242,8 @@ class _Input:
         self.up = torch.cat([xb.uA, xb.ub[..., None]], -1)
         self.interval = (xb.lo, xb.hi)
         self.K = self.low.shape[1]
+        self.mid = 0.5 * self.low + 0.5 * self.up
+        self.rad = 0.5 * self.up - 0.5 * self.low
         # |[A | b]| @ [|v|, 1] per feature (both sides), for the substitution's rounding bound
         self.vin = torch.bmm(self.low.abs() + self.up.abs(), self._mz[..., None])[..., 0]
 
@@ -246,31 +263,32 @@ class _Input:
             self._first_cache = (lo, hi, err, vh)
         return self._first_cache
 
-    def substitute(self, lam: Tensor, shallow: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+    def substitute(self, lam: Tensor, shallow=False, folded=False) -> tuple[Tensor, Tensor, Tensor]:
         """Lower bound of lam . x as (A (B, c, d), b (B, c), err (B, c)), valid as
         A z + b - err; lam is at the input of op `self.fused` ((B, c, h) for a fused input,
         (B, c, *input_shape) otherwise). `shallow` substitutes the first layer's own linear
         bounds (by the signs of lam per neuron, not per input feature): looser, and far cheaper
-        for wide inputs."""
+        for wide inputs. `folded`: the rounding terms proportional to |lam| (`lam_err`) are
+        already counted by the caller."""
         if self.fused and shallow:
             lo, hi, e1, vh = self._first()
             Ab = lam.clamp(min=0) @ lo + lam.clamp(max=0) @ hi
-            err = gamma(self.h + 2) * _absdot(lam, vh) + _absdot(lam, e1)
+            err = gamma(self.h + 2) * _absdot(lam, vh) + _absdot(lam, e1)  # (not lam_err)
             A, b = Ab[..., :-1], Ab[..., -1]
             off = torch.zeros_like(b)
             return self._outer_compose(A, b, err, off)
+        # lam+ low + lam- up = lam mid - |lam| rad, mid and rad the half sum and half
+        # difference of the two sides' [A | b] (their rounding is within the `vin` term)
         if self.fused:
             lam_k = lam @ self.Wa  # (B, c, K)
-            off = (lam * self.wb[:, None]).sum(-1)
-            err = gamma(self.h + 2) * _absdot(lam, self.va + self.wb.abs()) + _absdot(
-                lam, self.wb_err
-            )
+            off = (lam @ self.wb[..., None])[..., 0]
+            err = torch.zeros_like(off) if folded else _absdot(lam, self.lam_err)
+            Ab = lam @ self.Wmid - lam_k.abs() @ self.rad  # (B, c, d + 1)
         else:
             lam_k = lam.reshape(lam.shape[:2] + (-1,))
             off = torch.zeros(lam.shape[:2], dtype=DTYPE, device=lam.device)
-            err = torch.zeros_like(off)
-        Ab = lam_k.clamp(min=0) @ self.low + lam_k.clamp(max=0) @ self.up  # (B, c, d + 1)
-        err = err + gamma(self.K + 1) * _absdot(lam_k, self.vin)
+            err = gamma(self.K + 3) * _absdot(lam_k, self.vin)
+            Ab = lam_k @ self.mid - lam_k.abs() @ self.rad
         A, b = Ab[..., :-1], Ab[..., -1] + off
         return self._outer_compose(A, b, err, off)
 
@@ -317,6 +335,7 @@ class _Pass:
         self.ivs: dict[int, tuple[Tensor, Tensor]] = {}  # op index -> interval of its input
         self.vabs: dict[int, Tensor] = {}  # affine op -> |W| m + |b|, (B, *out_shape)
         self.mag: dict[int, Tensor] = {}  # activation -> |input| bound, (B, n)
+        self.pre_err: dict[int, Tensor] = {}  # activation -> rounding of the op before, (B, n)
         self.out: tuple[Tensor, Tensor] | None = None  # interval of the network's output
 
     def record(self, j: int, lo: Tensor, hi: Tensor) -> None:
@@ -326,6 +345,14 @@ class _Pass:
         m = _mag(lo, hi)
         if not op.affine:
             self.mag[j] = m.reshape(m.shape[0], -1)
+            # the rounding of the op just before (per unit of |Lambda| at its output), folded
+            # into this activation's lines in every pass that crosses it
+            B = m.shape[0]
+            if j == self.inp.fused and self.inp.fused:
+                self.pre_err[j] = self.inp.lam_err
+            elif j - 1 in self.vabs:
+                prev = self.net.ops[j - 1]
+                self.pre_err[j] = gamma(prev.terms) * self.vabs[j - 1].reshape(B, -1)
         elif not op.exact:
             self.vabs[j] = op.forward_abs(m) + op.bias_abs()
 
@@ -337,11 +364,18 @@ class _Pass:
 
     def back(self, k: int, C: Tensor, stop: int, slopes=None, pre=None):
         """Walk C (B, c, *out_shape of op k) back to the input of op `stop`: returns (Lambda,
-        offset, rounding bound). `slopes` {j: (kl, ku)} overrides relaxation slopes, fitted on
-        `pre` {j: (l, u)} when given (alpha-CROWN)."""
+        offset, rounding bound, whether the rounding of the op before `stop` is included).
+        `slopes` {j: (kl, ku)} overrides relaxation slopes, fitted on `pre` {j: (l, u)} when
+        given (alpha-CROWN).
+
+        An activation's Lambda is `lp kl + ln ku` with lp >= 0 >= ln of disjoint supports, so
+        |Lambda| = lp |kl| - ln |ku| exactly; every rounding term proportional to |Lambda|
+        (the product's own, and that of the affine op before, `pre_err`) therefore folds into
+        two vectors applied to lp and ln, with no pass over |Lambda|."""
         lam = C
         off = torch.zeros(C.shape[:2], dtype=DTYPE, device=C.device)
         err = torch.zeros_like(off)
+        folded = False  # the rounding of the next op down is already in err
         for j in range(k, stop - 1, -1):
             op = self.net.ops[j]
             if op.affine:
@@ -349,35 +383,43 @@ class _Pass:
                     lam = op.back(lam)
                     continue
                 t = op.bias(lam)
-                err = err + gamma(op.terms) * _absdot(lam, self.vabs[j])
+                if not folded:
+                    err = err + gamma(op.terms) * _absdot(lam, self.vabs[j])
                 off = off + t
                 err = err + 2 * _U * off.abs()
                 lam = op.back(lam)
+                folded = False
                 continue
             flat = lam.reshape(lam.shape[:2] + (-1,))
             if slopes is not None and j in slopes:
                 l, u = (pre or self.pre)[j]
-                kl, bl, ku, bu = op.relaxation.lines(l[:, None], u[:, None], slopes[j])
+                kl, bl, ku, bu = op.lines_with(l[:, None], u[:, None], slopes[j])
             elif pre is not None and j in pre:
                 l, u = pre[j]
                 kl, bl, ku, bu = (t[:, None] for t in op.relaxation.lines(l, u))
             else:
                 kl, bl, ku, bu = (t[:, None] for t in self.lines_of(j))
             lp, ln = flat.clamp(min=0), flat.clamp(max=0)
-            tl, tu = lp * bl, ln * bu
             new = lp * kl + ln * ku
             n = flat.shape[-1]
-            off = off + tl.sum(-1) + tu.sum(-1)
-            err = err + gamma(n + 2) * (tl.abs().sum(-1) + tu.abs().sum(-1))
-            err = err + _U * (new.abs() * self.mag[j][:, None]).sum(-1) + 2 * _U * off.abs()
+            g, mag = gamma(n + 2), self.mag[j][:, None]
+            vl = g * bl.abs() + _U * kl.abs() * mag
+            vu = g * bu.abs() + _U * ku.abs() * mag
+            pe = self.pre_err.get(j)
+            if pe is not None:
+                vl = vl + kl.abs() * pe[:, None]
+                vu = vu + ku.abs() * pe[:, None]
+            off = off + (lp * bl).sum(-1) + (ln * bu).sum(-1)
+            err = err + (lp * vl).sum(-1) - (ln * vu).sum(-1) + 2 * _U * off.abs()
+            folded = pe is not None
             lam = new.reshape(lam.shape)
-        return lam, off, err
+        return lam, off, err, folded
 
     def backward(self, k: int, C: Tensor, slopes: dict | None = None, pre=None, shallow=False):
         """Lower bound of C . (output of op k) as an affine function (A, b) of z, with every
         rounding loss already taken off b."""
-        lam, off, err = self.back(k, C, self.inp.fused, slopes, pre)
-        A, b, e = self.inp.substitute(lam, shallow)
+        lam, off, err, folded = self.back(k, C, self.inp.fused, slopes, pre)
+        A, b, e = self.inp.substitute(lam, shallow, folded)
         b = b + off
         total = (err + e) * (1.0 + 8 * _U) + 4 * _U * b.abs() + 1e-300
         return A, b - total
@@ -397,13 +439,37 @@ def ibp(net: Network, x) -> list[tuple[Tensor, Tensor]]:
     return out
 
 
-def _crown_layer(p: _Pass, k: int, chunk: int, shallow=False) -> tuple[Tensor, Tensor]:
-    """Concrete CROWN bounds of every neuron of op k's output, (B, *shape) each, computed
-    `chunk` neurons (times two: lower and upper) per backward pass."""
+def _crown_layer(p: _Pass, k: int, chunk: int, shallow=False, need=None):
+    """Concrete CROWN bounds of op k's output neurons, (B, *shape) each, computed `chunk`
+    neurons (times two: lower and upper) per backward pass. With `need` (B, n), only those
+    neurons of each cell are bounded (their rows gathered per cell, as many per cell as the
+    neediest cell has); the others get (-inf, inf), which the caller's interval intersection
+    leaves to IBP."""
     box = p.inp.box
     B = box.batch
     shape = p.net.ops[k].out_shape if k >= 0 else p.net.input_shape
     n = math.prod(shape)
+    if need is not None:
+        count = need.sum(1)
+        R = int(count.max()) if B else 0
+        lo = torch.full((B, n), -_INF, dtype=DTYPE, device=box.device)
+        hi = torch.full((B, n), _INF, dtype=DTYPE, device=box.device)
+        if R == 0:
+            return lo.reshape((B,) + shape), hi.reshape((B,) + shape)
+        # each cell's needed neurons first; the rest of its R rows are other (distinct)
+        # neurons, whose bounds are just as sound
+        order = torch.argsort((~need).to(torch.int8), dim=1, stable=True)[:, :R]
+        for s in range(0, R, chunk):
+            e = min(R, s + chunk)
+            idx = order[:, s:e]  # (B, m)
+            rows = torch.zeros(B, e - s, n, dtype=DTYPE, device=box.device)
+            rows.scatter_(2, idx[..., None], 1.0)
+            rows = torch.cat([rows, -rows], 1).reshape((B, 2 * (e - s)) + shape)
+            A, b = p.backward(k, rows, shallow=shallow)
+            low = _concrete_lower(A, b, box)
+            lo.scatter_(1, idx, low[:, : e - s])
+            hi.scatter_(1, idx, -low[:, e - s :])
+        return lo.reshape((B,) + shape), hi.reshape((B,) + shape)
     los, his = [], []
     for s in range(0, n, chunk):
         e = min(n, s + chunk)
@@ -430,7 +496,7 @@ def _spec_interval(p: _Pass, rows: Tensor) -> Tensor:
         lo, hi = p.out
         lam, off, err = rows, 0.0, 0.0
     else:
-        lam, off, err = p.back(last, rows, stop)
+        lam, off, err, _ = p.back(last, rows, stop)
         lo, hi = p.ivs[stop] if stop in p.ivs else p.inp.intervals()
     B, R = lam.shape[:2]
     flat = lam.reshape(B, R, -1)
@@ -487,8 +553,13 @@ def crown(
     for j in range(inp.fused, len(net.ops)):
         op = net.ops[j]
         if not op.affine:
-            lo, hi = _crown_layer(p, j - 1, config.chunk, config.intermediate == "first")
-            cur = (torch.maximum(cur[0], lo), torch.minimum(cur[1], hi))
+            # only neurons whose relaxation on the interval so far is inexact need CROWN
+            need = op.inexact(cur[0], cur[1]).reshape(B, -1)
+            lo, hi = _crown_layer(p, j - 1, config.chunk, config.intermediate == "first", need)
+            cur = (
+                torch.maximum(cur[0], lo.reshape(cur[0].shape)),
+                torch.minimum(cur[1], hi.reshape(cur[1].shape)),
+            )
             p.pre[j] = (cur[0].reshape(B, -1), cur[1].reshape(B, -1))
         p.record(j, *cur)
         cur = op.interval(*cur)

@@ -253,17 +253,60 @@ class AffineOp(Op):
 
 
 class ActOp(Op):
+    """An elementwise activation with a relaxation. `kinks`: the points where a piecewise
+    linear activation bends (it is exactly linear on any interval without one inside), or
+    None for a smooth activation."""
+
     affine = False
 
-    def __init__(self, relaxation: Relaxation, in_shape):
+    def __init__(self, relaxation: Relaxation, in_shape, kinks=None):
         super().__init__(in_shape)
         self.relaxation = relaxation
+        self.kinks = kinks
 
     def forward(self, x):
         return self.relaxation.f(x)
 
     def interval(self, lo, hi):
         return self.relaxation.image(lo, hi)  # sound and rounded outward by the relaxation
+
+    def lines_with(self, l: Tensor, u: Tensor, slopes):
+        """Lines with the given slopes (kl, ku) and exact offsets on [l, u] (alpha-CROWN).
+        A ReLU or leaky ReLU (`neg_slope` set) has them in closed form: h(v) = f(v) - k v is
+        piecewise linear with its kink at 0, so its extremes on [l, u] are at l, u and 0
+        clamped into [l, u]; each is padded for its rounding (two products and a difference,
+        under 4 ulps of |v| + |k v|). Others use the relaxation table."""
+        a = getattr(self, "neg_slope", None)
+        if a is None:
+            return self.relaxation.lines(l, u, slopes)
+        kl, ku = slopes
+        z = torch.clamp(torch.zeros_like(l), l, u)
+
+        def h(v, k):
+            f = torch.where(v >= 0, v, a * v)
+            kv = k * v
+            return f - kv, 4 * _U * 2 * (v.abs() + kv.abs()) + 1e-300
+
+        hl, pl = h(l, kl)
+        hu, pu = h(u, kl)
+        hz, pz = h(z, kl)
+        bl = torch.minimum(torch.minimum(hl - pl, hu - pu), hz - pz)
+        hl, pl = h(l, ku)
+        hu, pu = h(u, ku)
+        hz, pz = h(z, ku)
+        bu = torch.maximum(torch.maximum(hl + pl, hu + pu), hz + pz)
+        return kl, bl, ku, bu
+
+    def inexact(self, lo: Tensor, hi: Tensor) -> Tensor:
+        """Where the relaxation on [lo, hi] is not the activation itself: a kink strictly
+        inside (piecewise linear), or a non-degenerate interval (smooth). Bounds of the other
+        neurons cannot change any relaxation line."""
+        if self.kinks is None:
+            return hi > lo
+        out = torch.zeros_like(lo, dtype=torch.bool)
+        for k in self.kinks:
+            out |= (lo < k) & (hi > k)
+        return out
 
 
 class ClampOp(ActOp):
@@ -281,11 +324,23 @@ class ClampOp(ActOp):
             low,
             high,
         )
-        super().__init__(rel, in_shape)
+        super().__init__(rel, in_shape, kinks=(low, high))
 
 
-def _act(name):
-    return lambda m, shape: ActOp(get_relaxation(name), shape)
+def _act(name, kinks=None):
+    return lambda m, shape: ActOp(get_relaxation(name), shape, kinks)
+
+
+def _relu(m, shape):
+    op = ActOp(get_relaxation("relu"), shape, (0.0,))
+    op.neg_slope = 0.0
+    return op
+
+
+def _leaky(m, shape):
+    op = ActOp(leaky_relu(m.negative_slope), shape, (0.0,))
+    op.neg_slope = float(m.negative_slope)
+    return op
 
 
 # module type -> factory(module, input shape) -> Op
@@ -296,11 +351,13 @@ LAYERS: dict[type, Callable[[nn.Module, tuple[int, ...]], Op]] = {
     nn.Identity: lambda m, shape: IdentityOp(shape),
     nn.Dropout: lambda m, shape: IdentityOp(shape),  # identity in eval mode
     Affine: AffineOp,
-    nn.ReLU: _act("relu"),
+    nn.ReLU: _relu,
     nn.Tanh: _act("tanh"),
     nn.Sigmoid: _act("sigmoid"),
-    nn.LeakyReLU: lambda m, shape: ActOp(leaky_relu(m.negative_slope), shape),
-    nn.Hardtanh: lambda m, shape: ActOp(clamp(m.min_val, m.max_val), shape),
+    nn.LeakyReLU: _leaky,
+    nn.Hardtanh: lambda m, shape: ActOp(
+        clamp(m.min_val, m.max_val), shape, (float(m.min_val), float(m.max_val))
+    ),
     Clamp: ClampOp,
 }
 

@@ -323,6 +323,40 @@ def _hull_pair(alo, ahi, blo, bhi, wrapped):
     return lo, hi
 
 
+def _join(a: Cells, b: Cells, wrapped) -> Cells:
+    """One cell holding both cells of each pair. Pairs over the same root (the successors of
+    one part under two actions, say) stay symbolic: with D the largest gap between the two
+    lower functions over the root, (L1 + L2) / 2 - D / 2 lies below both (min(L1, L2) is
+    (L1 + L2) / 2 - |L1 - L2| / 2), and likewise above. Other pairs become box cells over the
+    hull of their boxes."""
+    h_lo, h_hi = _hull_pair(a.lo, a.hi, b.lo, b.hi, wrapped)
+    w_lo, w_hi = torch.minimum(a.w_lo, b.w_lo), torch.maximum(a.w_hi, b.w_hi)
+    out = Cells.boxes(h_lo, h_hi, w_lo, w_hi, a.leaf)
+    same = (a.root_lo == b.root_lo).all(1) & (a.root_hi == b.root_hi).all(1)
+    for k in wrapped:  # offsets of one angle may differ by a turn: leave those to the hull
+        same &= (a.lo[:, k] - b.lo[:, k]).abs() < math.pi
+    idx = same.nonzero()[:, 0]
+    if not len(idx):
+        return out
+    a, b = a[idx], b[idx]
+    box = Box(a.root_lo, a.root_hi)
+    mz = torch.maximum(a.root_lo.abs(), a.root_hi.abs())[:, None]  # (P, 1, n)
+
+    def side(A1, b1, A2, b2, lower):
+        d_lo, d_hi = concrete(A1 - A2, b1 - b2, box)
+        D = torch.maximum(d_hi, -d_lo)
+        A = 0.5 * A1 + 0.5 * A2
+        c = 0.5 * b1 + 0.5 * b2
+        pad = 4 * _EPS * ((A.abs() * mz).sum(-1) + c.abs() + D) + 1e-300
+        return A, (c - 0.5 * D - pad) if lower else (c + 0.5 * D + pad)
+
+    lA, lb = side(a.lA, a.lb, b.lA, b.lb, True)
+    uA, ub = side(a.uA, a.ub, b.uA, b.ub, False)
+    out.root_lo[idx], out.root_hi[idx] = a.root_lo, a.root_hi
+    out.lA[idx], out.lb[idx], out.uA[idx], out.ub[idx] = lA, lb, uA, ub
+    return out
+
+
 def merge(cells: Cells, budget: int, wrapped: tuple[int, ...] = ()) -> tuple[Cells, int]:
     """Merge cells until at most `budget` remain: in rounds, the pairs (of one initial leaf)
     whose hull grows least, each merged pair becoming a box cell over the hull. Growth is the
@@ -370,14 +404,7 @@ def merge(cells: Cells, budget: int, wrapped: tuple[int, ...] = ()) -> tuple[Cel
             order = torch.argsort(best_cost[pairs])[:need]
             pairs = pairs[order]
             partner = best[pairs]
-        h_lo, h_hi = _hull_pair(lo[pairs], hi[pairs], lo[partner], hi[partner], wrapped)
-        merged = Cells.boxes(
-            h_lo,
-            h_hi,
-            torch.minimum(cells.w_lo[pairs], cells.w_lo[partner]),
-            torch.maximum(cells.w_hi[pairs], cells.w_hi[partner]),
-            cells.leaf[pairs],
-        )
+        merged = _join(cells[pairs], cells[partner], wrapped)
         keep = torch.ones(B, dtype=torch.bool)
         keep[pairs] = False
         keep[partner] = False
