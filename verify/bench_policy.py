@@ -10,6 +10,11 @@ alpha-CROWN, interval propagation (IBP) and CROWN over the naive L-infinity ball
 same observation set (centre = middle of each feature's interval, radius = the largest
 half-width over features), which is what a pixel-space verifier would have to assume.
 Output width: mean over the actor's outputs (the torque for Pendulum, the logits otherwise).
+
+Also, in the same run: full alpha-CROWN (the slopes behind every layer's bounds optimised too,
+as auto_LiRPA's optimised CROWN does; `FULL` below gives its iterations and step size), and for
+the discrete actors the logit differences' widths with the specification C folded into the
+last layer and without (C applied to the logits' intervals, as before issue 17).
 """
 
 from __future__ import annotations
@@ -39,8 +44,21 @@ BOXES = {  # the paper's boxes, velocities at rest
 }
 
 
+FULL = CrownConfig(alpha="full", alpha_steps=60, alpha_lr=0.05, patience=10)
+N_ACTIONS = {"cartpole": 2, "acrobot": 3}
+
+
 def width(b: LinearBounds) -> float:
     return float((b.upper() - b.lower()).mean())
+
+
+def differences(n: int) -> torch.Tensor:
+    """The rows e_i - e_j, i != j, of n logits."""
+    rows = [(i, j) for i in range(n) for j in range(n) if i != j]
+    C = torch.zeros(len(rows), n, dtype=DTYPE)
+    for r, (i, j) in enumerate(rows):
+        C[r, i], C[r, j] = 1.0, -1.0
+    return C
 
 
 def measure(net, x, config, repeat):
@@ -84,6 +102,12 @@ def main(argv=None) -> None:
         }
         r["crown_s"], r["crown_width"] = measure(net, obs, None, args.repeat)
         r["alpha_s"], r["alpha_width"] = measure(net, obs, CrownConfig(alpha=True), 1)
+        r["full_s"], r["full_width"] = measure(net, obs, FULL, 1)
+        if name in N_ACTIONS:
+            C = differences(N_ACTIONS[name])
+            for key, fold in (("diff_unfolded", False), ("diff_folded", True)):
+                out = crown(net, obs, C=C, config=CrownConfig(fold=fold))
+                r[key] = float((out.upper() - out.lower()).mean())
         r["ibp_s"], r["ibp_width"] = measure_ibp(net, obs, args.repeat)
         # the naive L-infinity ball around the observation set
         dense = obs.dense()
@@ -114,14 +138,17 @@ def main(argv=None) -> None:
         "Width = mean over the actor's outputs of upper - lower (torque for Pendulum, logits",
         "otherwise); `sampled` is the range of the real actor over 500 sampled states. The naive",
         "L-infinity ball is centred on the observation set with the radius eps that covers it,",
-        "bounded with CROWN too. Seconds: best of "
-        f"{args.repeat} (alpha-CROWN and the ball: one run). Same run, same machine.",
+        "bounded with CROWN too. `full alpha` optimises the slopes behind every layer's bounds",
+        f"({FULL.alpha_steps} Adam steps at most, learning rate {FULL.alpha_lr}, stopping after "
+        f"{FULL.patience} without gain). Seconds: best of {args.repeat} (alpha-CROWN and the "
+        "ball: one run). Same run, same machine.",
         "",
         f"Machine: {machine_info()}",
         "",
         "| env | px | policy | bounded features | CROWN s | CROWN width | alpha-CROWN width "
+        "| full alpha s | full alpha width "
         "| IBP s | IBP width | L-inf eps | L-inf width | L-inf / CROWN | sampled |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         untrained = r["policy"] == "untrained"
@@ -132,6 +159,7 @@ def main(argv=None) -> None:
             f"| {r['env']} | {r['size']} | {'untrained' if untrained else 'shipped'}"
             f" | {r['bounded_features']} / {r['features']} | "
             f"{r['crown_s']:.4f} | {r['crown_width']:.4g} | {r['alpha_width']:.4g} | "
+            f"{r['full_s']:.2f} | {r['full_width']:.4g} | "
             f"{r['ibp_s']:.4f} | {r['ibp_width']:.4g} | {r['linf_eps']:.3f} | "
             f"{r['linf_width']:.4g} | {ratio} | "
             f"{r['sampled_range']:.4g} |"
@@ -140,6 +168,27 @@ def main(argv=None) -> None:
         "",
         "`constant`: CROWN proves the output constant over the box (the action clip is active",
         "everywhere), where the L-infinity ball cannot.",
+        "",
+        "## The logit differences, with and without folding C into the last layer",
+        "",
+        "Mean width over the rows e_i - e_j of the interval CROWN gives (its linear bounds",
+        "concretised, met with the interval part): `unfolded` takes the interval part from C",
+        "applied to the logits' intervals, `folded` from (C W) h + C b over the last hidden",
+        "layer's interval. These rows decide which discrete actions are possible.",
+        "",
+        "| env | px | policy | unfolded | folded | gain |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        if "diff_folded" not in r:
+            continue
+        lines.append(
+            f"| {r['env']} | {r['size']} | "
+            f"{'untrained' if r['policy'] == 'untrained' else 'shipped'} | "
+            f"{r['diff_unfolded']:.4g} | {r['diff_folded']:.4g} | "
+            f"{r['diff_unfolded'] - r['diff_folded']:.4g} |"
+        )
+    lines += [
         "",
         "Reproduce: `python verify/bench_policy.py` (uses the shipped results/policies/; where",
         "none is shipped for a size, an `untrained` seed-0 actor of the same architecture).",

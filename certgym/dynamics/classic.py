@@ -55,6 +55,28 @@ def cartpole_step(x, force):
     )
 
 
+def cartpole_step_batch(states, actions):
+    """Gymnasium's own vectorised CartPole-v1 step (`CartPoleVectorEnv`, the same formulas as
+    `CartPoleEnv.step`) for N states at once: (N, 4) states, (N,) actions -> (N, 4)."""
+    import numpy as np
+    from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
+
+    states = np.asarray(states, dtype=np.float64)
+    n = states.shape[0]
+    env = _CARTPOLE_VEC.get(n)
+    if env is None:
+        env = _CARTPOLE_VEC[n] = CartPoleVectorEnv(num_envs=n)
+        env.reset(seed=0)
+    env.state = states.T.copy()
+    env.steps[:] = 0
+    env.prev_done[:] = False  # no autoreset: every state is stepped
+    env.step(np.asarray(actions, dtype=np.int64).reshape(n))
+    return np.asarray(env.state, dtype=np.float64).T.copy()
+
+
+_CARTPOLE_VEC: dict = {}
+
+
 # ---------------------------------------------------------------------------- Pendulum-v1
 PD_MAX_SPEED = 8.0
 PD_MAX_TORQUE = 2.0
@@ -144,6 +166,7 @@ SYSTEMS = {
         step=cartpole_step,
         action="discrete",
         inputs=(-CP_FORCE_MAG, CP_FORCE_MAG),
+        step_batch=cartpole_step_batch,
     ),
     "pendulum": System(
         name="pendulum",

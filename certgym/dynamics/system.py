@@ -56,6 +56,10 @@ class System:
             clips, for example); reach boxes are intersected with them.
         get_state: `get_state(env) -> vector`; default `env.unwrapped.state`.
         set_state: `set_state(env, vector)`; default sets `env.unwrapped.state`.
+        step_batch: optional `step_batch(states (N, n_x), actions (N,)) -> states (N, n_x)`:
+            the environment's own step code for many states at once (Gymnasium's vectorised
+            CartPole, for instance); the sampled check uses it instead of stepping one state
+            at a time.
         gym_id: the Gymnasium id, when there is one (reports only; nothing is looked up).
 
     Example:
@@ -79,6 +83,7 @@ class System:
     limits: dict = field(default_factory=dict)
     get_state: Callable = unwrapped_state
     set_state: Callable = set_unwrapped_state
+    step_batch: Callable | None = None
     gym_id: str | None = None
 
     def __post_init__(self):
@@ -105,6 +110,11 @@ class System:
                 raise TypeError(
                     f"System {self.name!r}: {k} must be callable, got {getattr(self, k)!r}"
                 )
+        if self.step_batch is not None and not callable(self.step_batch):
+            raise TypeError(
+                f"System {self.name!r}: step_batch must be callable or None, got "
+                f"{self.step_batch!r}"
+            )
         if self.action not in ACTION_KINDS:
             raise ValueError(
                 f"System {self.name!r}: action must be one of {ACTION_KINDS}, got {self.action!r}"

@@ -63,7 +63,8 @@ def simulate(pol, system, wrapper, x0: np.ndarray, horizon: int, rng: np.random.
     """Roll states x0 (N, n_x) through the real closed loop: the wrapper's renderer (with fresh
     nuisance draws at every step), the policy (`Deployed.act`, SB3's predict), and the
     environment's own `step`, set to each state with `system.set_state` and read with
-    `system.get_state`. Returns the states (T + 1, N, n_x) in the environment's coordinates."""
+    `system.get_state` (or all states at once with `system.step_batch` where the system has
+    one). Returns the states (T + 1, N, n_x) in the environment's coordinates."""
     env = _live_env(wrapper)
     scene = wrapper.scene
     N = x0.shape[0]
@@ -77,6 +78,9 @@ def simulate(pol, system, wrapper, x0: np.ndarray, horizon: int, rng: np.random.
         if scene.nuisance_names:
             nuis = nuis_lo + rng.random((N, nuis_lo.size)) * (nuis_hi - nuis_lo)
         actions = pol.act(wrapper.observe(x, nuis))
+        if system.step_batch is not None:
+            xs.append(np.asarray(system.step_batch(x, actions), dtype=np.float64))
+            continue
         nxt = np.empty_like(x)
         for i in range(N):
             system.set_state(env, x[i])
@@ -135,19 +139,25 @@ def slackness(boxes: np.ndarray, samples: np.ndarray, wrapped=()) -> tuple[list,
     return upper, lower, ratio
 
 
-def properties(props: dict, names, boxes: np.ndarray, samples: np.ndarray, x0: np.ndarray) -> list:
+def properties(
+    props: dict, names, boxes: np.ndarray, samples: np.ndarray, x0: np.ndarray, horizon=None
+) -> list:
     """Each property {name: (lo, hi)} over steps 0..t: "verified" (every step's box inside),
     "violated" (a sampled trajectory leaves it; with the counterexample) or "unknown" (the
-    box leaves it at step `lost_at`, and no sample does). Samples are in the environment's
-    coordinates, boxes of wrapped angles are arcs: an arc passing pi is not inside [lo, hi]
-    for any hi <= pi, as it should not be."""
+    box leaves it at step `lost_at`, and no sample does). A run stopped before `horizon` (a
+    time budget) verifies nothing: its boxes inside the property up to the last step done give
+    "unknown" with `verified_until`. Samples are in the environment's coordinates, boxes of
+    wrapped angles are arcs: an arc passing pi is not inside [lo, hi] for any hi <= pi, as it
+    should not be."""
+    done = boxes.shape[0] - 1
+    horizon = done if horizon is None else horizon
     out = []
     for name, (lo, hi) in props.items():
         k = names.index(name)
         inside = (boxes[:, k, 0] >= lo) & (boxes[:, k, 1] <= hi)
         bad = (samples[:, :, k] < lo) | (samples[:, :, k] > hi)
         rec = {"variable": name, "bounds": [float(lo), float(hi)]}
-        if bool(inside.all()):
+        if bool(inside.all()) and done >= horizon:
             rec["status"] = "verified"
         elif bad.any():
             t, i = map(int, np.argwhere(bad)[0])
@@ -161,5 +171,7 @@ def properties(props: dict, names, boxes: np.ndarray, samples: np.ndarray, x0: n
             rec["status"] = "unknown"
         if not bool(inside.all()):
             rec["lost_at"] = int(np.argmin(inside))
+        elif done < horizon:
+            rec["verified_until"] = done
         out.append(rec)
     return out

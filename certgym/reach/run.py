@@ -265,7 +265,7 @@ def reach(
         slackness_upper=slack_u,
         slackness_lower=slack_l,
         width_ratio=ratio,
-        properties=check.properties(props, names, boxes, samples, x0),
+        properties=check.properties(props, names, boxes, samples, x0, horizon),
         cells_per_step=[c.batch for c in cell_list],
         splits=splits,
         merges=merges,

@@ -143,3 +143,22 @@ def test_step_bounds_tight_on_small_boxes(name):
     width = (b.upper() - b.lower())[0]
     sampled = v.amax(0) - v.amin(0)
     assert (width <= 1.1 * sampled + 1e-6).all(), (width, sampled)
+
+
+def test_cartpole_batch_step_is_gymnasiums_step():
+    """The sampled check steps CartPole through Gymnasium's vectorised env: the same states as
+    CartPoleEnv.step, one by one, on random states and actions (terminal ones included)."""
+    from certgym.dynamics.classic import cartpole_step_batch
+
+    system = SYSTEMS["cartpole"]
+    env = gym.make("CartPole-v1").unwrapped
+    env.reset(seed=0)
+    rng = np.random.default_rng(3)
+    lo, hi = RANGES["cartpole"]
+    x = rng.uniform(np.array(lo) * 1.5, np.array(hi) * 1.5, (2000, 4))
+    a = rng.integers(0, 2, 2000)
+    batch = cartpole_step_batch(x, a)
+    for i in range(2000):
+        system.set_state(env, x[i])
+        env.step(int(a[i]))
+        assert np.abs(np.asarray(env.state) - batch[i]).max() <= 1e-12

@@ -181,9 +181,19 @@ def test_partitions_exact_count_and_refine_by_properties(case):
 def test_time_budget_stops_at_a_step_boundary():
     name = "cartpole"
     model, scene = tiny_policy(name), make_scene(name, SIZE)
-    r = reach(model, scene, 50, BOXES[name], config=_cfg(budget_s=0.01, n_samples=100))
+    r = reach(
+        model,
+        scene,
+        50,
+        BOXES[name],
+        config=_cfg(budget_s=0.01, n_samples=100),
+        properties={"x": (-100.0, 100.0)},
+    )
     assert 0 <= r.horizon_done < 50 and r.boxes.shape[0] == r.horizon_done + 1
     assert r.samples.shape[0] == r.horizon_done + 1 and "time budget" in r.stopped
+    # inside the property for the steps done, which verifies nothing about the rest
+    p = r.properties[0]
+    assert p["status"] == "unknown" and p["verified_until"] == r.horizon_done
 
 
 def test_slackness_on_a_hand_built_case():

@@ -1,0 +1,335 @@
+"""Tightness of the reach sets: what each way of representing them proves, in one run.
+
+    python verify/bench_tightness.py            # writes results/tightness.{md,json} and figures
+
+For each environment at 25, 50 and 100 px (the shipped policy, or an untrained one of the same
+architecture where none is shipped, marked so), T = 10 (and T = 20 for CartPole), from the
+env's default initial box (conf/env/*.yaml, the paper's boxes) with its properties, these
+verifier settings run on the same policy:
+
+- `single`: today's single-box `tight` reach (one box per step, the union over actions);
+- `partition64`: the initial box cut into 64 cells (each propagated as a box, no splitting);
+- `split K=64/256/1024`: boxes, with per-step splitting of undecided cells and a cell budget K;
+- `symbolic K=256`: the same splitting, cells linear in their initial states.
+
+Each run's verification time is capped by `--budget` seconds (the run then reports the steps it
+completed). For each: the final step's width ratio per variable (box width over the sampled
+range), the slackness per step (in the .json), each property's verdict and the first step at
+which its box left it, the seconds of verification (sampling excluded), and the escapes over
+`--samples` trajectories of the real closed loop (the wrapper's renderer, the SB3 policy,
+Gymnasium's step), sampled once per (env, size, T) and checked against every run's cells.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from bench_reach import untrained_policy  # the sibling script in verify/
+from omegaconf import OmegaConf
+from stable_baselines3 import PPO
+
+from certgym.dynamics import get_system
+from certgym.envs import make_env
+from certgym.reach import ReachConfig, reach
+from certgym.reach.check import escapes, initial_samples, simulate, slackness
+from certgym.reach.step import Deployed
+from certgym.utils import machine_info
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+SIZES = (25, 50, 100)
+ENVS = ("cartpole", "pendulum", "acrobot")
+SETTINGS = {
+    "single": dict(mode="tight", max_cells=1, split_depth=0),
+    "partition64": dict(mode="tight", partitions=64, max_cells=64, split_depth=0),
+    "split K=64": dict(mode="tight", max_cells=64),
+    "split K=256": dict(mode="tight", max_cells=256),
+    "split K=1024": dict(mode="tight", max_cells=1024),
+    "symbolic K=256": dict(mode="symbolic", max_cells=256),
+}
+GOALS = """\
+Goals (issue 11), from the paper's boxes on this 2-core CPU:
+- CartPole 25 and 50 px: |theta| <= 12 deg and |x| <= 2.4 verified for T = 10 in at most
+  60 s of verification, width ratio at T = 10 at most 3 for x and theta;
+- Acrobot 25 px: no box vacuous for T = 10 (theta1 and theta2 widths below pi), and
+  |theta1| <= 90 deg verified for T = 10;
+- Pendulum 25 px: width ratio at T = 10 at most 1.5 for both variables."""
+
+
+def env_config(name: str):
+    c = OmegaConf.to_container(OmegaConf.load(CONF / "env" / f"{name}.yaml"), resolve=True)
+    return c["initial_box"], c.get("properties") or {}
+
+
+def one_run(model, scene, env, system, horizon, box, props, setting, budget, samples, x0):
+    cfg = ReachConfig(
+        n_samples=1, progress=False, budget_s=budget, **SETTINGS[setting]
+    )  # reach's own check uses the corners only: the shared samples are checked below
+    t0 = time.perf_counter()
+    r = reach(model, scene, horizon, box, config=cfg, properties=props, system=system, env=env)
+    wall = time.perf_counter() - t0
+    h = r.horizon_done
+    wrapped = system.wrapped_index
+    s = samples[: h + 1]
+    esc = int(escapes(r.cell_boxes, s, wrapped).sum())
+    up, lo, ratio = slackness(r.boxes, s, wrapped)
+    from certgym.reach.check import properties
+
+    verdicts = properties(props, r.state_names, r.boxes, s, x0, horizon)
+    t = r.timings_s
+    return {
+        "setting": setting,
+        "horizon": horizon,
+        "horizon_done": h,
+        "seconds": t["total"],
+        "seconds_wall": wall,
+        "stages_s": {k: t[k] for k in ("observation", "policy", "dynamics", "envelope")},
+        "escapes": esc,
+        "n_samples": int(s.shape[1]),
+        "width_ratio": ratio[-1],
+        "widths": (r.boxes[-1, :, 1] - r.boxes[-1, :, 0]).tolist(),
+        "max_angle_width": [float((r.boxes[:, k, 1] - r.boxes[:, k, 0]).max()) for k in wrapped],
+        "slackness_upper": up,
+        "slackness_lower": lo,
+        "properties": verdicts,
+        "cells_per_step": r.cells_per_step,
+        "merges": r.merges,
+        "splits": r.splits,
+        "stopped": r.stopped,
+        "boxes": r.boxes.tolist(),
+    }
+
+
+def figure(rows, names, out: Path):
+    """Per env at its smallest size: the width of each variable per step, every setting,
+    beside the sampled range."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for env in sorted({r["env"] for r in rows}):
+        rs = [
+            r
+            for r in rows
+            if r["env"] == env
+            and r["size"] == min(x["size"] for x in rows if x["env"] == env)
+            and r["horizon"] == 10
+        ]
+        if not rs:
+            continue
+        n = len(names[env])
+        fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.6), squeeze=False)
+        for k, ax in enumerate(axes[0]):
+            for r in rs:
+                b = np.asarray(r["boxes"])
+                ax.semilogy(
+                    range(b.shape[0]),
+                    np.maximum(b[:, k, 1] - b[:, k, 0], 1e-9),
+                    "o-",
+                    ms=3,
+                    label=r["setting"],
+                )
+            sr = rs[0]["sampled_range"][k]
+            ax.semilogy(range(len(sr)), np.maximum(sr, 1e-9), "k--", label="sampled range")
+            ax.set_title(names[env][k])
+            ax.set_xlabel("step")
+            ax.grid(alpha=0.3)
+        axes[0, 0].set_ylabel("box width")
+        axes[0, -1].legend(fontsize=7)
+        fig.suptitle(f"{env} at {rs[0]['size']} px: reach-box widths per setting")
+        fig.tight_layout()
+        fig.savefig(out / f"tightness_{env}.png", dpi=100)
+        plt.close(fig)
+
+
+def goals(rows) -> list[str]:
+    """Each goal: met or not, with the best figure reached and the setting that reached it."""
+
+    def pick(env, size, horizon=10):
+        return [
+            r for r in rows if r["env"] == env and r["size"] == size and r["horizon"] == horizon
+        ]
+
+    def status(r, var):
+        return next(p["status"] for p in r["properties"] if p["variable"] == var)
+
+    out = []
+    for size in (25, 50):
+        rs = pick("cartpole", size)
+        if not rs:
+            continue
+        ok = [
+            r
+            for r in rs
+            if r["horizon_done"] == 10
+            and status(r, "theta") == "verified"
+            and status(r, "x") == "verified"
+            and r["seconds"] <= 60
+        ]
+        names = ("x", "x_dot", "theta", "theta_dot")
+        ratio = [
+            r
+            for r in ok
+            if all(
+                r["width_ratio"][names.index(v)] is not None
+                and r["width_ratio"][names.index(v)] <= 3
+                for v in ("x", "theta")
+            )
+        ]
+        best = min(rs, key=lambda r: r["width_ratio"][2] or math.inf)
+        out.append(
+            f"- CartPole {size} px: both properties verified in <= 60 s: "
+            f"{'MET (' + ok[0]['setting'] + ')' if ok else 'NOT met'}; width ratio <= 3 for x and "
+            f"theta as well: {'MET (' + ratio[0]['setting'] + ')' if ratio else 'NOT met'}. Best "
+            f"theta ratio {best['width_ratio'][2]:.3g} ({best['setting']}, theta "
+            f"{status(best, 'theta')}, {best['seconds']:.0f} s)."
+        )
+    rs = pick("acrobot", 25)
+    if rs:
+        finite = [r for r in rs if r["horizon_done"] == 10 and max(r["max_angle_width"]) < math.pi]
+        both = [r for r in finite if status(r, "theta1") == "verified"]
+        best = min(rs, key=lambda r: max(r["max_angle_width"]))
+        out.append(
+            f"- Acrobot 25 px: no vacuous box: {'MET (' + finite[0]['setting'] + ')' if finite else 'NOT met'}"
+            f"; |theta1| <= 90 deg verified too: {'MET (' + both[0]['setting'] + ')' if both else 'NOT met'}"
+            f". Best: largest angle width {max(best['max_angle_width']):.3g} rad ({best['setting']},"
+            f" {best['horizon_done']} steps done)."
+        )
+    rs = pick("pendulum", 25)
+    if rs:
+        ok = [
+            r
+            for r in rs
+            if r["horizon_done"] == 10 and all(v is not None and v <= 1.5 for v in r["width_ratio"])
+        ]
+        best = min(rs, key=lambda r: max(v or math.inf for v in r["width_ratio"]))
+        out.append(
+            f"- Pendulum 25 px: width ratio <= 1.5: {'MET (' + ok[0]['setting'] + ')' if ok else 'NOT met'}"
+            f". Best {max(best['width_ratio']):.3g} ({best['setting']})."
+        )
+    return out
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--envs", nargs="*", default=list(ENVS))
+    parser.add_argument("--sizes", nargs="*", type=int, default=list(SIZES))
+    parser.add_argument("--settings", nargs="*", default=list(SETTINGS))
+    parser.add_argument("--samples", type=int, default=10_000)
+    parser.add_argument("--budget", type=float, default=300.0, help="seconds per run")
+    parser.add_argument("--policies", default="results/policies")
+    parser.add_argument("--out", default="results")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows, names = [], {}
+    tmp = tempfile.TemporaryDirectory()
+    for name in args.envs:
+        box, props = env_config(name)
+        system = get_system(name)
+        names[name] = system.state_names
+        for size in args.sizes:
+            path = Path(args.policies) / f"{name}_{size}px.zip"
+            trained = path.exists()
+            if not trained:
+                path = Path(tmp.name) / f"untrained_{name}_{size}px.zip"
+                untrained_policy(name, size, path)
+            model = PPO.load(path, device="cpu")
+            env = make_env(name, image_size=size)
+            for horizon in (10, 20) if name == "cartpole" else (10,):
+                ib = np.array([box[n] for n in system.state_names], dtype=np.float64)
+                rng = np.random.default_rng(0)
+                x0 = initial_samples(ib[:, 0], ib[:, 1], args.samples, rng)
+                t0 = time.perf_counter()
+                samples = simulate(Deployed(model, None), system, env, x0, horizon, rng)
+                t_samples = time.perf_counter() - t0
+                spread = [
+                    (samples[t].max(0) - samples[t].min(0)).tolist() for t in range(horizon + 1)
+                ]
+                for setting in args.settings:
+                    rec = one_run(
+                        model,
+                        env.scene,
+                        env,
+                        system,
+                        horizon,
+                        box,
+                        props,
+                        setting,
+                        args.budget,
+                        samples,
+                        x0,
+                    )
+                    rec.update(
+                        env=name,
+                        size=size,
+                        policy="shipped" if trained else "untrained",
+                        sampling_s=t_samples,
+                        sampled_range=spread,
+                    )
+                    rows.append(rec)
+                    verdict = ", ".join(
+                        f"{p['variable']} {p['status']}"
+                        + (f"@{p['lost_at']}" if "lost_at" in p else "")
+                        for p in rec["properties"]
+                    )
+                    ratio = ", ".join("-" if v is None else f"{v:.3g}" for v in rec["width_ratio"])
+                    print(
+                        f"{name} {size}px T={horizon} {setting:15s} {rec['seconds']:7.1f}s "
+                        f"steps {rec['horizon_done']} escapes {rec['escapes']} ratio [{ratio}] "
+                        f"{verdict}",
+                        flush=True,
+                    )
+                    (out / "tightness.json").write_text(json.dumps(rows, indent=1) + "\n")
+    figure(rows, names, out)
+    lines = [
+        "# Tightness of the reach sets",
+        "",
+        "What each representation of the reach sets proves, from the env's default initial box",
+        "(the paper's) with the env's properties, on the same policy in one run. `ratio` is the",
+        "final step's box width over the range of the sampled states, per variable (`-`: the",
+        "samples do not spread); verdicts give the first step at which a box left the property",
+        "(`@k`); `s` is verification time (sampling excluded), capped at "
+        f"{args.budget:.0f} s per run (then `steps` < T); escapes count the {args.samples}",
+        "sampled trajectories of the real closed loop that leave every cell of some step. The",
+        "slackness per step is in tightness.json.",
+        "",
+        f"Machine: {machine_info()}",
+        "",
+        "| env | px | policy | T | setting | s | steps | escapes | width ratio (final step) | "
+        "properties | cells (final) | merges |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        ratio = ", ".join(
+            f"{n} {'-' if v is None else f'{v:.3g}'}"
+            for n, v in zip(names[r["env"]], r["width_ratio"], strict=True)
+        )
+        verdict = "; ".join(
+            f"{p['variable']} {p['status']}" + (f" @{p['lost_at']}" if "lost_at" in p else "")
+            for p in r["properties"]
+        )
+        lines.append(
+            f"| {r['env']} | {r['size']} | {r['policy']} | {r['horizon']} | {r['setting']} | "
+            f"{r['seconds']:.1f} | {r['horizon_done']} | {r['escapes']} / {r['n_samples']} | "
+            f"{ratio} | {verdict} | {r['cells_per_step'][-1]} | {sum(r['merges'])} |"
+        )
+    lines += ["", GOALS, "", "This run:", *goals(rows), ""]
+    lines += [
+        "Figures: `tightness_<env>.png` (box width per step and setting, at the smallest size).",
+        "",
+        "Reproduce: `python verify/bench_tightness.py` (about "
+        f"{len(args.envs) * len(args.sizes) * len(args.settings)} runs; `--budget` caps each).",
+    ]
+    (out / "tightness.md").write_text("\n".join(lines) + "\n")
+    print(f"wrote {out / 'tightness.md'}")
+
+
+if __name__ == "__main__":
+    main()
