@@ -148,6 +148,10 @@ def figure(rows, names, out: Path):
         plt.close(fig)
 
 
+def _met(rs) -> str:
+    return f"MET ({rs[0]['setting']})" if rs else "NOT met"
+
+
 def goals(rows) -> list[str]:
     """Each goal: met or not, with the best figure reached and the setting that reached it."""
 
@@ -158,6 +162,10 @@ def goals(rows) -> list[str]:
 
     def status(r, var):
         return next(p["status"] for p in r["properties"] if p["variable"] == var)
+
+    def ratio(r, k):
+        v = r["width_ratio"][k]
+        return math.inf if v is None else v
 
     out = []
     for size in (25, 50):
@@ -172,23 +180,13 @@ def goals(rows) -> list[str]:
             and status(r, "x") == "verified"
             and r["seconds"] <= 60
         ]
-        names = ("x", "x_dot", "theta", "theta_dot")
-        ratio = [
-            r
-            for r in ok
-            if all(
-                r["width_ratio"][names.index(v)] is not None
-                and r["width_ratio"][names.index(v)] <= 3
-                for v in ("x", "theta")
-            )
-        ]
-        best = min(rs, key=lambda r: r["width_ratio"][2] or math.inf)
+        tight = [r for r in ok if ratio(r, 0) <= 3 and ratio(r, 2) <= 3]
+        best = min(rs, key=lambda r: ratio(r, 2))
         out.append(
-            f"- CartPole {size} px: both properties verified in <= 60 s: "
-            f"{'MET (' + ok[0]['setting'] + ')' if ok else 'NOT met'}; width ratio <= 3 for x and "
-            f"theta as well: {'MET (' + ratio[0]['setting'] + ')' if ratio else 'NOT met'}. Best "
-            f"theta ratio {best['width_ratio'][2]:.3g} ({best['setting']}, theta "
-            f"{status(best, 'theta')}, {best['seconds']:.0f} s)."
+            f"- CartPole {size} px: both properties verified in <= 60 s: {_met(ok)}; with width "
+            f"ratio <= 3 for x and theta: {_met(tight)}. Best theta ratio "
+            f"{ratio(best, 2):.3g} ({best['setting']}: theta {status(best, 'theta')}, "
+            f"{best['seconds']:.0f} s)."
         )
     rs = pick("acrobot", 25)
     if rs:
@@ -196,22 +194,17 @@ def goals(rows) -> list[str]:
         both = [r for r in finite if status(r, "theta1") == "verified"]
         best = min(rs, key=lambda r: max(r["max_angle_width"]))
         out.append(
-            f"- Acrobot 25 px: no vacuous box: {'MET (' + finite[0]['setting'] + ')' if finite else 'NOT met'}"
-            f"; |theta1| <= 90 deg verified too: {'MET (' + both[0]['setting'] + ')' if both else 'NOT met'}"
-            f". Best: largest angle width {max(best['max_angle_width']):.3g} rad ({best['setting']},"
-            f" {best['horizon_done']} steps done)."
+            f"- Acrobot 25 px: no vacuous box: {_met(finite)}; with |theta1| <= 90 deg verified: "
+            f"{_met(both)}. Smallest largest angle width {max(best['max_angle_width']):.3g} rad "
+            f"({best['setting']}, {best['horizon_done']} steps done)."
         )
     rs = pick("pendulum", 25)
     if rs:
-        ok = [
-            r
-            for r in rs
-            if r["horizon_done"] == 10 and all(v is not None and v <= 1.5 for v in r["width_ratio"])
-        ]
-        best = min(rs, key=lambda r: max(v or math.inf for v in r["width_ratio"]))
+        ok = [r for r in rs if r["horizon_done"] == 10 and max(ratio(r, 0), ratio(r, 1)) <= 1.5]
+        best = min(rs, key=lambda r: max(ratio(r, 0), ratio(r, 1)))
         out.append(
-            f"- Pendulum 25 px: width ratio <= 1.5: {'MET (' + ok[0]['setting'] + ')' if ok else 'NOT met'}"
-            f". Best {max(best['width_ratio']):.3g} ({best['setting']})."
+            f"- Pendulum 25 px: width ratio <= 1.5: {_met(ok)}. Best "
+            f"{max(ratio(best, 0), ratio(best, 1)):.3g} ({best['setting']})."
         )
     return out
 
