@@ -21,6 +21,7 @@ import gymnasium as gym
 from gymnasium.envs.classic_control import AcrobotEnv, CartPoleEnv, PendulumEnv
 
 from certgym.scene.builtin import VELOCITIES, canonical_name, make_scene
+from certgym.scene.scene import Scene
 from certgym.wrappers import EntityLayerObservation
 
 BASE = {"cartpole": CartPoleEnv, "pendulum": PendulumEnv, "acrobot": AcrobotEnv}
@@ -43,11 +44,39 @@ def make_env(
     nuisance: dict | None = None,
     randomize: bool = False,
     render_mode: str | None = None,
+    render_scale: int = 1,
+    scene: Scene | None = None,
 ) -> EntityLayerObservation:
-    """The built-in pixel-observation environment `env` (no time limit; `gymnasium.make` on
-    the registered ids adds Gymnasium's usual wrappers and limits)."""
+    """The built-in pixel-observation environment `env`, without a time limit.
+
+    `gymnasium.make` on the registered ids adds Gymnasium's usual wrappers and limits and passes
+    its keyword arguments (`render_mode` included) here.
+
+    Args:
+        env: "cartpole", "pendulum", "acrobot" or their Gymnasium ids.
+        image_size: image side in pixels (integer >= 8).
+        velocities: append the state's velocity components after the image.
+        flatten: a flat observation (for `MlpPolicy`) or, with `velocities=False`, a
+            (3, N, N) image.
+        nuisance: perception nuisance box `{name: (lo, hi)}` (see `certgym.scene.NUISANCE`).
+        randomize: draw the nuisance anew at every observation.
+        render_mode: None or "rgb_array".
+        render_scale: integer upscale of `render()`'s picture.
+        scene: a prebuilt scene of this env (made by `make_scene(env, image_size, nuisance)`)
+            to share between envs, e.g. for `certgym.vec_env.BatchedVecEnv`; then
+            `image_size` and `nuisance` are taken from it.
+
+    Example:
+        >>> env = make_env("cartpole", image_size=10, render_mode="rgb_array", render_scale=4)
+        >>> _ = env.reset(seed=0)
+        >>> env.render().shape
+        (40, 40, 3)
+    """
     name = canonical_name(env)
-    scene = make_scene(name, image_size, nuisance)
+    if scene is None:
+        scene = make_scene(name, image_size, nuisance)
+    elif not isinstance(scene, Scene):
+        raise TypeError(f"make_env: scene must be a Scene, got {scene!r}")
     vel = VELOCITIES[name] if velocities else ()
     bounds = VELOCITY_BOUNDS[name] if velocities else None
     return EntityLayerObservation(
@@ -58,6 +87,7 @@ def make_env(
         flatten=flatten,
         randomize=randomize,
         render_mode=render_mode,
+        render_scale=render_scale,
     )
 
 

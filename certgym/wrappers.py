@@ -21,8 +21,12 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from certgym.bounds import DTYPE
-from certgym.scene.scene import Scene, render
+from certgym.scene.renderer import Renderer
+from certgym.scene.scene import Scene
+
+# The render modes the wrapper offers. No "human": certgym draws no window; wrap an
+# "rgb_array" env in `gymnasium.wrappers.HumanRendering` (needs pygame) to watch one.
+RENDER_MODES = ("rgb_array",)
 
 
 def _default_state(env: gym.Env) -> np.ndarray:
@@ -41,18 +45,22 @@ class EntityLayerObservation(gym.ObservationWrapper):
             unbounded when omitted.
         flatten: a flat `Box` (the default, what SB3's `MlpPolicy` takes) or a channel-first
             (3, N, N) `Box` image (needs `velocities=()`; for `CnnPolicy`).
-        randomize: sample the scene's nuisance box anew at every observation.
+        randomize: sample the scene's nuisance box anew at every observation, from the
+            environment's own `np_random` (so `reset(seed=...)` fixes the draws too).
         state_fn: reads the state vector from the environment; default `env.unwrapped.state`.
-        render_mode: None or "rgb_array" (then `render()` returns the last image as uint8).
+        render_mode: None or "rgb_array": then `render()` returns the last observed image as
+            uint8 (H, W, 3).
+        render_scale: integer upscale of `render()`'s picture, drawn by the same renderer on
+            a finer pixel grid (for videos); 1 gives the observed image itself.
 
     Example:
         >>> import gymnasium as gym
         >>> from certgym.scene import make_scene
         >>> env = EntityLayerObservation(gym.make("Pendulum-v1"), make_scene("pendulum", 16),
-        ...                              velocities=("theta_dot",))
+        ...                              velocities=("theta_dot",), render_mode="rgb_array")
         >>> obs, _ = env.reset(seed=0)
-        >>> obs.shape, obs.dtype
-        ((769,), dtype('float32'))
+        >>> obs.shape, obs.dtype, env.render().shape
+        ((769,), dtype('float32'), (16, 16, 3))
     """
 
     def __init__(
@@ -65,6 +73,7 @@ class EntityLayerObservation(gym.ObservationWrapper):
         randomize: bool = False,
         state_fn: Callable[[gym.Env], np.ndarray] | None = None,
         render_mode: str | None = None,
+        render_scale: int = 1,
     ):
         if not isinstance(env, gym.Env):
             raise TypeError(f"EntityLayerObservation: env must be a gymnasium.Env, got {env!r}")
@@ -88,14 +97,29 @@ class EntityLayerObservation(gym.ObservationWrapper):
             raise ValueError(
                 "EntityLayerObservation: randomize=True needs a scene with a nuisance box"
             )
-        if render_mode not in (None, "rgb_array"):
+        if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(
                 "EntityLayerObservation: render_mode must be None or 'rgb_array', got "
-                f"{render_mode!r}"
+                f"{render_mode!r} (no window is drawn; wrap an 'rgb_array' env in "
+                "gymnasium.wrappers.HumanRendering to watch it)"
+            )
+        if (
+            isinstance(render_scale, bool)
+            or not isinstance(render_scale, (int, np.integer))
+            or render_scale < 1
+        ):
+            raise ValueError(
+                f"EntityLayerObservation: render_scale must be an integer >= 1, got "
+                f"{render_scale!r}"
             )
         self.flatten, self.randomize = flatten, randomize
         self.state_fn = state_fn or _default_state
         self._render_mode = render_mode
+        self.render_scale = int(render_scale)
+        # What this wrapper really offers, and the inner env's frame rate (for video writers).
+        self.metadata = {"render_modes": list(RENDER_MODES)}
+        if "render_fps" in env.metadata:
+            self.metadata["render_fps"] = env.metadata["render_fps"]
         self._vel_index = [scene.state_names.index(v) for v in self.velocities]
         N = scene.size
         k = len(self.velocities)
@@ -114,32 +138,44 @@ class EntityLayerObservation(gym.ObservationWrapper):
             self.observation_space = spaces.Box(low, high, dtype=np.float32)
         else:
             self.observation_space = spaces.Box(0.0, 1.0, (3, N, N), dtype=np.float32)
+        self._renderer = Renderer(scene, torch.float32)
+        self._picture = self._renderer if self.render_scale == 1 else None  # built on demand
         self.last_nuisance: np.ndarray | None = None
-        self._last_image: np.ndarray | None = None
+        self._last: tuple[np.ndarray, np.ndarray | None] | None = None  # state, nuisance
+        # Set by certgym.vec_env.BatchedVecEnv: observations are recorded there and rendered
+        # for all envs at once; `observation()` then returns this placeholder.
+        self._deferred: list | None = None
+        self._placeholder = np.zeros(self.observation_space.shape, dtype=np.float32)
+        self._placeholder.flags.writeable = False
 
     @property
     def render_mode(self):
         return self._render_mode
 
     def sample_nuisance(self, n: int = 1) -> np.ndarray:
-        """n draws from the scene's nuisance box, shape (n, n_w)."""
+        """n draws from the scene's nuisance box, shape (n, n_w), from the env's `np_random`."""
         lo = np.array([self.scene.nuisance[k][0] for k in self.scene.nuisance_names])
         hi = np.array([self.scene.nuisance[k][1] for k in self.scene.nuisance_names])
         return lo + self.np_random.random((n, len(lo))) * (hi - lo)
 
     def observe(self, states, nuisance=None) -> np.ndarray:
         """Observations of a batch of states (B, n_x) (and nuisance values (B, n_w)), exactly as
-        the wrapper would return them: shape (B, *observation_space.shape), float32."""
-        states = torch.as_tensor(np.asarray(states, dtype=np.float64), dtype=DTYPE)
+        the wrapper would return them: shape (B, *observation_space.shape), float32.
+
+        The image is `certgym.scene.render(scene, states, nuisance, dtype=torch.float32)`, bit
+        for bit, drawn by the scene's compiled `Renderer`."""
+        states = np.asarray(states, dtype=np.float64)
         if states.ndim == 1:
             states = states[None]
-        img = render(self.scene, states, nuisance, dtype=torch.float32).image
+        B, N = states.shape[0], self.scene.size
         if not self.flatten:
-            return img.numpy()
-        parts = [img.reshape(img.shape[0], -1)]
+            return self._renderer.render(states, nuisance)
+        out = np.empty((B, 3 * N * N + len(self._vel_index)), dtype=np.float32)
+        # A view: splitting each row's contiguous image part into (3, N, N) needs no copy.
+        self._renderer.render(states, nuisance, out=out[:, : 3 * N * N].reshape(B, 3, N, N))
         if self._vel_index:
-            parts.append(states[:, self._vel_index].to(torch.float32))
-        return torch.cat(parts, 1).numpy()
+            out[:, 3 * N * N :] = states[:, self._vel_index]
+        return out
 
     def reference_observation(self) -> np.ndarray:
         """The observation of the empty scene: background and static layers, zero velocities
@@ -151,23 +187,28 @@ class EntityLayerObservation(gym.ObservationWrapper):
         return np.concatenate([img.reshape(-1), np.zeros(len(self.velocities), dtype=np.float32)])
 
     def observation(self, observation):
-        state = self.state_fn(self.env)
+        # A copy: an env may update its state array in place.
+        state = np.array(self.state_fn(self.env), dtype=np.float64)
         nuisance = None
         if self.randomize:
-            nuisance = self.sample_nuisance(1)
-            self.last_nuisance = nuisance[0]
-        obs = self.observe(state[None], nuisance)[0]
-        if self._render_mode is not None:
-            N = self.scene.size
-            self._last_image = obs[: 3 * N * N].reshape(3, N, N)
-        return obs
+            nuisance = self.sample_nuisance(1)[0]
+            self.last_nuisance = nuisance
+        self._last = (state, nuisance)
+        if self._deferred is not None:
+            self._deferred.append((self, state, nuisance))
+            return self._placeholder
+        return self.observe(state[None], None if nuisance is None else nuisance[None])[0]
 
     def render(self):
-        if self._render_mode != "rgb_array":
+        """The last observed image as uint8 (H, W, 3), `render_scale` times larger; None
+        unless `render_mode="rgb_array"` (or before the first reset)."""
+        if self._render_mode != "rgb_array" or self._last is None:
             return None
-        if self._last_image is None:
-            return None
-        return (np.clip(self._last_image.transpose(1, 2, 0), 0, 1) * 255).round().astype(np.uint8)
+        if self._picture is None:
+            self._picture = Renderer(self.scene, torch.float32, scale=self.render_scale)
+        state, nuisance = self._last
+        img = self._picture.render(state[None], None if nuisance is None else nuisance[None])[0]
+        return (np.clip(img.transpose(1, 2, 0), 0, 1) * 255).round().astype(np.uint8)
 
 
 class ResetOptions(gym.Wrapper):

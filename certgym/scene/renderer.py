@@ -1,0 +1,269 @@
+"""`Renderer`: the images of `render`, bit for bit, at a small fixed cost per call.
+
+`certgym.scene.render` defines the observation (DESIGN §3.1) and is what the pixel bounds
+bound, but it runs a few hundred small torch operations per call, so one image costs a
+millisecond or more at any size. `Renderer` is that function compiled for one scene, for the
+Gymnasium wrapper (one image per step) and the batched VecEnv (N images per step):
+
+- leading static layers (no inputs, no camera nuisance) are composited once into a base
+  image, and the samples of any later static layer are computed once;
+- a moving entity's pixels are the rectangle of rows and columns around its footprint
+  (widened by 1e-4 px), so pixel centres are slices of one precomputed table and compositing
+  happens in place on a view of the output, with no index arrays;
+- poses come from the scene's own pose maps, once per call for the whole batch and in torch
+  (the float64 operations `render` uses); after that only NumPy arithmetic and one
+  `grid_sample` per entity and image remain.
+
+Why the images are identical. Per pixel, the inverse map, the normalised grid coordinate,
+torch's `grid_sample` (a function of each grid point alone) and the compositing step
+`Y <- Y (1 - alpha) + C` are the same IEEE operations as in `render`, in the same order, with
+the same float32 rounding after each layer. Pixels inside the rectangle but outside
+`render`'s window lie more than 1e-6 px outside the sprite's support, where the bilinear
+sample is exactly 0 and compositing leaves the pixel unchanged. `tests/scene/test_renderer.py`
+checks the equality bit for bit on random states and nuisance values.
+
+`scale=k` draws the same scene on a k times finer grid: pixel (column j, row i) has its
+centre at ((j + 0.5) / k, (i + 0.5) / k) in the scene's image coordinates (x right, y down).
+That is a larger picture for videos, made by the same inverse maps, interpolation and
+compositing; only `scale=1` is what the policy observes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from certgym.bounds import DTYPE
+from certgym.scene.scene import Scene
+
+# Widening of an entity's pixel rectangle, in image pixels: more than `render`'s window margin
+# (1e-6) plus rounding, so every pixel `render` touches lies inside the rectangle.
+_MARGIN = 1e-4
+
+
+def _field(v, B: int, entity: str, name: str) -> np.ndarray:
+    """A pose field as a (B,) float64 array: `render`'s `_batch_field`, without the copy."""
+    if isinstance(v, Tensor):
+        t = v.detach().to(DTYPE)
+        if t.ndim == 0 or t.shape == (1,):
+            return np.broadcast_to(t.reshape(1).numpy(), (B,))
+        if t.shape != (B,):
+            raise ValueError(
+                f"Entity {entity!r}: pose map returned {name} of shape {tuple(t.shape)}; "
+                f"expected a number or a tensor of shape ({B},)"
+            )
+        return t.numpy()
+    return _field(torch.as_tensor(v, dtype=DTYPE), B, entity, name)
+
+
+class Renderer:
+    """`certgym.scene.render` compiled for one scene: the same images, bit for bit.
+
+    Args:
+        scene: the `Scene` to draw.
+        dtype: storage of the image between compositing steps and of the result, as in
+            `render`: `torch.float32` (what the Gymnasium wrapper observes) or
+            `torch.float64`.
+        scale: integer upscale, for pictures (1: the observation itself).
+
+    Example:
+        >>> import torch
+        >>> from certgym.scene import make_scene, render
+        >>> scene = make_scene("acrobot", 25)
+        >>> states = torch.tensor([[0.3, -1.0, 0, 0], [2.0, 0.5, 0.1, 0]], dtype=torch.float64)
+        >>> images = Renderer(scene).render(states.numpy())
+        >>> images.shape, images.dtype
+        ((2, 3, 25, 25), dtype('float32'))
+        >>> same = render(scene, states, dtype=torch.float32).image.numpy() == images
+        >>> bool(same.all())
+        True
+    """
+
+    def __init__(self, scene: Scene, dtype: torch.dtype = torch.float32, scale: int = 1):
+        if not isinstance(scene, Scene):
+            raise TypeError(f"Renderer: scene must be a Scene, got {scene!r}")
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"Renderer: dtype must be torch.float32 or torch.float64, got {dtype}")
+        if isinstance(scale, bool) or not isinstance(scale, (int, np.integer)) or scale < 1:
+            raise ValueError(f"Renderer: scale must be an integer >= 1, got {scale!r}")
+        self.scene, self.scale = scene, int(scale)
+        self.dtype = np.float32 if dtype == torch.float32 else np.float64
+        self.size = scene.size * self.scale
+        # Pixel centres in the scene's image coordinates; (j + 0.5) / 1 is exact.
+        self._centres = (np.arange(self.size, dtype=np.float64) + 0.5) / self.scale
+        self._tonal = "brightness" in scene.nuisance or "contrast" in scene.nuisance
+        self._sprites = [e.sprite[None].contiguous() for e in scene.entities]
+        # Per entity: pivot, 1 / (width, height) divisors and support corners about the pivot.
+        self._geometry = []
+        for e in scene.entities:
+            x0, y0, x1, y1 = e.support()
+            px, py = e.pivot
+            corners = [(x - px, y - py) for x, y in ((x0, y0), (x1, y0), (x1, y1), (x0, y1))]
+            self._geometry.append((np.array(e.pivot), np.array([e.width, e.height]), corners))
+        self._cos_cache: dict[float, tuple[float, float]] = {}
+        first = scene._static_count()
+        self._moving = [i for i in range(len(scene.entities)) if scene.entity_inputs(i)]
+        self._layers = []  # per entity after the base: index, or (rectangle, samples) if static
+        base = np.empty((3, self.size, self.size), dtype=np.float64)
+        base[:] = scene.background.numpy()[:, None, None]
+        for i in range(len(scene.entities)):
+            if i in self._moving:
+                self._layers.append(i)
+                continue
+            (coef,) = self._coefficients(i, {}, 1)
+            rect = self._rectangle(i, coef)
+            samples = self._sample(i, coef, rect) if rect else None
+            if i < first:  # beneath every moving layer: into the base, stored in float64
+                if samples is not None:
+                    _composite(base, rect, samples)
+            elif samples is not None:
+                self._layers.append((rect, samples))
+        # `render` stores the leading static layers' composite in float64 and rounds it once.
+        self._base = base.astype(self.dtype)
+
+    # ------------------------------------------------------------------ per entity
+    def _coefficients(self, i: int, vals: dict, B: int) -> list[list[float]]:
+        """Entity i's pose per batch element: [tx, ty, cos(-angle), sin(-angle), 1 / scale,
+        scale], from the same float64 operations as `render` (`inverse_map` rotates by
+        -angle with `ops.cos`/`ops.sin`, i.e. torch)."""
+        scene, e = self.scene, self.scene.entities[i]
+        pose = scene.world_pose(i, vals)
+        tx = _field(pose.tx, B, e.name, "tx")
+        ty = _field(pose.ty, B, e.name, "ty")
+        scale = _field(pose.scale, B, e.name, "scale")
+        angle = pose.angle
+        if isinstance(angle, Tensor):
+            _field(angle, B, e.name, "angle")  # the shape check
+            neg = -angle.detach().to(DTYPE).reshape(-1)  # (1,) or (B,)
+            c, s = torch.cos(neg).numpy(), torch.sin(neg).numpy()
+        else:  # a constant: torch's values, computed once per distinct number
+            a = float(angle)
+            if a not in self._cos_cache:
+                neg = -torch.tensor([a], dtype=DTYPE)
+                self._cos_cache[a] = (float(torch.cos(neg)), float(torch.sin(neg)))
+            c, s = self._cos_cache[a]
+        rows = np.empty((B, 6))
+        rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3] = tx, ty, c, s
+        rows[:, 4], rows[:, 5] = 1.0 / scale, scale
+        return rows.tolist()
+
+    def _rectangle(self, i: int, coef: list[float]):
+        """(i0, i1, j0, j1), inclusive output rows and columns whose pixel centres may see
+        entity i's support, or None when there are none."""
+        tx, ty, c, s, _, sc = coef
+        # p = t + scale R(angle) d, with R(angle)(dx, dy) = (dx c - dy s, dy c + dx s) for
+        # c = cos(-angle), s = sin(-angle) (transforms.apply).
+        xs = [tx + sc * (dx * c - dy * s) for dx, dy in self._geometry[i][2]]
+        ys = [ty + sc * (dy * c + dx * s) for dx, dy in self._geometry[i][2]]
+        k, n = self.scale, self.size
+        bounds = (
+            (min(ys) - _MARGIN) * k - 0.5,
+            (max(ys) + _MARGIN) * k - 0.5,
+            (min(xs) - _MARGIN) * k - 0.5,
+            (max(xs) + _MARGIN) * k - 0.5,
+        )
+        if any(math.isnan(v) for v in bounds):
+            return None
+        lo_y, hi_y, lo_x, hi_x = (min(max(v, -1.0), float(n)) for v in bounds)
+        i0, i1 = max(math.ceil(lo_y), 0), min(math.floor(hi_y), n - 1)
+        j0, j1 = max(math.ceil(lo_x), 0), min(math.floor(hi_x), n - 1)
+        if i1 < i0 or j1 < j0:
+            return None
+        return i0, i1, j0, j1
+
+    def _sample(self, i: int, coef: list[float], rect) -> np.ndarray:
+        """Premultiplied RGBA samples (4, h, w) of entity i on the pixel rectangle."""
+        tx, ty, c, s, inv, _ = coef
+        i0, i1, j0, j1 = rect
+        pivot, size, _ = self._geometry[i]
+        # inverse_map: d = p - t; q = (dx c + dy s, dy c - dx s) * (1 / scale) + pivot
+        dx = self._centres[j0 : j1 + 1] - tx
+        dy = self._centres[i0 : i1 + 1] - ty
+        grid = np.empty((1, dy.shape[0], dx.shape[0], 2))
+        np.add((dx * c)[None, :], (dy * s)[:, None], out=grid[0, :, :, 0])
+        np.subtract((dy * c)[:, None], (dx * s)[None, :], out=grid[0, :, :, 1])
+        if inv != 1.0:  # x * 1.0 == x: skipping it changes no bit
+            grid *= inv
+        grid += pivot
+        # bilinear(): the normalised coordinate g = (2 q + 1) / W - 1, per axis
+        grid *= 2.0
+        grid += 1.0
+        grid /= size
+        grid -= 1.0
+        out = F.grid_sample(
+            self._sprites[i],
+            torch.from_numpy(grid),
+            mode="bilinear",
+            padding_mode="zeros",
+            align_corners=False,
+        )
+        return out[0].numpy()
+
+    # ------------------------------------------------------------------ images
+    def render(self, states, nuisance=None, out: np.ndarray | None = None) -> np.ndarray:
+        """Images of a batch of states (and nuisance values), as `render(...).image`.
+
+        Args:
+            states: state vectors, (B, n_x) or (n_x,).
+            nuisance: the scene's nuisance values, (B, n_w), (n_w,) or None (identity values).
+            out: optional (B, 3, S, S) array of this renderer's dtype to draw into.
+
+        Returns:
+            The (B, 3, S, S) images, S = scene.size * scale (`out` itself when given).
+        """
+        scene = self.scene
+        st = torch.as_tensor(np.asarray(states, dtype=np.float64), dtype=DTYPE)
+        if st.ndim == 1:
+            st = st[None]
+        nu = None
+        if nuisance is not None:
+            nu = torch.as_tensor(np.asarray(nuisance, dtype=np.float64), dtype=DTYPE)
+        vals = scene.values(st, nu)
+        B, S = st.shape[0], self.size
+        if out is None:
+            out = np.empty((B, 3, S, S), dtype=self.dtype)
+        elif not (
+            isinstance(out, np.ndarray) and out.shape == (B, 3, S, S) and out.dtype == self.dtype
+        ):
+            raise ValueError(
+                f"Renderer: out must be a {np.dtype(self.dtype).name} array of shape "
+                f"{(B, 3, S, S)}, got {getattr(out, 'dtype', type(out))} "
+                f"{getattr(out, 'shape', '')}"
+            )
+        out[:] = self._base
+        coefs = {i: self._coefficients(i, vals, B) for i in self._moving}
+        for b in range(B):
+            img = out[b]
+            for layer in self._layers:
+                if isinstance(layer, int):
+                    coef = coefs[layer][b]
+                    rect = self._rectangle(layer, coef)
+                    if rect is not None:
+                        _composite(img, rect, self._sample(layer, coef, rect))
+                else:
+                    _composite(img, *layer)
+        if self._tonal:  # brightness and contrast, last: clamp(contrast Y + brightness, 0, 1)
+            ones, zeros = torch.ones(B, dtype=DTYPE), torch.zeros(B, dtype=DTYPE)
+            c = vals.get("contrast", ones).numpy().reshape(B, 1, 1, 1)
+            br = vals.get("brightness", zeros).numpy().reshape(B, 1, 1, 1)
+            tonal = out.astype(np.float64)
+            tonal *= c
+            tonal += br
+            np.clip(tonal, 0.0, 1.0, out=tonal)
+            out[:] = tonal
+        return out
+
+
+def _composite(img: np.ndarray, rect, samples: np.ndarray) -> None:
+    """`Y <- Y (1 - alpha) + C` on the rectangle, in float64, stored back in img's dtype:
+    `render`'s premultiplied compositing step, operation for operation."""
+    i0, i1, j0, j1 = rect
+    window = img[:, i0 : i1 + 1, j0 : j1 + 1]
+    new = window.astype(np.float64)
+    new *= 1.0 - samples[3]
+    new += samples[:3]
+    window[...] = new
