@@ -250,16 +250,14 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     """PPO on the configured pixel environment; writes model.zip and train.json in `run_dir`
     (and a shipped copy at `train.out`). Returns the train.json record."""
     import gymnasium as gym
-    from gymnasium.wrappers import TimeLimit
     from stable_baselines3 import PPO
-    from stable_baselines3.common.monitor import Monitor
-    from stable_baselines3.common.vec_env import DummyVecEnv
 
     from certgym.callbacks import CertCallback, ProgressCallback
-    from certgym.envs import GYM_ID, MAX_STEPS, make_env
+    from certgym.envs import GYM_ID, make_env
     from certgym.policy import policy_kwargs, ship_model
     from certgym.policy.sb3 import centering
     from certgym.reach import ReachConfig
+    from certgym.vec_env import make_vec_env
     from certgym.wrappers import ResetOptions
 
     # CONFIG
@@ -291,16 +289,16 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     def with_options(env):
         return ResetOptions(env, reset_options) if reset_options else env
 
-    def factory(rank):
-        def make():
-            env = make_env(name, image_size=size, nuisance=nuisance, randomize=randomize)
-            env = with_options(env)
-            env.reset(seed=int(cfg.seed) + rank)
-            return Monitor(TimeLimit(env, MAX_STEPS[name]))
-
-        return make
-
-    venv = DummyVecEnv([factory(i) for i in range(n_envs)])
+    # Monitor(TimeLimit(ResetOptions(wrapper))) per env, all rendered in one batched call.
+    venv = make_vec_env(
+        name,
+        n_envs,
+        image_size=size,
+        seed=int(cfg.seed),
+        nuisance=nuisance,
+        randomize=randomize,
+        reset_options=reset_options,
+    )
     ppo["batch_size"] = min(int(ppo.get("batch_size", 64)), n_envs * int(ppo.get("n_steps", 2048)))
     try:
         pixel_scale = cfg.policy.get("pixel_scale")

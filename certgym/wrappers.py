@@ -158,19 +158,32 @@ class EntityLayerObservation(gym.ObservationWrapper):
         hi = np.array([self.scene.nuisance[k][1] for k in self.scene.nuisance_names])
         return lo + self.np_random.random((n, len(lo))) * (hi - lo)
 
-    def observe(self, states, nuisance=None) -> np.ndarray:
+    def observe(self, states, nuisance=None, out: np.ndarray | None = None) -> np.ndarray:
         """Observations of a batch of states (B, n_x) (and nuisance values (B, n_w)), exactly as
         the wrapper would return them: shape (B, *observation_space.shape), float32.
 
         The image is `certgym.scene.render(scene, states, nuisance, dtype=torch.float32)`, bit
-        for bit, drawn by the scene's compiled `Renderer`."""
+        for bit, drawn by the scene's compiled `Renderer`. `out`, a C-contiguous float32 array
+        of that shape, receives the observations in place."""
         states = np.asarray(states, dtype=np.float64)
         if states.ndim == 1:
             states = states[None]
         B, N = states.shape[0], self.scene.size
+        shape = (B, *self.observation_space.shape)
+        if out is None:
+            out = np.empty(shape, dtype=np.float32)
+        elif not (
+            isinstance(out, np.ndarray)
+            and out.shape == shape
+            and out.dtype == np.float32
+            and out.flags.c_contiguous
+        ):
+            raise ValueError(
+                f"EntityLayerObservation: out must be a C-contiguous float32 array of shape "
+                f"{shape}, got {getattr(out, 'dtype', type(out))} {getattr(out, 'shape', '')}"
+            )
         if not self.flatten:
-            return self._renderer.render(states, nuisance)
-        out = np.empty((B, 3 * N * N + len(self._vel_index)), dtype=np.float32)
+            return self._renderer.render(states, nuisance, out=out)
         # A view: splitting each row's contiguous image part into (3, N, N) needs no copy.
         self._renderer.render(states, nuisance, out=out[:, : 3 * N * N].reshape(B, 3, N, N))
         if self._vel_index:

@@ -42,12 +42,62 @@ class FakeEnv(gym.Env):
 @pytest.mark.parametrize("gid", IDS)
 @pytest.mark.parametrize("size", [10, 100])
 def test_env_checkers_pass(gid, size):
-    env = gym.make(gid, image_size=size)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        gym_check_env(env, skip_render_check=True)
-        sb3_check_env(env)
-    assert env.observation_space.dtype == np.float32
+    """Gymnasium's checker with its render check (it makes the env in every mode the
+    metadata lists and renders it) and SB3's, with its render check too."""
+    for mode in (None, "rgb_array"):
+        env = gym.make(gid, image_size=size, render_mode=mode)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            gym_check_env(env)
+            sb3_check_env(env, skip_render_check=False)
+        assert env.observation_space.dtype == np.float32
+
+
+CANDIDATE_MODES = [None, "rgb_array", "human", "rgb_array_list", "ansi", "depth_array"]
+
+
+@pytest.mark.parametrize("gid", IDS)
+def test_metadata_lists_exactly_the_modes_make_accepts(gid):
+    accepted = []
+    for mode in CANDIDATE_MODES:
+        try:
+            env = gym.make(gid, image_size=10, render_mode=mode)
+        except ValueError as err:
+            assert "render_mode must be None or 'rgb_array'" in str(err)
+            continue
+        env.reset(seed=0)
+        frame = env.render()
+        assert env.render_mode == mode
+        if mode is not None:
+            assert frame.shape == (10, 10, 3) and frame.dtype == np.uint8
+            accepted.append(mode)
+    env = gym.make(gid, image_size=10)
+    assert env.metadata["render_modes"] == accepted == ["rgb_array"]
+    # the frame rate is the inner Gymnasium env's, for video writers
+    assert env.metadata["render_fps"] == gym.make(gid.split("/")[1]).metadata["render_fps"]
+
+
+def test_wrapper_metadata_is_its_own():
+    env = EntityLayerObservation(FakeEnv(), make_scene("pendulum", 10))
+    assert env.metadata == {"render_modes": ["rgb_array"]}  # FakeEnv declares no frame rate
+    assert env.env.metadata["render_modes"] == []
+
+
+def test_record_video_writes_an_episode(tmp_path):
+    pytest.importorskip("moviepy")
+    from gymnasium.wrappers import RecordVideo
+
+    env = gym.make("certgym/CartPole-v1", image_size=16, render_mode="rgb_array", render_scale=2)
+    out = tmp_path / "videos"
+    env = RecordVideo(env, str(out), episode_trigger=lambda k: True, disable_logger=True)
+    env.reset(seed=0)
+    for _ in range(12):  # a short episode: push one way until the pole falls, or 12 steps
+        *_, terminated, truncated, _ = env.step(1)
+        if terminated or truncated:
+            break
+    env.close()
+    videos = list(out.glob("*.mp4"))
+    assert len(videos) == 1 and videos[0].stat().st_size > 0
 
 
 @pytest.mark.parametrize("gid", IDS)
@@ -115,10 +165,30 @@ def test_domain_randomisation_samples_the_nuisance_box():
 
 def test_render_mode_returns_the_image():
     env = make_env("cartpole", image_size=20, render_mode="rgb_array")
-    env.reset(seed=0)
+    assert env.render() is None  # nothing observed yet
+    obs, _ = env.reset(seed=0)
     frame = env.render()
     assert frame.shape == (20, 20, 3) and frame.dtype == np.uint8
     assert frame.min() < 50  # the black cart is there
+    # exactly the observed image, as uint8
+    image = obs[: 3 * 400].reshape(3, 20, 20).transpose(1, 2, 0)
+    assert np.array_equal(frame, (image * 255).round().astype(np.uint8))
+    assert make_env("cartpole", image_size=20).render() is None  # render_mode=None
+
+
+def test_render_scale_draws_a_larger_picture_of_the_same_state():
+    small = make_env("acrobot", image_size=12, render_mode="rgb_array")
+    big = make_env("acrobot", image_size=12, render_mode="rgb_array", render_scale=5)
+    small.reset(seed=4)
+    big.reset(seed=4)
+    a, b = small.render(), big.render()
+    assert b.shape == (60, 60, 3) and b.dtype == np.uint8
+    # the same scene: block means of the big picture stay close to the small one
+    blocks = b.reshape(12, 5, 12, 5, 3).mean(axis=(1, 3))
+    assert np.abs(blocks - a.astype(float)).mean() < 12.0
+    obs_small, *_ = small.step(0)
+    obs_big, *_ = big.step(0)
+    assert np.array_equal(obs_small, obs_big)  # the observation does not change with it
 
 
 def test_user_wrapped_environment():
@@ -154,6 +224,15 @@ def test_wrapper_bad_input_is_named():
         EntityLayerObservation(FakeEnv(), "pendulum")
     with pytest.raises(ValueError, match="render_mode must be None or 'rgb_array', got 'human'"):
         EntityLayerObservation(FakeEnv(), scene, render_mode="human")
+    with pytest.raises(ValueError, match="render_scale must be an integer >= 1, got 0"):
+        EntityLayerObservation(FakeEnv(), scene, render_scale=0)
+    with pytest.raises(ValueError, match="render_scale must be an integer >= 1, got 2.0"):
+        EntityLayerObservation(FakeEnv(), scene, render_scale=2.0)
+    env = EntityLayerObservation(FakeEnv(), scene)
+    with pytest.raises(ValueError, match=r"out must be a C-contiguous float32 array of shape"):
+        env.observe(np.zeros((2, 2)), out=np.zeros((2, 300)))
+    with pytest.raises(TypeError, match="make_env: scene must be a Scene"):
+        make_env("pendulum", scene="pendulum")
     with pytest.raises(ValueError, match="velocity_bounds need 1 values each"):
         EntityLayerObservation(
             FakeEnv(), scene, velocities=("theta_dot",), velocity_bounds=([0, 1], [1, 2])
