@@ -6,7 +6,10 @@ the state, and can randomise the scene's perception nuisance (camera shift and r
 brightness, contrast) for domain randomisation. The verifier bounds exactly this function:
 `observe` is the batched form the closed-loop soundness check calls, `sample_nuisance` draws
 from the nuisance box, and `reference_observation` is the empty scene (what
-`certgym.policy.CenteredExtractor` subtracts).
+`certgym.policy.CenteredExtractor` subtracts). Images are drawn by the scene's compiled
+`certgym.scene.Renderer`, bit for bit `certgym.scene.render`. Its `metadata` is its own:
+`RENDER_MODES` (only "rgb_array"; `render_scale` enlarges the picture) and the inner env's
+`render_fps`.
 
 Also holds `ResetOptions`, which passes fixed `options` to every `reset()` given none (e.g. a
 narrower range of initial states for training).

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import textwrap
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -258,3 +260,38 @@ def test_reset_options_narrow_the_initial_states():
     assert max(wide) > 0.2
     with pytest.raises(TypeError, match="options must be a dict"):
         ResetOptions(env, [1, 2])
+
+
+def readme_python_blocks(section: str) -> list[str]:
+    """The indented code blocks of a README section that are Python (start with an import)."""
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    start = text.index(section)
+    end = text.find("\n## ", start + len(section))
+    blocks, current = [], []
+    for line in text[start : end if end > 0 else None].splitlines() + ["end"]:
+        if line.startswith("    ") or (current and not line.strip()):
+            current.append(line)
+            continue
+        if current:
+            blocks.append(textwrap.dedent("\n".join(current)))
+        current = []
+    return [b for b in blocks if b.lstrip().startswith(("import ", "from "))]
+
+
+def test_readme_pixel_environment_snippets_run(tmp_path, monkeypatch):
+    """Every Python snippet of the README's pixel-observation section, in order, in one
+    namespace (the video one only where moviepy is installed)."""
+    monkeypatch.chdir(tmp_path)
+    blocks = readme_python_blocks("## Pixel-observation environments")
+    assert len(blocks) == 4
+    namespace: dict = {}
+    for block in blocks:
+        if "RecordVideo" in block:
+            try:
+                import moviepy  # noqa: F401
+            except ImportError:
+                continue
+        exec(compile(block, "README.md", "exec"), namespace)
+    assert namespace["obs"].shape == (3 * 48 * 48 + 1,)
+    assert namespace["env"].observation_space.contains(namespace["obs"])
+    assert namespace["venv"].num_envs == 8

@@ -53,8 +53,9 @@ class Entity:
 
     Args:
         name: unique name within the scene.
-        sprite: RGBA texels, (4, H, W) or (H, W, 4), values in [0, 1].
-        pivot: sprite coordinates (x, y) of the point the pose places and rotates about.
+        sprite: RGBA texels, (4, height, width) or (height, width, 4), values in [0, 1].
+        pivot: the sprite point (x, y) that the pose places and rotates about (the texel in
+            column x and row y has its centre at (x, y)).
         pose: `pose(**inputs) -> Pose`, written with `certgym.bounds.ops`.
         inputs: names of the scene variables the pose map reads.
         parent: name of an earlier entity whose sprite frame this pose is expressed in.
@@ -64,8 +65,8 @@ class Entity:
         >>> from certgym.scene.sprites import Canvas
         >>> rod = Entity("rod", Canvas(3, 10).rect(0, 0, 2, 9, (1, 0, 0)).sprite(), (1.0, 9.0),
         ...              lambda theta: Pose(angle=theta, tx=12.0, ty=12.0), inputs=("theta",))
-        >>> rod.sprite.shape[0]
-        4
+        >>> rod.size, tuple(rod.sprite.shape)  # (width, height); stored (4, height, width)
+        ((3, 10), (4, 10, 3))
     """
 
     name: str
@@ -88,11 +89,18 @@ class Entity:
 
     @property
     def height(self) -> int:
+        """Texel rows (along y)."""
         return self.sprite.shape[1]
 
     @property
     def width(self) -> int:
+        """Texel columns (along x)."""
         return self.sprite.shape[2]
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) in texels."""
+        return self.width, self.height
 
     def support(self) -> tuple[float, float, float, float]:
         """Sprite-coordinate rectangle (x0, y0, x1, y1) outside which bilinear sampling is 0."""
@@ -102,8 +110,9 @@ class Entity:
 def bilinear(entity: Entity, qx: Tensor, qy: Tensor) -> Tensor:
     """Bilinear interpolation of the sprite at sprite points (qx, qy), zero outside.
 
-    Returns shape (4, *qx.shape). Texel (r, c) sits at (c, r); between texel centres the value
-    is the bilinear blend of the four surrounding texels, and texels beyond the sprite are 0.
+    Returns shape (4, *qx.shape). The texel in column x and row y sits at sprite point (x, y);
+    between texel centres the value is the bilinear blend of the four surrounding texels, and
+    texels beyond the sprite are 0.
     This is torch's `grid_sample` (align_corners=False, zero padding), whose pixel coordinate
     of a normalised g is ((g + 1) W - 1) / 2, so g = (2 q + 1) / W - 1.
     """
@@ -205,6 +214,7 @@ class Scene:
 
     @property
     def centre(self) -> tuple[float, float]:
+        """The image centre (x, y), about which the camera nuisance rotates."""
         return (self.size / 2.0, self.size / 2.0)
 
     def entity(self, name: str) -> Entity:

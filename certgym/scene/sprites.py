@@ -4,10 +4,12 @@ Holds `Canvas` (a sprite under construction), its shapes (`rect`, `disc`, `capsu
 `as_sprite`, which validates and converts a user's array into the (4, H, W) float64
 premultiplied layout every other part reads.
 
-Texel (row r, column c) has its centre at sprite coordinates (c, r). A shape's coverage of a
-texel is the fraction of the unit square around that centre inside the shape, estimated with
-an 8 x 8 supersampling grid (anti-aliasing). Shapes are painted back to front with the
-premultiplied "over" operator, so a sprite is exactly what a renderer would have drawn.
+Coordinates are (x, y), x to the right and y down, and sizes (width, height), as everywhere in
+`certgym.scene`: the texel in column x and row y has its centre at sprite point (x, y), and the
+array is stored (4, height, width). A shape's coverage of a texel is the fraction of the unit
+square around that centre inside the shape, estimated with an 8 x 8 supersampling grid
+(anti-aliasing). Shapes are painted back to front with the premultiplied "over" operator, so
+a sprite is exactly what a renderer would have drawn.
 """
 
 from __future__ import annotations
@@ -24,10 +26,16 @@ _SS = 8  # supersamples per texel side
 class Canvas:
     """A transparent sprite of `width` x `height` texels to paint shapes on.
 
+    Args:
+        width: texels along x (columns).
+        height: texels along y (rows).
+
+    Shapes take sprite points (x, y); the texel in column x and row y has its centre at (x, y).
+
     Example:
-        >>> c = Canvas(4, 3).rect(0.0, 0.0, 3.0, 2.0, (1.0, 0.0, 0.0))
-        >>> tuple(c.sprite().shape)
-        (4, 3, 4)
+        >>> c = Canvas(width=4, height=3).rect(0.0, 0.0, 3.0, 2.0, (1.0, 0.0, 0.0))
+        >>> c.size, tuple(c.sprite().shape)  # (width, height); stored (4, height, width)
+        ((4, 3), (4, 3, 4))
     """
 
     def __init__(self, width: int, height: int):
@@ -43,6 +51,11 @@ class Canvas:
         self._x = np.broadcast_to(xs[None, None], shape)
         self._y = np.broadcast_to(ys[:, :, None, None], shape)
 
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) in texels."""
+        return self.width, self.height
+
     def _paint(self, inside: np.ndarray, colour) -> Canvas:
         cov = inside.mean(axis=(1, 3))  # (H, W) coverage in [0, 1]
         col = np.asarray(colour, dtype=float)
@@ -53,16 +66,17 @@ class Canvas:
         return self
 
     def rect(self, x0: float, y0: float, x1: float, y1: float, colour) -> Canvas:
-        """Axis-aligned rectangle [x0, x1] x [y0, y1] in sprite coordinates."""
+        """Axis-aligned rectangle [x0, x1] x [y0, y1] in sprite points (x, y), RGB colour."""
         return self._paint(
             (self._x >= x0) & (self._x <= x1) & (self._y >= y0) & (self._y <= y1), colour
         )
 
     def disc(self, cx: float, cy: float, r: float, colour) -> Canvas:
+        """Disc of radius r around sprite point (cx, cy)."""
         return self._paint((self._x - cx) ** 2 + (self._y - cy) ** 2 <= r * r, colour)
 
     def capsule(self, x0, y0, x1, y1, r: float, colour) -> Canvas:
-        """All points within r of the segment (x0, y0)-(x1, y1)."""
+        """All points within r of the segment from sprite point (x0, y0) to (x1, y1)."""
         dx, dy = x1 - x0, y1 - y0
         n = dx * dx + dy * dy
         t = np.clip(((self._x - x0) * dx + (self._y - y0) * dy) / max(n, 1e-12), 0.0, 1.0)
@@ -70,14 +84,15 @@ class Canvas:
         return self._paint(d2 <= r * r, colour)
 
     def sprite(self) -> Tensor:
+        """The premultiplied RGBA texels, a (4, height, width) float64 tensor."""
         return torch.as_tensor(self.rgba, dtype=DTYPE)
 
 
 def as_sprite(sprite, name: str = "entity", premultiplied: bool = True) -> Tensor:
-    """Validate a sprite and return it as a (4, H, W) float64 premultiplied tensor.
+    """Validate a sprite and return it as a (4, height, width) float64 premultiplied tensor.
 
-    Accepts (4, H, W) or (H, W, 4) arrays with values in [0, 1]. A straight-alpha sprite
-    (`premultiplied=False`) has its colour multiplied by alpha.
+    Accepts (4, height, width) or (height, width, 4) arrays with values in [0, 1]. A
+    straight-alpha sprite (`premultiplied=False`) has its colour multiplied by alpha.
     """
     s = torch.as_tensor(
         np.asarray(sprite, dtype=np.float64) if not isinstance(sprite, Tensor) else sprite

@@ -6,9 +6,10 @@ Acrobot's second link riding on the first, and the camera applied over everythin
 geometric transformation). Every function uses only `certgym.bounds.ops` and arithmetic, so it
 runs unchanged on tensors (rendering), Intervals (per-cell pixel bounds) and LinearBounds.
 
-Geometry. Image coordinates are pixels with x to the right and y down; the centre of pixel
-(row i, column j) is (j + 0.5, i + 0.5). A sprite's texel (row r, column c) has its centre at
-sprite coordinates (c, r). A pose places sprite point q at image point
+Geometry (the convention of `certgym.scene`). Points are (x, y), x to the right and y down, in
+pixels; the pixel in column x and row y has its centre at image point (x + 0.5, y + 0.5), and
+a sprite's texel in column x and row y at sprite point (x, y). A pose places sprite point q
+at image point
 
     p = t + s R(angle) (q - pivot),   R(a) (x, y) = (x cos a + y sin a, -x sin a + y cos a),
 
@@ -26,6 +27,12 @@ from certgym.bounds import ops
 @dataclass(frozen=True)
 class Pose:
     """A similarity transform: `p = (tx, ty) + scale * R(angle) (q - pivot)`.
+
+    Args:
+        angle: rotation in radians, counterclockwise on the screen.
+        tx, ty: where the entity's pivot lands, (x, y) in the parent's sprite frame (or the
+            image, for root entities), y down.
+        scale: uniform scale factor.
 
     Fields may be numbers, tensors of shape (B,), Intervals or LinearBounds; the pivot lives
     with the entity, not the pose.
@@ -77,7 +84,7 @@ def compose(outer: Pose, outer_pivot: tuple[float, float], inner: Pose) -> Pose:
 
 
 def apply(pose: Pose, pivot: tuple[float, float], q: tuple[Any, Any]):
-    """Image point of sprite point q."""
+    """Image point (x, y) of sprite point q = (x, y)."""
     x, y = q[0] - pivot[0], q[1] - pivot[1]
     if not _is_zero(pose.angle):
         x, y = _rotate(pose.angle, x, y)
@@ -87,7 +94,8 @@ def apply(pose: Pose, pivot: tuple[float, float], q: tuple[Any, Any]):
 
 
 def inverse_map(pose: Pose, pivot: tuple[float, float], p: tuple[Any, Any]):
-    """Sprite point q of image point p: `q = pivot + R(-angle) (p - t) / scale`."""
+    """Sprite point q = (x, y) of image point p = (x, y):
+    `q = pivot + R(-angle) (p - t) / scale`."""
     dx, dy = p[0] - pose.tx, p[1] - pose.ty
     if not _is_zero(pose.angle):
         dx, dy = _rotate(-pose.angle, dx, dy)

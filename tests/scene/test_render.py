@@ -91,7 +91,8 @@ def test_float32_render_is_the_float64_one_rounded_per_layer():
 def test_translation_and_rotation_land_where_the_geometry_says():
     scene = Scene(8, ("x", "y"), [dot_entity()], background=(0.0, 0.0, 0.0))
     img = render(scene, torch.tensor([[2.5, 5.5]], dtype=DTYPE)).image[0]
-    assert img[0, 5, 2] == 1.0 and img[0].sum() == 1.0  # pixel (row 5, column 2) exactly
+    # the pixel at x = 2, y = 5 exactly (images are indexed [channel, y, x])
+    assert img[0, 5, 2] == 1.0 and img[0].sum() == 1.0
     # a quarter turn counterclockwise on screen takes "below the pivot" to "right of it"
     x, y = apply(Pose(angle=math.pi / 2, tx=4.0, ty=4.0), (0.0, 0.0), (0.0, 1.0))
     assert abs(float(x) - 5.0) < 1e-12 and abs(float(y) - 4.0) < 1e-12
