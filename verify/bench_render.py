@@ -1,24 +1,30 @@
-"""Rendering speed: ms per image for batches of 1024 states, beside Gymnasium's own `step`.
+"""Rendering speed: ms per image, in batches of 1024 states and one state per call, beside
+Gymnasium's own `step`.
 
     python verify/bench_render.py            # writes results/render_speed.md
 
-For each built-in environment and image size, the batch is rendered exactly as the wrapper
-observes it (float32 output with the velocity components appended). In the same run, one
-call of the plain Gymnasium environment's `step` is timed (mean over 20 000 calls), so the two
-columns come from the same machine and the same moment. Goal: at most 0.2 ms per image at
-100 px, so rendering never dominates PPO training.
+For each built-in environment and image size, images are rendered exactly as the wrapper
+observes them (float32), by `certgym.scene.render` (the definition the bounds bound) and by
+`certgym.scene.Renderer` (the same images bit for bit, what the wrapper and the VecEnv call):
+in batches of 1024 random states (best of --repeat runs, per image), and one state per call
+(mean of 300 calls, what one wrapped `step` pays). In the same run, one call of the plain
+Gymnasium environment's `step` is timed (mean over 20 000 calls). Goals: at most 0.2 ms per
+image at 100 px in batches, and one image per call well under 1 ms at 100 px.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+import torch
 
 import certgym
+from certgym.scene import Renderer, make_scene, render
 from certgym.utils import machine_info, timed
 
 SIZES = (10, 25, 50, 100)
@@ -42,6 +48,15 @@ def step_ms(gym_id: str, n: int = 20_000) -> float:
     return (time.perf_counter() - t) / n * 1e3
 
 
+def one_at_a_time_ms(fn, states) -> float:
+    """Mean ms of `fn(state)` over the states, one per call (after one warm-up call)."""
+    fn(states[:1])
+    t = time.perf_counter()
+    for k in range(len(states)):
+        fn(states[k : k + 1])
+    return (time.perf_counter() - t) / len(states) * 1e3
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--out", default="results/render_speed.md")
@@ -51,43 +66,69 @@ def main(argv=None) -> None:
     rows = []
     for name, gid in certgym.envs.GYM_ID.items():
         gms = step_ms(gid)
-        per = []
+        cells = {}
         for size in SIZES:
-            env = certgym.make_env(name, image_size=size)
+            scene = make_scene(name, size)
+            fast = Renderer(scene)
             states = rng.uniform(-1, 1, (BATCH, len(SPREAD[name]))) * SPREAD[name]
-            per.append(
-                timed(lambda env=env, states=states: env.observe(states), repeat=args.repeat)
-                / BATCH
-                * 1e3
+            tensor = torch.as_tensor(states)
+
+            def reference(x, scene=scene):
+                return render(scene, torch.as_tensor(x), dtype=torch.float32)
+
+            cells[size] = (
+                timed(lambda s=scene, t=tensor: reference(t, s), repeat=args.repeat) / BATCH * 1e3,
+                timed(lambda f=fast, x=states: f.render(x), repeat=args.repeat) / BATCH * 1e3,
+                one_at_a_time_ms(reference, states[:300]),
+                one_at_a_time_ms(fast.render, states[:300]),
             )
-        rows.append((gid, per, gms))
+        rows.append((gid, cells, gms))
         print(
             gid,
-            " ".join(f"{s}px {p:.4f} ms" for s, p in zip(SIZES, per, strict=True)),
+            " ".join(f"{s}px {c[1]:.4f}/{c[3]:.4f} ms" for s, c in cells.items()),
             f"step {gms:.4f} ms",
+            flush=True,
         )
     head = " | ".join(f"{s} px" for s in SIZES)
     lines = [
         "# Rendering speed",
         "",
-        f"Milliseconds per image, rendering batches of {BATCH} random states exactly as the",
-        "wrapper observes them (float32, velocities appended), best of "
-        f"{args.repeat} runs. `Gymnasium step` is",
-        "one call of the plain environment's `step` (mean of 20 000 calls), measured in the same",
-        "run.",
+        "Milliseconds per image, rendered exactly as the wrapper observes them (float32), by",
+        "`certgym.scene.render` (the definition the bounds bound) and by `certgym.scene.Renderer`",
+        "(the same images bit for bit; what the wrapper and `BatchedVecEnv` call). `Gymnasium",
+        "step` is one call of the plain environment's `step` (mean of 20 000 calls), measured in",
+        "the same run.",
         "",
-        f"Machine: {machine_info()}",
+        f"Machine: {machine_info()}; load average {os.getloadavg()[0]:.1f} at the end",
         "",
-        f"| env | {head} | Gymnasium step | 100 px image / step |",
-        "|---|" + "---|" * len(SIZES) + "---|---|",
+        f"## Batches of {BATCH} random states (best of {args.repeat} runs, per image)",
+        "",
+        f"| env | renderer | {head} | Gymnasium step |",
+        "|---|---|" + "---|" * len(SIZES) + "---|",
     ]
-    for gid, per, gms in rows:
-        cells = " | ".join(f"{p:.4f}" for p in per)
-        lines.append(f"| {gid} | {cells} | {gms:.4f} | {per[-1] / gms:.1f}x |")
-    ok = all(per[-1] <= 0.2 for _, per, _ in rows)
+    for gid, cells, gms in rows:
+        for k, label in ((0, "render"), (1, "Renderer")):
+            vals = " | ".join(f"{cells[s][k]:.4f}" for s in SIZES)
+            lines.append(f"| {gid} | {label} | {vals} | {gms:.4f} |")
     lines += [
         "",
-        f"Goal (at most 0.2 ms per image at 100 px): {'met' if ok else 'NOT met'} on this machine.",
+        "## One state per call (mean of 300 calls): what one wrapped `step` pays",
+        "",
+        f"| env | renderer | {head} |",
+        "|---|---|" + "---|" * len(SIZES),
+    ]
+    for gid, cells, _ in rows:
+        for k, label in ((2, "render"), (3, "Renderer")):
+            vals = " | ".join(f"{cells[s][k]:.4f}" for s in SIZES)
+            lines.append(f"| {gid} | {label} | {vals} |")
+    batch_ok = all(cells[100][1] <= 0.2 for _, cells, _ in rows)
+    one_ok = all(cells[100][3] <= 1.0 for _, cells, _ in rows)
+    lines += [
+        "",
+        f"Goal, at most 0.2 ms per image at 100 px in batches (Renderer): "
+        f"{'met' if batch_ok else 'NOT met'} on this machine.",
+        f"Goal, one image per call at most 1 ms at 100 px (Renderer): "
+        f"{'met' if one_ok else 'NOT met'} on this machine.",
         "",
         "Reproduce: `python verify/bench_render.py`.",
     ]

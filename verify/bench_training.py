@@ -15,7 +15,8 @@ hyper-parameters from conf/env/<env>.yaml) trains for the same number of steps o
   array of the same shape: the ceiling no renderer can beat.
 
 Every env stack is `Monitor(TimeLimit(wrapper))`, as the training app's. Steps/s is total
-steps over the wall time of `model.learn` (rollouts and updates). Beside it, one env `step`
+steps over the wall time of `model.learn` (rollouts and updates); `--repeat 2` takes the best
+of two runs (the second round in reverse order) on a noisy machine. Beside it, one env `step`
 in ms: the registered env (`gymnasium.make("certgym/...")`), the same with the old per-call
 `render`, and Gymnasium's own env under the same `gymnasium.make` wrappers.
 """
@@ -23,6 +24,7 @@ in ms: the registered env (`gymnasium.make("certgym/...")`), the same with the o
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -161,18 +163,22 @@ def main(argv=None) -> None:
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS))
     parser.add_argument("--steps", type=float, default=1.0, help="scale of the step counts")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--repeat", type=int, default=1, help="best of this many runs")
     args = parser.parse_args(argv)
-    t_all = time.perf_counter()
+    t_all, load0 = time.perf_counter(), os.getloadavg()[0]
     rows = []
     for name in args.envs:
         gid = GYM_ID[name]
         gym_ms = step_ms(lambda gid=gid: gym.make(gid))
         for size in args.sizes:
             steps = int(STEPS.get((name, size), 2048) * args.steps)
-            sps = {}
-            for variant in args.variants:
-                sps[variant] = steps_per_second(name, size, variant, steps, args.seed)
-                print(f"{gid} {size}px {variant}: {sps[variant]:.1f} steps/s", flush=True)
+            sps = dict.fromkeys(args.variants, 0.0)
+            for rep in range(args.repeat):  # best of; every other round in reverse order
+                order = args.variants if rep % 2 == 0 else args.variants[::-1]
+                for variant in order:
+                    got = steps_per_second(name, size, variant, steps, args.seed)
+                    sps[variant] = max(sps[variant], got)
+                    print(f"{gid} {size}px {variant}: {got:.1f} steps/s", flush=True)
             now = step_ms(lambda s=size, g=gid: gym.make(f"certgym/{g}", image_size=s))
             old = step_ms(lambda s=size, n=name: old_registered(n, s), n=500)
             print(
@@ -187,9 +193,9 @@ def main(argv=None) -> None:
     lines = [
         "# Training speed",
         "",
-        "PPO steps per second (rollouts and updates, wall time of `model.learn`) on the pixel",
-        "envs, with the paper's six-layer actor and each env's PPO settings from",
-        "`conf/env/<env>.yaml` (8 envs), and the cost of one env `step`. Columns:",
+        f"PPO steps per second (best of {args.repeat}; rollouts and updates, the wall time of",
+        "`model.learn`) on the pixel envs, with the paper's six-layer actor and each env's PPO",
+        "settings from `conf/env/<env>.yaml` (8 envs), and the cost of one env `step`. Columns:",
         "",
         "- `render() per step`: SB3's `DummyVecEnv` over the wrapper as it was before the compiled",
         "  renderer (one `certgym.scene.render` call per env and step): the baseline;",
@@ -203,9 +209,10 @@ def main(argv=None) -> None:
         '- step ms: one `step` of `gymnasium.make("certgym/...", image_size=N)`, of the same',
         "  stack with the old per-call `render`, and of Gymnasium's own env (`gymnasium.make`).",
         "",
-        f"Machine: {machine_info()}. Whole run: {minutes:.1f} min. Every figure of a row comes",
-        "from the same run; the machine is shared, so repeat a row before trusting a small",
-        "difference.",
+        f"Machine: {machine_info()}. Whole run: {minutes:.1f} min; load average "
+        f"{load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end (above 2, other work",
+        "shared the 2 cores and the figures are low and noisy). Every figure of a row comes",
+        "from the same run.",
         "",
         f"| env | px | steps | {head} | batched / ceiling | step ms | step ms, render() | "
         "Gymnasium step ms |",

@@ -97,14 +97,14 @@ class Renderer:
         self._centres = (np.arange(self.size, dtype=np.float64) + 0.5) / self.scale
         self._tonal = "brightness" in scene.nuisance or "contrast" in scene.nuisance
         self._sprites = [e.sprite[None].contiguous() for e in scene.entities]
-        # Per entity: pivot, 1 / (width, height) divisors and support corners about the pivot.
+        # Per entity: pivot, (width, height) divisors and support corners about the pivot.
         self._geometry = []
         for e in scene.entities:
             x0, y0, x1, y1 = e.support()
             px, py = e.pivot
             corners = [(x - px, y - py) for x, y in ((x0, y0), (x1, y0), (x1, y1), (x0, y1))]
             self._geometry.append((np.array(e.pivot), np.array([e.width, e.height]), corners))
-        self._cos_cache: dict[float, tuple[float, float]] = {}
+        self._cos_cache: dict[tuple[float, float], tuple[float, float]] = {}
         first = scene._static_count()
         self._moving = [i for i in range(len(scene.entities)) if scene.entity_inputs(i)]
         self._layers = []  # per entity after the base: index, or (rectangle, samples) if static
@@ -142,10 +142,11 @@ class Renderer:
             c, s = torch.cos(neg).numpy(), torch.sin(neg).numpy()
         else:  # a constant: torch's values, computed once per distinct number
             a = float(angle)
-            if a not in self._cos_cache:
+            key = (a, math.copysign(1.0, a))  # 0.0 and -0.0 have sines of opposite signs
+            if key not in self._cos_cache:
                 neg = -torch.tensor([a], dtype=DTYPE)
-                self._cos_cache[a] = (float(torch.cos(neg)), float(torch.sin(neg)))
-            c, s = self._cos_cache[a]
+                self._cos_cache[key] = (float(torch.cos(neg)), float(torch.sin(neg)))
+            c, s = self._cos_cache[key]
         rows = np.empty((B, 6))
         rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3] = tx, ty, c, s
         rows[:, 4], rows[:, 5] = 1.0 / scale, scale
