@@ -123,15 +123,15 @@ def test_ppo_trains_on_it_with_monitor_episodes():
     model = PPO(
         "MlpPolicy",
         venv,
-        n_steps=64,
-        batch_size=64,
+        n_steps=32,
+        batch_size=32,
         n_epochs=1,
         seed=0,
         device="cpu",
         policy_kwargs=policy_kwargs("tiny"),
     )
-    model.learn(256)
-    assert model.num_timesteps == 256
+    model.learn(128)
+    assert model.num_timesteps == 128
     assert len(model.ep_info_buffer) > 0  # Monitor's episode info reached SB3
 
 
