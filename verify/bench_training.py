@@ -16,7 +16,9 @@ hyper-parameters from conf/env/<env>.yaml) trains for the same number of steps o
 
 Every env stack is `Monitor(TimeLimit(wrapper))`, as the training app's. Steps/s is total
 steps over the wall time of `model.learn` (rollouts and updates); `--repeat 2` takes the best
-of two runs (the second round in reverse order) on a noisy machine. Beside it, one env `step`
+of two runs (the second round in reverse order) on a noisy machine, and `--threads 1` keeps
+torch to one thread: on a 2-core machine shared with other work, torch's default two threads
+wait on each other and PPO runs several times slower (and far more erratically). Beside it, one env `step`
 in ms: the registered env (`gymnasium.make("certgym/...")`), the same with the old per-call
 `render`, and Gymnasium's own env under the same `gymnasium.make` wrappers.
 """
@@ -106,7 +108,8 @@ def env_fns(name: str, size: int, n: int, variant: str):
     return [make for _ in range(n)]
 
 
-def steps_per_second(name: str, size: int, variant: str, steps: int, seed: int) -> float:
+def steps_per_second(name: str, size: int, variant: str, steps: int, seed: int):
+    """(steps per wall-clock second, steps per CPU second of this process) of one PPO run."""
     cfg = OmegaConf.load(CONF / "env" / f"{name}.yaml")
     ppo = OmegaConf.to_container(cfg.ppo, resolve=True)
     n_envs = int(ppo.pop("n_envs"))
@@ -121,11 +124,12 @@ def steps_per_second(name: str, size: int, variant: str, steps: int, seed: int) 
         "paper6", cfg.get("activation"), center=centering(make_env(name, image_size=size))
     )
     model = PPO("MlpPolicy", venv, seed=seed, device="cpu", policy_kwargs=kwargs, **ppo)
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     model.learn(total_timesteps=steps)
-    dt = time.perf_counter() - t
+    dt, dcpu = time.perf_counter() - t, time.process_time() - cpu
     venv.close()
-    return steps / dt
+    done = model.num_timesteps  # whole rollouts: at least `steps`
+    return done / dt, done / dcpu
 
 
 def step_ms(make, n: int = 2000) -> float:
@@ -164,7 +168,15 @@ def main(argv=None) -> None:
     parser.add_argument("--steps", type=float, default=1.0, help="scale of the step counts")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--repeat", type=int, default=1, help="best of this many runs")
+    parser.add_argument(
+        "--threads", type=int, default=0, help="torch threads (0: torch's default, one per core)"
+    )
     args = parser.parse_args(argv)
+    if args.threads > 0:  # also for SubprocVecEnv's workers, which read it when they start
+        torch.set_num_threads(args.threads)
+        os.environ["OMP_NUM_THREADS"] = str(args.threads)
+    # One untimed run first: the process's first PPO run pays one-time set-up costs.
+    steps_per_second(args.envs[0], min(args.sizes), "zero-cost", 64, args.seed)
     t_all, load0 = time.perf_counter(), os.getloadavg()[0]
     rows = []
     for name in args.envs:
@@ -172,12 +184,13 @@ def main(argv=None) -> None:
         gym_ms = step_ms(lambda gid=gid: gym.make(gid))
         for size in args.sizes:
             steps = int(STEPS.get((name, size), 2048) * args.steps)
-            sps = dict.fromkeys(args.variants, 0.0)
+            sps, cps = dict.fromkeys(args.variants, 0.0), dict.fromkeys(args.variants, 0.0)
             for rep in range(args.repeat):  # best of; every other round in reverse order
                 order = args.variants if rep % 2 == 0 else args.variants[::-1]
                 for variant in order:
-                    got = steps_per_second(name, size, variant, steps, args.seed)
+                    got, per_cpu = steps_per_second(name, size, variant, steps, args.seed)
                     sps[variant] = max(sps[variant], got)
+                    cps[variant] = max(cps[variant], per_cpu)
                     print(f"{gid} {size}px {variant}: {got:.1f} steps/s", flush=True)
             now = step_ms(lambda s=size, g=gid: gym.make(f"certgym/{g}", image_size=s))
             old = step_ms(lambda s=size, n=name: old_registered(n, s), n=500)
@@ -186,7 +199,7 @@ def main(argv=None) -> None:
                 f"Gymnasium {gym_ms:.3f} ms",
                 flush=True,
             )
-            rows.append((gid, size, steps, sps, now, old, gym_ms))
+            rows.append((gid, size, steps, sps, cps, now, old, gym_ms))
     minutes = (time.perf_counter() - t_all) / 60
 
     head = " | ".join(args.variants)
@@ -219,13 +232,13 @@ def main(argv=None) -> None:
         "|---|---|---|" + "---|" * len(args.variants) + "---|---|---|---|",
     ]
     ratios, step_ok = [], []
-    for gid, size, steps, sps, now, old, gym_ms in rows:
+    for gid, size, steps, sps, cps, now, old, gym_ms in rows:
         cells = " | ".join(f"{sps[v]:.0f}" for v in args.variants)
         ratio = ""
         if "BatchedVecEnv" in sps and "zero-cost" in sps:
             r = sps["BatchedVecEnv"] / sps["zero-cost"]
             ratios.append(r)
-            ratio = f"{r:.2f}"
+            ratio = f"{r:.2f} ({cps['BatchedVecEnv'] / cps['zero-cost']:.2f})"
         if size == 100:
             step_ok.append(now <= 1.0)
         lines.append(

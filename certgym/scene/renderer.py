@@ -45,19 +45,21 @@ from certgym.scene.scene import Scene
 _MARGIN = 1e-4
 
 
-def _field(v, B: int, entity: str, name: str) -> np.ndarray:
-    """A pose field as a (B,) float64 array: `render`'s `_batch_field`, without the copy."""
-    if isinstance(v, Tensor):
-        t = v.detach().to(DTYPE)
-        if t.ndim == 0 or t.shape == (1,):
-            return np.broadcast_to(t.reshape(1).numpy(), (B,))
-        if t.shape != (B,):
-            raise ValueError(
-                f"Entity {entity!r}: pose map returned {name} of shape {tuple(t.shape)}; "
-                f"expected a number or a tensor of shape ({B},)"
-            )
-        return t.numpy()
-    return _field(torch.as_tensor(v, dtype=DTYPE), B, entity, name)
+def _field(v, B: int, entity: str, name: str):
+    """A pose field as a float or a (B,) float64 array: `render`'s `_batch_field` (which
+    converts it to a float64 tensor, exactly), with its shape check, without the copies."""
+    if isinstance(v, (int, float)):
+        return float(v)
+    t = v.detach() if isinstance(v, Tensor) else torch.as_tensor(v)
+    t = t.to(DTYPE)
+    if t.ndim == 0 or t.shape == (1,):
+        return float(t.reshape(()))
+    if t.shape != (B,):
+        raise ValueError(
+            f"Entity {entity!r}: pose map returned {name} of shape {tuple(t.shape)}; "
+            f"expected a number or a tensor of shape ({B},)"
+        )
+    return t.numpy()
 
 
 class Renderer:
@@ -82,6 +84,10 @@ class Renderer:
         >>> bool(same.all())
         True
     """
+
+    # Above this many window pixels (images x rows x columns) an entity is drawn image by
+    # image (slices of the output); below it, for all images in one set of array operations.
+    batch_points = 4096
 
     def __init__(self, scene: Scene, dtype: torch.dtype = torch.float32, scale: int = 1):
         if not isinstance(scene, Scene):
@@ -136,11 +142,12 @@ class Renderer:
         ty = _field(pose.ty, B, e.name, "ty")
         scale = _field(pose.scale, B, e.name, "scale")
         angle = pose.angle
-        if isinstance(angle, Tensor):
+        if not isinstance(angle, (int, float)):  # a tensor (or array): torch, as render does
             _field(angle, B, e.name, "angle")  # the shape check
-            neg = -angle.detach().to(DTYPE).reshape(-1)  # (1,) or (B,)
+            t = angle.detach() if isinstance(angle, Tensor) else torch.as_tensor(angle)
+            neg = -t.to(DTYPE).reshape(-1)  # (1,) or (B,)
             c, s = torch.cos(neg).numpy(), torch.sin(neg).numpy()
-        else:  # a constant: torch's values, computed once per distinct number
+        else:  # a constant of the pose map: torch's cos and sin of it, computed once
             a = float(angle)
             key = (a, math.copysign(1.0, a))  # 0.0 and -0.0 have sines of opposite signs
             if key not in self._cos_cache:
@@ -157,21 +164,28 @@ class Renderer:
         entity i's support, or None when there are none."""
         tx, ty, c, s, _, sc = coef
         # p = t + scale R(angle) d, with R(angle)(dx, dy) = (dx c - dy s, dy c + dx s) for
-        # c = cos(-angle), s = sin(-angle) (transforms.apply).
-        xs = [tx + sc * (dx * c - dy * s) for dx, dy in self._geometry[i][2]]
-        ys = [ty + sc * (dy * c + dx * s) for dx, dy in self._geometry[i][2]]
+        # c = cos(-angle), s = sin(-angle) (transforms.apply); d runs over the corners.
+        (ax, ay), (bx, by), (cx, cy), (dx, dy) = self._geometry[i][2]
+        x0, x1, x2, x3 = ax * c - ay * s, bx * c - by * s, cx * c - cy * s, dx * c - dy * s
+        y0, y1, y2, y3 = ay * c + ax * s, by * c + bx * s, cy * c + cx * s, dy * c + dx * s
+        if sc >= 0:
+            lo_x, hi_x = min(x0, x1, x2, x3), max(x0, x1, x2, x3)
+            lo_y, hi_y = min(y0, y1, y2, y3), max(y0, y1, y2, y3)
+        else:
+            lo_x, hi_x = max(x0, x1, x2, x3), min(x0, x1, x2, x3)
+            lo_y, hi_y = max(y0, y1, y2, y3), min(y0, y1, y2, y3)
         k, n = self.scale, self.size
-        bounds = (
-            (min(ys) - _MARGIN) * k - 0.5,
-            (max(ys) + _MARGIN) * k - 0.5,
-            (min(xs) - _MARGIN) * k - 0.5,
-            (max(xs) + _MARGIN) * k - 0.5,
-        )
-        if any(math.isnan(v) for v in bounds):
+        lo_y = ((ty + sc * lo_y) - _MARGIN) * k - 0.5
+        hi_y = ((ty + sc * hi_y) + _MARGIN) * k - 0.5
+        lo_x = ((tx + sc * lo_x) - _MARGIN) * k - 0.5
+        hi_x = ((tx + sc * hi_x) + _MARGIN) * k - 0.5
+        if lo_y != lo_y or hi_y != hi_y or lo_x != lo_x or hi_x != hi_x:  # NaN
             return None
-        lo_y, hi_y, lo_x, hi_x = (min(max(v, -1.0), float(n)) for v in bounds)
-        i0, i1 = max(math.ceil(lo_y), 0), min(math.floor(hi_y), n - 1)
-        j0, j1 = max(math.ceil(lo_x), 0), min(math.floor(hi_x), n - 1)
+        # clamp to [-1, n] before rounding (an infinite pose is then simply off the image)
+        i0 = max(math.ceil(min(max(lo_y, -1.0), n)), 0)
+        i1 = min(math.floor(min(max(hi_y, -1.0), n)), n - 1)
+        j0 = max(math.ceil(min(max(lo_x, -1.0), n)), 0)
+        j1 = min(math.floor(min(max(hi_x, -1.0), n)), n - 1)
         if i1 < i0 or j1 < j0:
             return None
         return i0, i1, j0, j1
@@ -203,6 +217,63 @@ class Renderer:
             align_corners=False,
         )
         return out[0].numpy()
+
+    def _sample_together(self, i: int, coefs: np.ndarray, top: np.ndarray, H: int, W: int):
+        """Samples (V, 4, H, W) of entity i for V images at once, on H x W pixel windows whose
+        top-left pixels are `top` (V, 2) (rows, columns): `_sample`'s operations, broadcast."""
+        tx, ty, c, s, inv = (coefs[:, k, None] for k in range(5))
+        pivot, size, _ = self._geometry[i]
+        dx = self._centres[top[:, 1, None] + np.arange(W)] - tx  # (V, W)
+        dy = self._centres[top[:, 0, None] + np.arange(H)] - ty  # (V, H)
+        V = coefs.shape[0]
+        grid = np.empty((V, H, W, 2))
+        np.add((dx * c)[:, None, :], (dy * s)[:, :, None], out=grid[..., 0])
+        np.subtract((dy * c)[:, :, None], (dx * s)[:, None, :], out=grid[..., 1])
+        if (inv != 1.0).any():
+            grid *= inv[:, :, None, None]
+        grid += pivot
+        grid *= 2.0
+        grid += 1.0
+        grid /= size
+        grid -= 1.0
+        # One image of V * H rows: grid_sample is a function of each grid point alone, and a
+        # batch of one keeps it on one thread.
+        out = F.grid_sample(
+            self._sprites[i],
+            torch.from_numpy(grid).view(1, V * H, W, 2),
+            mode="bilinear",
+            padding_mode="zeros",
+            align_corners=False,
+        )
+        return out[0].numpy().reshape(4, V, H, W).transpose(1, 0, 2, 3)
+
+    def _draw(self, i: int, coefs: list[list[float]], out: np.ndarray) -> None:
+        """Composite moving entity i onto every image of the batch `out`."""
+        rects = [self._rectangle(i, coef) for coef in coefs]
+        live = [b for b, r in enumerate(rects) if r is not None]
+        if len(live) > 1:
+            H = max(rects[b][1] - rects[b][0] for b in live) + 1
+            W = max(rects[b][3] - rects[b][2] for b in live) + 1
+            if len(live) * H * W <= self.batch_points:
+                # Every image gets an H x W window holding its rectangle (moved inward at the
+                # image's edge). Its extra pixels lie outside the entity's footprint, where the
+                # samples are exactly 0 and compositing changes nothing.
+                n = self.size
+                top = np.array([(min(rects[b][0], n - H), min(rects[b][2], n - W)) for b in live])
+                samples = self._sample_together(i, np.array([coefs[b] for b in live]), top, H, W)
+                at = (
+                    np.array(live)[:, None, None, None],
+                    np.arange(3)[None, :, None, None],
+                    (top[:, 0, None] + np.arange(H))[:, None, :, None],
+                    (top[:, 1, None] + np.arange(W))[:, None, None, :],
+                )
+                new = out[at].astype(np.float64)
+                new *= 1.0 - samples[:, 3:4]
+                new += samples[:, :3]
+                out[at] = new
+                return
+        for b in live:
+            _composite(out[b], rects[b], self._sample(i, coefs[b], rects[b]))
 
     # ------------------------------------------------------------------ images
     def render(self, states, nuisance=None, out: np.ndarray | None = None) -> np.ndarray:
@@ -236,17 +307,11 @@ class Renderer:
                 f"{getattr(out, 'shape', '')}"
             )
         out[:] = self._base
-        coefs = {i: self._coefficients(i, vals, B) for i in self._moving}
-        for b in range(B):
-            img = out[b]
-            for layer in self._layers:
-                if isinstance(layer, int):
-                    coef = coefs[layer][b]
-                    rect = self._rectangle(layer, coef)
-                    if rect is not None:
-                        _composite(img, rect, self._sample(layer, coef, rect))
-                else:
-                    _composite(img, *layer)
+        for layer in self._layers:  # back to front, each layer on every image of the batch
+            if isinstance(layer, int):
+                self._draw(layer, self._coefficients(layer, vals, B), out)
+            else:
+                _composite(out, *layer)  # a static layer: the same samples for every image
         if self._tonal:  # brightness and contrast, last: clamp(contrast Y + brightness, 0, 1)
             ones, zeros = torch.ones(B, dtype=DTYPE), torch.zeros(B, dtype=DTYPE)
             c = vals.get("contrast", ones).numpy().reshape(B, 1, 1, 1)
@@ -260,10 +325,11 @@ class Renderer:
 
 
 def _composite(img: np.ndarray, rect, samples: np.ndarray) -> None:
-    """`Y <- Y (1 - alpha) + C` on the rectangle, in float64, stored back in img's dtype:
-    `render`'s premultiplied compositing step, operation for operation."""
+    """`Y <- Y (1 - alpha) + C` on the rectangle of one image (3, S, S) or a batch
+    (B, 3, S, S), in float64, stored back in img's dtype: `render`'s premultiplied compositing
+    step, operation for operation."""
     i0, i1, j0, j1 = rect
-    window = img[:, i0 : i1 + 1, j0 : j1 + 1]
+    window = img[..., i0 : i1 + 1, j0 : j1 + 1]
     new = window.astype(np.float64)
     new *= 1.0 - samples[3]
     new += samples[:3]

@@ -41,19 +41,38 @@ def same_bits(a: np.ndarray, b: np.ndarray) -> bool:
     return a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
 
 
-@pytest.mark.parametrize("env", ["cartpole", "pendulum", "acrobot"])
-@pytest.mark.parametrize("size", [8, 25, 50, 100])
-@pytest.mark.parametrize("nuisance", [None, NUISANCE, {"contrast": (0.5, 1.5)}], ids=str)
-def test_renderer_is_render_bit_for_bit(env, size, nuisance):
-    """Batched and one state at a time, float32 storage as the wrapper observes it."""
-    rng = np.random.default_rng(size)
-    scene = make_scene(env, size, nuisance)
-    states, nu = random_inputs(scene, 48, rng)
+# Renderer.batch_points: the default, every entity image by image, every entity batched.
+PATHS = {"auto": Renderer.batch_points, "image by image": 0, "batched": 10**9}
+
+
+def check_against_render(scene: Scene, batch_points: int, n: int, seed: int) -> None:
+    """A batch, a smaller batch and single states, float32 storage as the wrapper observes."""
+    states, nu = random_inputs(scene, n, np.random.default_rng(seed))
     fast = Renderer(scene)
+    fast.batch_points = batch_points
     want = reference(scene, states, nu)
     assert same_bits(fast.render(states, nu), want)
-    one = [fast.render(states[k], None if nu is None else nu[k]) for k in range(8)]
-    assert same_bits(np.concatenate(one), want[:8])
+    assert same_bits(fast.render(states[:8], None if nu is None else nu[:8]), want[:8])
+    one = [fast.render(states[k], None if nu is None else nu[k]) for k in range(4)]
+    assert same_bits(np.concatenate(one), want[:4])
+
+
+@pytest.mark.parametrize("env", ["cartpole", "pendulum", "acrobot"])
+@pytest.mark.parametrize("size", [8, 25, 50, 100])
+@pytest.mark.parametrize(
+    "nuisance", [None, NUISANCE, {"contrast": (0.5, 1.5)}], ids=["plain", "nuisance", "contrast"]
+)
+def test_renderer_is_render_bit_for_bit(env, size, nuisance):
+    check_against_render(make_scene(env, size, nuisance), Renderer.batch_points, 32, size)
+
+
+@pytest.mark.parametrize("env", ["cartpole", "pendulum", "acrobot"])
+@pytest.mark.parametrize("size, nuisance", [(25, NUISANCE), (100, None)], ids=["25", "100"])
+@pytest.mark.parametrize("path", ["image by image", "batched"])
+def test_both_ways_of_drawing_a_batch_are_render(env, size, nuisance, path):
+    """`Renderer.batch_points` picks, per entity, image-by-image slices or one set of array
+    operations for the whole batch; both give render's bits."""
+    check_against_render(make_scene(env, size, nuisance), PATHS[path], 24, size + 1)
 
 
 @pytest.mark.parametrize("env", ["cartpole", "acrobot"])
@@ -77,7 +96,10 @@ def test_renderer_edge_states_match():
             [0.0, 0, 0.0, 0],
         ]
     )
-    assert same_bits(Renderer(scene).render(states), reference(scene, states, None))
+    for points in PATHS.values():
+        fast = Renderer(scene)
+        fast.batch_points = points
+        assert same_bits(fast.render(states), reference(scene, states, None))
 
 
 def test_renderer_static_layers_scaled_entities_and_chains():
@@ -99,7 +121,10 @@ def test_renderer_static_layers_scaled_entities_and_chains():
     scene = Scene(20, ("a", "b"), entities, background=(0.2, 0.3, 0.4))
     rng = np.random.default_rng(3)
     states = rng.uniform(-3, 3, (40, 2)) * [1.0, 0.3]
-    assert same_bits(Renderer(scene).render(states), reference(scene, states, None))
+    for points in PATHS.values():
+        fast = Renderer(scene)
+        fast.batch_points = points
+        assert same_bits(fast.render(states), reference(scene, states, None))
 
 
 def test_upscaled_picture_is_the_same_scene_on_a_finer_grid():
