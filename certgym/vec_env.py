@@ -76,8 +76,8 @@ class BatchedVecEnv(DummyVecEnv):
 
     Everything else is `DummyVecEnv`'s: `reset`, `step` (with `terminal_observation` and
     `TimeLimit.truncated` in the infos and the automatic reset), `seed`, `set_options`,
-    `get_attr`, `env_method`, `render`. The envs in `self.envs` defer their rendering to this
-    VecEnv: stepped on their own, they return a zero placeholder observation.
+    `get_attr`, `env_method`, `render`. Until `close()`, the envs in `self.envs` defer their
+    rendering to this VecEnv: stepped on their own, they return a zero placeholder.
 
     Example:
         >>> from certgym.envs import make_env
@@ -158,6 +158,11 @@ class BatchedVecEnv(DummyVecEnv):
             np.copy(self.buf_dones),
             deepcopy(self.buf_infos),
         )
+
+    def close(self) -> None:
+        for layer in self._layers:  # the envs render for themselves again
+            layer._deferred = None
+        super().close()
 
     def reset(self):
         self._queue.clear()

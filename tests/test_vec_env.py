@@ -149,6 +149,10 @@ def test_user_built_stack_and_shared_or_separate_scenes():
     for t in range(40):
         actions = np.full((2, 1), 0.5, dtype=np.float32)
         assert_same_step(dummy.step(actions), batched.step(actions), t)
+    env = batched.envs[0]
+    assert not env.step(np.zeros(1, dtype=np.float32))[0].any()  # deferred: a placeholder
+    batched.close()
+    assert env.step(np.zeros(1, dtype=np.float32))[0][:300].max() == 1.0  # draws itself again
 
 
 def test_bad_envs_and_arguments_are_named():

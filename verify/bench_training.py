@@ -18,9 +18,9 @@ Every env stack is `Monitor(TimeLimit(wrapper))`, as the training app's. Steps/s
 steps over the wall time of `model.learn` (rollouts and updates); `--repeat 2` takes the best
 of two runs (the second round in reverse order) on a noisy machine, and `--threads 1` keeps
 torch to one thread: on a 2-core machine shared with other work, torch's default two threads
-wait on each other and PPO runs several times slower (and far more erratically). Beside it, one env `step`
-in ms: the registered env (`gymnasium.make("certgym/...")`), the same with the old per-call
-`render`, and Gymnasium's own env under the same `gymnasium.make` wrappers.
+wait on each other and PPO runs several times slower (and far more erratically). Beside it,
+one env `step` in ms: the registered env (`gymnasium.make("certgym/...")`), the same with the
+old per-call `render`, and Gymnasium's own env under the same `gymnasium.make` wrappers.
 """
 
 from __future__ import annotations

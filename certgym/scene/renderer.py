@@ -261,16 +261,17 @@ class Renderer:
                 n = self.size
                 top = np.array([(min(rects[b][0], n - H), min(rects[b][2], n - W)) for b in live])
                 samples = self._sample_together(i, np.array([coefs[b] for b in live]), top, H, W)
+                flat, steps = _flat(out)
                 at = (
-                    np.array(live)[:, None, None, None],
-                    np.arange(3)[None, :, None, None],
-                    (top[:, 0, None] + np.arange(H))[:, None, :, None],
-                    (top[:, 1, None] + np.arange(W))[:, None, None, :],
+                    (np.array(live) * steps[0])[:, None, None, None]
+                    + (np.arange(3) * steps[1])[None, :, None, None]
+                    + ((top[:, 0, None] + np.arange(H)) * steps[2])[:, None, :, None]
+                    + ((top[:, 1, None] + np.arange(W)) * steps[3])[:, None, None, :]
                 )
-                new = out[at].astype(np.float64)
+                new = flat[at].astype(np.float64)
                 new *= 1.0 - samples[:, 3:4]
                 new += samples[:, :3]
-                out[at] = new
+                flat[at] = new
                 return
         for b in live:
             _composite(out[b], rects[b], self._sample(i, coefs[b], rects[b]))
@@ -322,6 +323,16 @@ class Renderer:
             np.clip(tonal, 0.0, 1.0, out=tonal)
             out[:] = tonal
         return out
+
+
+def _flat(out: np.ndarray):
+    """A 1-D view of the memory `out` spans, and out's strides in elements, so that
+    out[b, c, y, x] is flat[b * s0 + c * s1 + y * s2 + x * s3]: one-dimensional indexing is
+    numpy's fast path. `out` may be a strided view (the image part of the wrapper's
+    observation rows); its strides are positive."""
+    steps = tuple(st // out.itemsize for st in out.strides)
+    span = 1 + sum((d - 1) * st for d, st in zip(out.shape, steps, strict=True))
+    return np.lib.stride_tricks.as_strided(out, (span,), (out.itemsize,)), steps
 
 
 def _composite(img: np.ndarray, rect, samples: np.ndarray) -> None:
