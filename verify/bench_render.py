@@ -7,7 +7,7 @@ For each built-in environment and image size, images are rendered exactly as the
 observes them (float32), by `certgym.scene.render` (the definition the bounds bound) and by
 `certgym.scene.Renderer` (the same images bit for bit, what the wrapper and the VecEnv call):
 in batches of 1024 random states (best of --repeat runs, per image), and one state per call
-(mean of 300 calls, what one wrapped `step` pays). In the same run, one call of the plain
+(median of 300 calls, what one wrapped `step` pays). In the same run, one call of the plain
 Gymnasium environment's `step` is timed (mean over 20 000 calls). Goals: at most 0.2 ms per
 image at 100 px in batches, and one image per call well under 1 ms at 100 px.
 """
@@ -49,12 +49,15 @@ def step_ms(gym_id: str, n: int = 20_000) -> float:
 
 
 def one_at_a_time_ms(fn, states) -> float:
-    """Mean ms of `fn(state)` over the states, one per call (after one warm-up call)."""
+    """Median ms of `fn(state)` over the states, one per call (after one warm-up call); the
+    median, so that other work on a shared machine moves it little."""
     fn(states[:1])
-    t = time.perf_counter()
+    times = []
     for k in range(len(states)):
+        t = time.perf_counter()
         fn(states[k : k + 1])
-    return (time.perf_counter() - t) / len(states) * 1e3
+        times.append(time.perf_counter() - t)
+    return float(np.median(times)) * 1e3
 
 
 def main(argv=None) -> None:
@@ -112,7 +115,7 @@ def main(argv=None) -> None:
             lines.append(f"| {gid} | {label} | {vals} | {gms:.4f} |")
     lines += [
         "",
-        "## One state per call (mean of 300 calls): what one wrapped `step` pays",
+        "## One state per call (median of 300 calls): what one wrapped `step` pays",
         "",
         f"| env | renderer | {head} |",
         "|---|---|" + "---|" * len(SIZES),

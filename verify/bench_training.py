@@ -19,8 +19,9 @@ steps over the wall time of `model.learn` (rollouts and updates); `--repeat 2` t
 of two runs (the second round in reverse order) on a noisy machine, and `--threads 1` keeps
 torch to one thread: on a 2-core machine shared with other work, torch's default two threads
 wait on each other and PPO runs several times slower (and far more erratically). Beside it,
-one env `step` in ms: the registered env (`gymnasium.make("certgym/...")`), the same with the
-old per-call `render`, and Gymnasium's own env under the same `gymnasium.make` wrappers.
+one env `step` in ms (the median of 2000 calls): the registered env
+(`gymnasium.make("certgym/...")`), the same with the old per-call `render`, and Gymnasium's
+own env under the same `gymnasium.make` wrappers.
 """
 
 from __future__ import annotations
@@ -133,20 +134,20 @@ def steps_per_second(name: str, size: int, variant: str, steps: int, seed: int):
 
 
 def step_ms(make, n: int = 2000) -> float:
-    """Mean ms of one `step` (random actions, resets not timed)."""
+    """Median ms of one `step` over n calls (random actions, resets not timed); the median,
+    not the mean, so that other work on a shared machine moves it little."""
     env = make()
     env.reset(seed=0)
     env.action_space.seed(0)
     actions = [env.action_space.sample() for _ in range(500)]
-    total, k = 0.0, 0
-    while k < n:
+    times = []
+    while len(times) < n:
         t = time.perf_counter()
-        _, _, term, trunc, _ = env.step(actions[k % 500])
-        total += time.perf_counter() - t
-        k += 1
+        _, _, term, trunc, _ = env.step(actions[len(times) % 500])
+        times.append(time.perf_counter() - t)
         if term or trunc:
             env.reset()
-    return total / n * 1e3
+    return float(np.median(times)) * 1e3
 
 
 def old_registered(name: str, size: int):
@@ -219,26 +220,30 @@ def main(argv=None) -> None:
         "- `SubprocVecEnv`: SB3's `SubprocVecEnv` over today's wrapper, one process per env;",
         "- `zero-cost`: the same Gymnasium envs with a constant observation of the same shape,",
         "  the ceiling;",
-        '- step ms: one `step` of `gymnasium.make("certgym/...", image_size=N)`, of the same',
-        "  stack with the old per-call `render`, and of Gymnasium's own env (`gymnasium.make`).",
+        "- step ms: the median of 2000 calls of one `step` of",
+        '  `gymnasium.make("certgym/...", image_size=N)`, of the same stack with the old per-call',
+        "  `render`, and of Gymnasium's own env (`gymnasium.make`).",
         "",
-        f"Machine: {machine_info()}. Whole run: {minutes:.1f} min; load average "
-        f"{load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end (above 2, other work",
-        "shared the 2 cores and the figures are low and noisy). Every figure of a row comes",
-        "from the same run.",
+        f"Machine: {machine_info()}.",
+        "",
+        f"Whole run: {minutes:.1f} min; load average {load0:.1f} at the start, "
+        f"{os.getloadavg()[0]:.1f} at the end (above 2, other work shared the 2 cores: the",
+        "wall-clock figures are then low and noisy, the CPU-time ratios in brackets less so).",
+        "Every figure of a row comes from the same run.",
         "",
         f"| env | px | steps | {head} | batched / ceiling | step ms | step ms, render() | "
         "Gymnasium step ms |",
         "|---|---|---|" + "---|" * len(args.variants) + "---|---|---|---|",
     ]
-    ratios, step_ok = [], []
+    ratios, cpu_ratios, step_ok = [], [], []
     for gid, size, steps, sps, cps, now, old, gym_ms in rows:
         cells = " | ".join(f"{sps[v]:.0f}" for v in args.variants)
         ratio = ""
         if "BatchedVecEnv" in sps and "zero-cost" in sps:
             r = sps["BatchedVecEnv"] / sps["zero-cost"]
             ratios.append(r)
-            ratio = f"{r:.2f} ({cps['BatchedVecEnv'] / cps['zero-cost']:.2f})"
+            cpu_ratios.append(cps["BatchedVecEnv"] / cps["zero-cost"])
+            ratio = f"{r:.2f} ({cpu_ratios[-1]:.2f})"
         if size == 100:
             step_ok.append(now <= 1.0)
         lines.append(
@@ -247,10 +252,12 @@ def main(argv=None) -> None:
         )
     lines.append("")
     if ratios:
-        met = all(r >= 0.8 for r in ratios)
+        met, cpu_met = min(ratios) >= 0.8, min(cpu_ratios) >= 0.8
         lines.append(
-            f"Goal, BatchedVecEnv at >= 0.8x the zero-cost ceiling at every size: "
-            f"{'met' if met else 'NOT met'} (lowest {min(ratios):.2f}x)."
+            "Goal, BatchedVecEnv at >= 0.8x the zero-cost ceiling at every size: "
+            f"{'met' if met else 'NOT met'} in steps per second (lowest {min(ratios):.2f}x), "
+            f"{'met' if cpu_met else 'NOT met'} in steps per CPU second (lowest "
+            f"{min(cpu_ratios):.2f}x)."
         )
     if step_ok:
         lines.append(
