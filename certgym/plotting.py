@@ -4,7 +4,11 @@ Holds `scene_figure` (the composed scene beside each entity's layer and alpha),
 `observation_bounds_figure` (the paper's observation-set figure: upper and lower bound images
 of every entity layer and of the blended scene at a point, beside the true render and the
 bound width), `reach_figure` (the paper's reachable-set figure: the box of every step over
-sampled closed-loop states, by pairs of state variables, and the slackness per step) and
+sampled closed-loop states, by pairs of state variables, with the property limits, optionally
+each step's cells, angles in degrees, and the slackness per step), `reach_panel` (one such
+panel), `reach_grid_figure` (panels of several runs side by side: the reachable sets of the
+three environments, or of three image sizes, per verifier setting), `slackness_figure` (the
+paper's slackness figure: slackness against the step, per image size and setting) and
 `save_figure` (write a figure, creating its folder, and close it). Everything draws with
 matplotlib's non-interactive Agg backend, so it works on machines without a screen.
 """
@@ -124,44 +128,206 @@ def _pairs(n: int) -> list[tuple[int, int]]:
     return pairs
 
 
-def reach_figure(result, title: str | None = None):
-    """The paper's reachable-set figure: for pairs of state variables, the box of every step
-    (coloured by step) over the sampled closed-loop states; then the slackness per step."""
+def _props_of(result, properties) -> dict:
+    """{variable: (lo, hi)} from `properties` (a dict or property records), else the
+    result's own property records."""
+    props = result.properties if properties is None else properties
+    if isinstance(props, dict):
+        return {k: (float(v[0]), float(v[1])) for k, v in props.items()}
+    return {p["variable"]: (float(p["bounds"][0]), float(p["bounds"][1])) for p in props or []}
+
+
+def _status_of(result) -> dict:
+    return {p["variable"]: p for p in (getattr(result, "properties", None) or [])}
+
+
+def _label(name: str, angle: bool) -> str:
+    return f"{name} [deg]" if angle else name
+
+
+def reach_panel(ax, result, i: int, j: int, angles=(), properties=None, cells=False, cmap=None):
+    """Draw variables i (x axis) and j (y axis) of a reach result on `ax`: the union box of
+    every step (coloured by step) over the sampled closed-loop states, optionally each step's
+    cells, and the property limits (dashed red; those far outside the view are named in the
+    corner instead). Angles are drawn in degrees."""
     names = result.state_names
-    boxes, samples = result.boxes, result.samples
-    T = result.horizon
+    boxes, samples = np.asarray(result.boxes), np.asarray(result.samples)
+    T = boxes.shape[0] - 1
+    cmap = cmap or plt.get_cmap("viridis")
+    sx = 180.0 / np.pi if names[i] in angles else 1.0
+    sy = 180.0 / np.pi if names[j] in angles else 1.0
+    for t in range(T + 1):
+        c = cmap(t / max(T, 1))
+        if t < samples.shape[0]:
+            ax.scatter(
+                samples[t, :, i] * sx, samples[t, :, j] * sy, s=2, color=c, alpha=0.35, linewidths=0
+            )
+        if cells and t < len(result.cell_boxes):
+            for cb in np.asarray(result.cell_boxes[t]).reshape(-1, len(names), 2):
+                (x0, x1), (y0, y1) = cb[i] * sx, cb[j] * sy
+                ax.add_patch(
+                    matplotlib.patches.Rectangle(
+                        (x0, y0),
+                        x1 - x0,
+                        y1 - y0,
+                        fill=True,
+                        facecolor=c,
+                        alpha=0.08,
+                        edgecolor=c,
+                        lw=0.4,
+                    )
+                )
+        (x0, x1), (y0, y1) = boxes[t, i] * sx, boxes[t, j] * sy
+        ax.add_patch(
+            matplotlib.patches.Rectangle(
+                (x0, y0), x1 - x0, y1 - y0, fill=False, edgecolor=c, lw=1.2
+            )
+        )
+    ax.autoscale()
+    (xl0, xl1), (yl0, yl1) = ax.get_xlim(), ax.get_ylim()
+    props = _props_of(result, properties)
+    off = []
+    for k, scale, axis in ((i, sx, "x"), (j, sy, "y")):
+        if names[k] not in props or (axis == "y" and i == j):
+            continue
+        lo, hi = props[names[k]]
+        v0, v1 = (xl0, xl1) if axis == "x" else (yl0, yl1)
+        span = v1 - v0
+        for lim in (lo, hi):
+            if not np.isfinite(lim):
+                continue
+            v = lim * scale
+            if v0 - 0.5 * span <= v <= v1 + 0.5 * span:  # near the view: draw it
+                (ax.axvline if axis == "x" else ax.axhline)(v, color="red", ls="--", lw=1.0)
+            else:
+                off.append(f"{names[k]} {'>=' if lim == lo else '<='} {v:.3g}")
+    if off:
+        ax.text(
+            0.02,
+            0.98,
+            "limits off view: " + ", ".join(off),
+            transform=ax.transAxes,
+            fontsize=7,
+            va="top",
+            color="red",
+        )
+    ax.set_xlabel(_label(names[i], names[i] in angles))
+    ax.set_ylabel(_label(names[j], names[j] in angles))
+
+
+def _verdicts(result, angles) -> str:
+    parts = []
+    for name, p in _status_of(result).items():
+        s = p["status"]
+        if s == "unknown" and p.get("lost_at") is not None:
+            s = f"unknown (box out at step {p['lost_at']})"
+        elif s == "violated":
+            s = f"violated at step {p['counterexample']['step']}"
+        parts.append(f"{name}: {s}")
+    return "; ".join(parts)
+
+
+def reach_figure(
+    result, title: str | None = None, angles=None, properties=None, cells: bool = False
+):
+    """The paper's reachable-set figure: for pairs of state variables, the box of every step
+    (coloured by step) over the sampled closed-loop states, with the property limits (dashed
+    red) and, when `cells`, each step's cells (`result.cell_boxes`); then the slackness per
+    step. Angles (`angles`, by default the names that say so) are drawn in degrees."""
+    from certgym.utils import guess_angles
+
+    names = result.state_names
+    angles = set(guess_angles(names) if angles is None else angles)
+    boxes = np.asarray(result.boxes)
+    T = boxes.shape[0] - 1
     pairs = _pairs(len(names))
     fig, axes = plt.subplots(
-        1, len(pairs) + 1, figsize=(4.6 * (len(pairs) + 1), 4.2), squeeze=False
+        1, len(pairs) + 1, figsize=(4.6 * (len(pairs) + 1), 4.4), squeeze=False
     )
     cmap = plt.get_cmap("viridis")
     for ax, (i, j) in zip(axes[0], pairs, strict=False):
-        for t in range(T + 1):
-            c = cmap(t / max(T, 1))
-            ax.scatter(samples[t, :, i], samples[t, :, j], s=2, color=c, alpha=0.35, linewidths=0)
-            (x0, x1), (y0, y1) = boxes[t, i], boxes[t, j]
-            ax.add_patch(
-                matplotlib.patches.Rectangle(
-                    (x0, y0), x1 - x0, y1 - y0, fill=False, edgecolor=c, lw=1.2
-                )
-            )
-        ax.set_xlabel(names[i])
-        ax.set_ylabel(names[j])
-        ax.autoscale()
+        reach_panel(ax, result, i, j, angles, properties, cells, cmap)
     sm = matplotlib.cm.ScalarMappable(cmap=cmap, norm=matplotlib.colors.Normalize(0, T))
     fig.colorbar(sm, ax=axes[0, len(pairs) - 1], label="step")
     ax = axes[0, -1]
     steps = np.arange(T + 1)
-    ax.plot(steps, result.slackness_upper, "o-", label="upper slackness")
-    ax.plot(steps, result.slackness_lower, "s-", label="lower slackness")
+    ax.plot(steps, result.slackness_upper[: T + 1], "o-", label="upper slackness")
+    ax.plot(steps, result.slackness_lower[: T + 1], "s-", label="lower slackness")
     ax.set_xlabel("step")
     ax.set_ylabel("slackness (sum over state variables)")
     ax.legend()
     ax.grid(alpha=0.3)
+    verdicts = _verdicts(result, angles)
     fig.suptitle(
-        title
-        or f"{result.env} at {result.image_size} px: {result.horizon}-step reachable boxes "
-        f"({result.escapes} of {result.n_samples} sampled trajectories escape)"
+        (
+            title
+            or f"{result.env} at {result.image_size} px: {T}-step reachable sets "
+            f"({result.escapes} of {result.n_samples} sampled trajectories escape)"
+        )
+        + (f"\nproperties: {verdicts}" if verdicts else ""),
+        fontsize=10,
     )
+    fig.tight_layout()
+    return fig
+
+
+def reach_grid_figure(
+    panels: dict,
+    rows: list,
+    cols: list,
+    pair_of,
+    angles_of=None,
+    title: str = "",
+    cells: bool = False,
+):
+    """A grid of reach panels: `panels[(row, col)]` is a reach result (missing ones stay
+    blank), `pair_of(col)` the two state variable names drawn in that column and
+    `angles_of(col)` its angles (default: guessed). For the paper's reachable-set and
+    varying-image-size figures, with settings (paper, tight, split) as rows."""
+    from certgym.utils import guess_angles
+
+    fig, axes = plt.subplots(
+        len(rows), len(cols), figsize=(4.4 * len(cols), 3.9 * len(rows)), squeeze=False
+    )
+    for r, row in enumerate(rows):
+        for c, col in enumerate(cols):
+            ax = axes[r, c]
+            res = panels.get((row, col))
+            if res is None:
+                ax.axis("off")
+                ax.set_title(f"{col}, {row}: no run")
+                continue
+            names = list(res.state_names)
+            a, b = pair_of(col)
+            angles = set(angles_of(col) if angles_of else guess_angles(names))
+            reach_panel(ax, res, names.index(a), names.index(b), angles, None, cells)
+            T = np.asarray(res.boxes).shape[0] - 1
+            ax.set_title(f"{col}, {row}: T={T}, escapes {res.escapes}", fontsize=9)
+    fig.suptitle(title, fontsize=11)
+    fig.tight_layout()
+    return fig
+
+
+def slackness_figure(series: dict, title: str = ""):
+    """The paper's slackness figure: one panel per group (an env), a curve per label (an
+    image size and verifier setting): upper slackness (solid) and lower (dashed) against the
+    step. `series[group][label]` is a reach result (or anything with slackness_upper/_lower)."""
+    groups = list(series)
+    fig, axes = plt.subplots(1, len(groups), figsize=(5.2 * len(groups), 4.2), squeeze=False)
+    colours = plt.get_cmap("tab10")
+    for ax, g in zip(axes[0], groups, strict=True):
+        for k, (label, res) in enumerate(series[g].items()):
+            up, lo = np.asarray(res.slackness_upper), np.asarray(res.slackness_lower)
+            steps = np.arange(len(up))
+            c = colours(k % 10)
+            ax.plot(steps, up, "-o", color=c, ms=3, label=f"{label} upper")
+            ax.plot(steps, lo, "--s", color=c, ms=3, label=f"{label} lower")
+        ax.set_title(g)
+        ax.set_xlabel("step (horizon)")
+        ax.set_ylabel("slackness, Eq. (slack)")
+        ax.set_yscale("symlog", linthresh=1e-3)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(title, fontsize=11)
     fig.tight_layout()
     return fig

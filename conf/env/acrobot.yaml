@@ -1,5 +1,8 @@
 # Acrobot-v1 seen through the two-link scene.
 name: acrobot
+# The verify and train apps build this built-in env by name; a user's env names a factory
+# instead (see conf/env/custom.yaml).
+factory: null
 # The paper's box: theta1 in [45, 50] degrees, theta2 in [10, 13] degrees, at rest.
 initial_box:
   theta1: [0.7853981633974483, 0.8726646259971648]

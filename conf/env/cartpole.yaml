@@ -1,5 +1,8 @@
 # CartPole-v1 seen through the cart-pole scene.
 name: cartpole
+# The verify and train apps build this built-in env by name; a user's env names a factory
+# instead (see conf/env/custom.yaml).
+factory: null
 # The paper's box: x in [-0.1, 0.1], theta in [-3, 3] degrees, velocities at rest.
 initial_box:
   x: [-0.1, 0.1]

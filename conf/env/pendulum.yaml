@@ -1,5 +1,8 @@
 # Pendulum-v1 seen through the pendulum scene.
 name: pendulum
+# The verify and train apps build this built-in env by name; a user's env names a factory
+# instead (see conf/env/custom.yaml).
+factory: null
 # The paper's box: theta in [40, 45] degrees, at rest.
 initial_box:
   theta: [0.6981317007977318, 0.7853981633974483]
