@@ -1,17 +1,19 @@
 """Command line: `python -m certgym scene --env acrobot --size 100 --out scene.png`.
 
 Holds the `scene` command, which saves a PNG of a built-in environment's composed scene and
-its entity layers at a given image size and state. (Verification and training are Hydra apps
-under verify/ and train/.)
+its entity layers at a given image size and state. Without `--out` the picture goes to the
+working directory (`scene_<env>_<size>px.png`), never into the repository's tracked
+`results/`. The state must be finite numbers, one per state variable. (Verification,
+training and benchmarks are Hydra apps under verify/ and train/.)
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
-from certgym.plotting import save_figure, scene_figure
-from certgym.scene.builtin import STATE_NAMES, canonical_name, make_scene
+from certgym.apps import BUILTIN_STATE_NAMES, AppError, _builtin_name
 
 # A representative state per environment (Gymnasium's state vector order).
 EXAMPLE_STATE = {
@@ -28,22 +30,28 @@ def main(argv=None) -> int:
     sc.add_argument("--env", required=True, help="cartpole, pendulum, acrobot (or a Gymnasium id)")
     sc.add_argument("--size", type=int, default=100, help="image side in pixels (>= 8)")
     sc.add_argument("--state", type=float, nargs="+", help="the state vector (default: an example)")
-    sc.add_argument(
-        "--out", default=None, help="PNG path (default: results/scene_<env>_<size>px.png)"
-    )
+    sc.add_argument("--out", default=None, help="PNG path (default: ./scene_<env>_<size>px.png)")
     args = parser.parse_args(argv)
     try:
-        name = canonical_name(args.env)
-        scene = make_scene(name, args.size)
+        # CHECKS (before torch is imported)
+        name = _builtin_name(args.env)
+        names = BUILTIN_STATE_NAMES[name]
         state = args.state if args.state is not None else EXAMPLE_STATE[name]
-        if len(state) != len(STATE_NAMES[name]):
+        if len(state) != len(names):
             raise ValueError(
-                f"--state needs {len(STATE_NAMES[name])} numbers {STATE_NAMES[name]} for {name}, "
-                f"got {len(state)}"
+                f"--state needs {len(names)} numbers {names} for {name}, got {len(state)}"
             )
-        out = args.out or f"results/scene_{name}_{args.size}px.png"
+        bad = [f"{n}={v}" for n, v in zip(names, state, strict=True) if not math.isfinite(v)]
+        if bad:
+            raise ValueError(f"--state must be finite numbers, got {', '.join(bad)}")
+        out = args.out or f"scene_{name}_{args.size}px.png"
+        # DRAW
+        from certgym.plotting import save_figure, scene_figure
+        from certgym.scene.builtin import make_scene
+
+        scene = make_scene(name, args.size)
         path = save_figure(scene_figure(scene, state), out)
-    except (ValueError, TypeError) as err:
+    except (AppError, ValueError, TypeError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(f"saved {path}")

@@ -224,6 +224,11 @@ def env_spec(cfg: DictConfig) -> EnvSpec:
         name = _builtin_name(cfg.env.name)
         names = BUILTIN_STATE_NAMES[name]
         return EnvSpec(name, True, size, nuisance, None, names, angles or BUILTIN_ANGLES[name])
+    if isinstance(factory, DictConfig) and OmegaConf.is_missing(factory, "_target_"):
+        raise AppError(
+            "env.factory._target_ is not set: name your env's factory, e.g. "
+            "env.factory._target_=mypkg.make_env_parts (returning scene, system, env)"
+        )
     if not isinstance(factory, DictConfig) or not isinstance(factory.get("_target_"), str):
         raise AppError(
             "env.factory must name a Python factory, e.g. env.factory._target_=mypkg.make_parts "
@@ -283,7 +288,8 @@ def env_parts(spec: EnvSpec, randomize: bool = False) -> EnvParts:
     try:
         out = instantiate(spec.factory, **kwargs)
     except InstantiationException as err:
-        raise AppError(f"env.factory {target}: {str(err).splitlines()[0]}") from err
+        why = " ".join(line.strip() for line in str(err).splitlines() if line.strip())
+        raise AppError(f"env.factory {target}: {why}") from err
     return _as_parts(out, target, spec.image_size)
 
 
@@ -383,6 +389,8 @@ def check_verify(cfg: DictConfig, need_policy: bool = True) -> VerifyJob:
     spec = env_spec(cfg)
     horizon = _int(cfg.horizon, "horizon")
     box = props = None
+    if OmegaConf.is_missing(cfg.env, "initial_box"):
+        raise AppError("env.initial_box is not set: give each state variable's [lo, hi]")
     if spec.state_names is not None:
         box = _box_from(cfg.env.initial_box, spec.state_names)
         props = _properties_from(cfg.env.get("properties"), spec.state_names)
@@ -549,11 +557,18 @@ def run_app(fn, cfg: DictConfig, app: str):
     stderr and exits with status 2 in a single run; in a multirun the job records the error
     (job.json) and the sweep goes on, and the sweep's summary names it and exits with 2."""
     from hydra.core.hydra_config import HydraConfig
+    from omegaconf.errors import MissingMandatoryValue
 
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     started = time.time()
     try:
-        return fn(cfg, run_dir)
+        try:
+            return fn(cfg, run_dir)
+        except MissingMandatoryValue as err:
+            key = getattr(err, "full_key", None) or "a value"
+            raise AppError(
+                f"{key} is not set (??? in the config): give it on the command line"
+            ) from err
     except AppError as err:
         print(f"error: {err}", file=sys.stderr)
         if not in_multirun():

@@ -557,3 +557,134 @@ def read_collect_dir(path) -> Path:
     if not p.is_dir():
         raise AppError(f"collect: no such sweep directory {p}")
     return p
+
+
+# ------------------------------------------------------------------------- launcher timing
+
+SPEED_LAUNCHERS = ("serial", "joblib", "ray", "submitit_local")
+
+
+def _parse_launcher(entry) -> tuple[str, int | None]:
+    """'joblib' or 'serial:1' (a launcher, and the torch threads per job it is timed with)."""
+    name, _, threads = str(entry).partition(":")
+    if name not in SPEED_LAUNCHERS:
+        raise AppError(f"sweep_speed: unknown launcher {name!r}; choose from {SPEED_LAUNCHERS}")
+    if threads and not threads.isdigit():
+        raise AppError(f"sweep_speed: threads after ':' must be an integer, got {entry!r}")
+    return name, int(threads) if threads else None
+
+
+def concurrency(records: list[dict]) -> int:
+    """The most jobs whose [started, finished] intervals overlap at one moment."""
+    events = []
+    for r in records:
+        if isinstance(r.get("started"), (int, float)) and isinstance(
+            r.get("finished"), (int, float)
+        ):
+            events += [(r["started"], 1), (r["finished"], -1)]
+    best = cur = 0
+    for _, d in sorted(events, key=lambda e: (e[0], e[1])):
+        cur += d
+        best = max(best, cur)
+    return best
+
+
+def sweep_speed(cfg) -> dict:
+    """Time `python verify/benchmark.py -m experiment=sweep` under each launcher of
+    `cfg.sweep_speed`, one after another in this run, and write sweep_speed.md/.json to `out`
+    (default results/)."""
+    import os
+    import subprocess
+    import sys
+
+    from hydra.core.hydra_config import HydraConfig
+
+    from certgym.apps import _abs
+    from certgym.sweep import read_records
+
+    launchers = [_parse_launcher(e) for e in _plain(cfg.sweep_speed)]
+    extra = [str(a) for a in (_plain(cfg.sweep_args) or [])]
+    out = _abs(str(cfg.out or "results"))
+    script = Path(sys.argv[0]).resolve()
+    cwd = HydraConfig.get().runtime.cwd if HydraConfig.initialized() else os.getcwd()
+    work = Path(HydraConfig.get().runtime.output_dir) if HydraConfig.initialized() else out
+    rows = []
+    for name, threads in launchers:
+        tag = name + (f"_{threads}t" if threads else "")
+        d = work / "sweeps" / tag
+        cmd = [
+            sys.executable,
+            str(script),
+            "-m",
+            "experiment=sweep",
+            f"hydra/launcher={name}",
+            f"hydra.sweep.dir={d}",
+            f"out={d}",
+            *extra,
+        ]
+        if threads:
+            cmd.append(f"threads={threads}")
+        print(f"timing {tag}: {' '.join(cmd[1:])}", file=sys.stderr)
+        t0 = time.perf_counter()
+        with open(work / f"{tag}.log", "w") as logf:
+            proc = subprocess.run(cmd, cwd=cwd, stdout=logf, stderr=subprocess.STDOUT)
+        wall = time.perf_counter() - t0
+        recs = [r for r in read_records(d) if r.get("app") == "benchmark"]
+        ok = [r for r in recs if r.get("status") == "ok"]
+        rows.append(
+            {
+                "launcher": name,
+                "threads": sorted({r.get("threads") for r in ok}),
+                "returncode": proc.returncode,
+                "jobs": len(ok),
+                "wall_s": wall,
+                "job_s_sum": sum(r["finished"] - r["started"] for r in ok),
+                "max_parallel": concurrency(ok),
+                "pids": len({r.get("pid") for r in ok}),
+                "command": " ".join(["python", "verify/benchmark.py", *cmd[2:]]),
+            }
+        )
+    base = next((r["wall_s"] for r in rows if r["launcher"] == "serial"), None)
+    for r in rows:
+        r["speedup"] = base / r["wall_s"] if base and r["returncode"] == 0 else None
+    from certgym.utils import machine_info
+
+    lines = [
+        "# Sweep speed: the three-env, three-size benchmark sweep under each launcher",
+        "",
+        "`python verify/benchmark.py -m experiment=sweep` (conf/experiment/sweep.yaml: 9 reach",
+        "jobs, CartPole, Pendulum and Acrobot at 25, 50 and 100 px, the quick verifier setting),",
+        "timed end to end (process start to exit: imports, worker or cluster start-up, the jobs,",
+        "the summary) under each launcher, one after another in one run of",
+        f"`python verify/benchmark.py sweep_speed=[{','.join(map(str, _plain(cfg.sweep_speed)))}]"
+        + (f" sweep_args=[{','.join(extra)}]" if extra else "")
+        + "`.",
+        "`max parallel` is the most jobs running at one moment, from the jobs' own records",
+        "(start and end times); `threads` the torch threads each job ran with.",
+        "",
+        f"Machine: {machine_info()}. It was shared with other work while this ran, so the",
+        "figures are indicative; the goal (each parallel launcher >= 1.5x faster than serial",
+        "on 2 cores) is judged on them as they are.",
+        "",
+        "| launcher | jobs | threads per job | wall s | sum of job s | max parallel | "
+        "processes | speed-up vs serial |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        sp = f"{r['speedup']:.2f}x" if r["speedup"] else ("failed" if r["returncode"] else "")
+        lines.append(
+            f"| {r['launcher']} | {r['jobs']} | {r['threads']} | {r['wall_s']:.1f} | "
+            f"{r['job_s_sum']:.1f} | {r['max_parallel']} | {r['pids']} | {sp} |"
+        )
+    goal = [r for r in rows if r["launcher"] in ("joblib", "ray")]
+    if base and goal:
+        met = [
+            f"{r['launcher']} {'met' if (r['speedup'] or 0) >= 1.5 else 'NOT met'}" for r in goal
+        ]
+        lines += ["", f"Goal (>= 1.5x faster than serial): {', '.join(met)}."]
+    lines += ["", "Commands:", ""] + [f"    {r['command']}" for r in rows]
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "sweep_speed.md").write_text("\n".join(lines) + "\n")
+    (out / "sweep_speed.json").write_text(json.dumps(rows, indent=2) + "\n")
+    print(f"wrote {out / 'sweep_speed.md'}", file=sys.stderr)
+    return {"rows": rows}

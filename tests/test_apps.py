@@ -185,6 +185,13 @@ def test_the_readme_verify_command(policy, tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     assert "escapes: 0 of 100" in out.stdout
     assert (run / "reach.json").exists() and (run / "reach.png").exists()
+    # verify.log holds the summary, and its last line names every file written
+    log = (run / "verify.log").read_text()
+    assert "escapes: 0 of 100" in log and "theta (rad = deg)" in log
+    last = log.strip().splitlines()[-1]
+    assert last.startswith("wrote ")
+    for f in ("reach.json", "reach.png", "samples.npz", "verify.log"):
+        assert str(run / f) in last
     bad = subprocess.run(
         cmd[:5] + ["policy.path=/missing.zip", f"hydra.run.dir={tmp_path / 'bad'}"],
         cwd=ROOT,
@@ -214,6 +221,11 @@ def test_a_real_multirun(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     reports = sorted(json.loads(p.read_text())["env"] for p in sweep.glob("*/train.json"))
     assert reports == ["cartpole", "pendulum"]
+    # the sweep's summary over its jobs, markdown and JSON
+    jobs = json.loads((sweep / "summary.json").read_text())["jobs"]
+    assert sorted(j["env"] for j in jobs) == ["cartpole", "pendulum"]
+    md = (sweep / "summary.md").read_text()
+    assert "2 jobs, 0 failed" in md and md.count("| ok |") == 2
 
 
 @pytest.mark.parametrize(
@@ -254,3 +266,223 @@ def test_the_main_command_on_the_shipped_policy(tmp_path):
     result = verify(cfg, tmp_path)
     assert result.escapes == 0
     assert json.loads((tmp_path / "reach.json").read_text())["policy"].endswith("cartpole_25px.zip")
+
+
+# ------------------------------------------------------------ errors before torch is imported
+
+TORCH_FREE = """
+import contextlib, io, json, runpy, sys
+out, cases, run_dir = [], json.loads(sys.argv[1]), sys.argv[2]
+for args in cases:
+    sys.argv = ["verify/verify.py", *args, "hydra.run.dir=" + run_dir]
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            runpy.run_path("verify/verify.py", run_name="__main__")
+        code = 0
+    except SystemExit as e:
+        code = e.code
+    out.append({"code": code, "stderr": err.getvalue(), "torch": "torch" in sys.modules})
+print(json.dumps(out))
+"""
+
+CONFIG_ERRORS = [
+    (["env.initial_box.theta=[0.8,0.7]"], "env.initial_box.theta is inverted: lo=0.8 > hi=0.7"),
+    (["env.initial_box.theta=[nan,0.7]"], "env.initial_box.theta must be finite"),
+    (["+env.initial_box.omega=[0,1]"], r"unknown \['omega'\]"),
+    (["+env.properties.omega=[0,1]"], "env.properties.omega: unknown state variable"),
+    (["env.name=pong"], "unknown environment 'pong'"),
+    (["horizon=0"], "horizon must be an integer >= 1, got 0"),
+    (["image_size=7"], "image_size must be an integer >= 8, got 7"),
+    (["verify.mode=loose"], "verify.mode must be one of"),
+    (["+env.nuisance.blur=[0,1]"], "env.nuisance.blur: unknown nuisance"),
+    (["threads=0"], "threads must be an integer >= 1, got 0"),
+    (["policy.path=/no/such.zip"], "policy file not found: /no/such.zip"),
+]
+
+
+def test_configuration_errors_are_reported_before_torch_is_imported(tmp_path):
+    cases = [["env=pendulum", *args] for args, _ in CONFIG_ERRORS]
+    out = subprocess.run(
+        [sys.executable, "-c", TORCH_FREE, json.dumps(cases), str(tmp_path / "run")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    results = json.loads(out.stdout.strip().splitlines()[-1])
+    for (args, message), r in zip(CONFIG_ERRORS, results, strict=True):
+        assert r["code"] == 2, (args, r)
+        lines = r["stderr"].strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: "), (args, r["stderr"])
+        assert __import__("re").search(message, lines[0]), (args, lines[0])
+        assert not r["torch"], f"{args}: torch was imported before the error"
+    assert not (tmp_path / "run" / "reach.json").exists()
+
+
+# ------------------------------------------------------------------- a user's env (factory)
+
+
+@pytest.fixture(scope="module")
+def rail_policy(tmp_path_factory):
+    """An untrained tiny actor for the tests' user env (tests/userenv.py) at 10 px."""
+    import userenv
+
+    from certgym.policy import policy_kwargs, ship_model
+
+    env = userenv.make_parts(10).env
+    path = tmp_path_factory.mktemp("rail") / "rail_10px.zip"
+    kwargs = policy_kwargs("tiny", center=env)
+    ship_model(PPO("MlpPolicy", env, seed=0, device="cpu", policy_kwargs=kwargs), path)
+    return path
+
+
+RAIL = ["env=custom", "env.factory._target_=userenv.make_parts", "image_size=10"]
+RAIL_BOX = "env.initial_box={pos:[-0.2,0.2],vel:[0.0,0.0]}"
+
+
+def test_verify_app_takes_a_users_env_through_its_factory(rail_policy, tmp_path):
+    cfg = _cfg(
+        "verify_app",
+        RAIL
+        + [
+            RAIL_BOX,
+            "env.properties={pos:[-1.0,1.0]}",
+            "horizon=3",
+            f"policy.path={rail_policy}",
+            "verify=quick",
+        ],
+    )
+    result = verify(cfg, tmp_path)
+    assert result.escapes == 0 and result.state_names == ("pos", "vel")
+    rec = json.loads((tmp_path / "reach.json").read_text())
+    assert rec["env"] == "rail" and np.asarray(rec["boxes"]).shape == (4, 2, 2)
+    assert rec["properties"][0]["variable"] == "pos"
+    assert "pos in [-1, 1]" in (tmp_path / "verify.log").read_text()
+
+
+def test_train_app_takes_a_users_env_through_its_factory(tmp_path):
+    cfg = _cfg(
+        "train_app",
+        RAIL
+        + [
+            RAIL_BOX,
+            "train=quick",
+            "policy=tiny",
+            "train.total_timesteps=64",
+            "env.ppo.n_envs=1",
+            "env.ppo.n_steps=64",
+            "env.ppo.n_epochs=1",
+            "env.max_episode_steps=20",
+            f"train.out={tmp_path / 'rail.zip'}",
+        ],
+    )
+    report = train(cfg, tmp_path / "run")
+    assert report["env"] == "custom" and report["eval_episodes"] == 1
+    model = PPO.load(tmp_path / "rail.zip", device="cpu")
+    assert model.observation_space.shape == (3 * 10 * 10 + 1,)
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["env=custom"], r"env.factory._target_ is not set"),
+        (
+            ["env=custom", "env.factory._target_=userenv.nothing_here", RAIL_BOX],
+            "env.factory userenv.nothing_here: ",
+        ),
+        (
+            ["env=custom", "env.factory._target_=userenv.Rail", RAIL_BOX],
+            r"env.factory userenv.Rail: Error in call to target 'userenv.Rail': TypeError",
+        ),
+        (
+            ["env=custom", "env.factory._target_=userenv.not_parts", RAIL_BOX],
+            r"env.factory userenv.not_parts must return \(scene, system, env\), got str",
+        ),
+        (
+            ["env=custom", "env.factory._target_=userenv.make_parts", "env.initial_box={x:[0,1]}"],
+            r"env.initial_box needs \['pos', 'vel'\]",
+        ),
+        (["env=custom", "env.factory._target_=userenv.make_parts"], "env.initial_box is not set"),
+    ],
+)
+def test_a_bad_factory_is_named(rail_policy, tmp_path, overrides, message):
+    cfg = _cfg("verify_app", overrides + ["image_size=10", f"policy.path={rail_policy}"])
+    with pytest.raises(AppError, match=message):
+        verify(cfg, tmp_path)
+    assert not (tmp_path / "reach.json").exists()
+
+
+def test_the_built_in_tables_match_the_library():
+    """apps keeps torch-free copies of the built-in envs' names; they must not drift."""
+    import certgym
+    from certgym.apps import BUILTIN_GYM_IDS, BUILTIN_STATE_NAMES, NUISANCE_NAMES
+    from certgym.envs import GYM_ID, MAX_STEPS, REWARD_THRESHOLD
+    from certgym.scene.builtin import STATE_NAMES
+    from certgym.scene.scene import NUISANCE
+
+    assert BUILTIN_STATE_NAMES == STATE_NAMES and BUILTIN_GYM_IDS == GYM_ID
+    assert NUISANCE_NAMES == tuple(NUISANCE)
+    for gid, (name, steps, threshold) in certgym.REGISTERED.items():
+        assert GYM_ID[name] == gid and MAX_STEPS[name] == steps
+        assert REWARD_THRESHOLD[name] == threshold
+
+
+def test_import_certgym_does_not_import_torch():
+    code = (
+        "import sys, certgym, gymnasium; assert 'certgym/Acrobot-v1' in gymnasium.registry; "
+        "print('torch' in sys.modules); certgym.Pose; print('torch' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.split() == ["False", "True"], out.stderr[-1000:]
+
+
+# ---------------------------------------------------------------------- output a person reads
+
+
+def _fake_result():
+    from types import SimpleNamespace
+
+    boxes = np.array([[[0.0, 0.1], [0.0, 0.0]], [[0.0, 0.3], [0.1, 0.2]]])
+    props = [
+        {"variable": "theta", "bounds": [-0.2, 0.2], "status": "unknown", "lost_at": 1},
+        {"variable": "v", "bounds": [-1.0, 1.0], "status": "verified"},
+        {
+            "variable": "v",
+            "bounds": [-1.0, 0.15],
+            "status": "violated",
+            "lost_at": 1,
+            "counterexample": {"initial_state": [0.05, 0.0], "step": 1, "value": 0.17},
+        },
+    ]
+    return SimpleNamespace(
+        state_names=("theta", "v"),
+        boxes=boxes,
+        slackness_upper=[0.0, 0.1],
+        slackness_lower=[0.0, 0.05],
+        cells_per_step=[1, 2],
+        escapes=0,
+        n_samples=50,
+        properties=props,
+        stopped="",
+        timings_s={"per_step": 0.5, "observation": 0.1},
+    )
+
+
+def test_the_summary_gives_degrees_and_explains_each_verdict():
+    from certgym.apps import summary
+
+    text = summary(_fake_result())
+    assert "[+0.0000, +0.3000] = [+0.00°, +17.19°]" in text  # theta: radians and degrees
+    assert (
+        "theta in [-11.46°, +11.46°] (= [-0.2000, 0.2000] rad): unknown: the reachable box "
+        "left it at step 1" in text
+    )
+    assert "and none of the 50 sampled trajectories did" in text
+    assert "v in [-1, 1]: verified: the reachable box of every step 0..1 lies inside it" in text
+    assert (
+        "v in [-1, 0.15]: violated: a sampled closed-loop trajectory from x0 = [0.05, 0] "
+        "reaches v = +0.17 at step 1" in text
+    )
+    assert "escapes: 0 of 50" in text

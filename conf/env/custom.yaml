@@ -15,7 +15,7 @@ factory:
   _target_: ???
 initial_box: ???
 nuisance: null
-properties: {}
+properties: null   # {variable: [lo, hi]}, e.g. env.properties={pos:[-1,1]}
 # State variables shown in degrees beside radians (null: guessed from the names: theta,
 # theta1, phi, angle, ...).
 angles: null
