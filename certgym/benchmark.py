@@ -294,7 +294,7 @@ def _write(out: Path, name: str, lines: list[str], rs: list) -> list[Path]:
 
 
 def _envs(rs) -> list[str]:
-    order = list(PANEL_PAIR)
+    order = ["pendulum", "cartpole", "acrobot"]  # the paper's order
     return sorted({r["env"] for r in rs}, key=lambda e: (order.index(e) if e in order else 99, e))
 
 

@@ -26,6 +26,11 @@ def test_scene_command_saves_a_png(tmp_path, capsys):
             "got 2",
         ),
         (["--env", "pendulum", "--size", "7"], "image_size must be at least 8 pixels, got 7"),
+        (
+            ["--env", "pendulum", "--state", "nan", "0"],
+            "error: --state must be finite numbers, got theta=nan",
+        ),
+        (["--env", "cartpole", "--state", "0", "inf", "0", "0"], "got x_dot=inf"),
     ],
 )
 def test_scene_command_names_bad_input(tmp_path, capsys, args, message):
@@ -41,3 +46,11 @@ def test_scene_command_needs_an_env(capsys):
         main(["scene", "--size", "10"])
     assert err.value.code == 2
     assert "--env" in capsys.readouterr().err
+
+
+def test_scene_command_writes_to_the_working_directory_by_default(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    rc = main(["scene", *"--env pendulum --size 10".split()])
+    assert rc == 0
+    assert (tmp_path / "scene_pendulum_10px.png").is_file()
+    assert "saved scene_pendulum_10px.png" in capsys.readouterr().out
