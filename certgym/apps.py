@@ -816,6 +816,12 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                 )
             )
         except (ValueError, TypeError) as err:
+            if not spec.builtin:
+                raise AppError(
+                    "train.cert.every: CertCallback did not take this env's (scene, system, env) "
+                    f"({type(err).__name__}: {err}); verify it after training with "
+                    "verify/verify.py, or set train.cert.every=0"
+                ) from err
             raise AppError(f"train.cert: {err}") from err
     run_dir.mkdir(parents=True, exist_ok=True)
     model = PPO(

@@ -323,6 +323,8 @@ def _runtime(exp, rs, sweep_dir, out) -> list[Path]:
             "`bench.repeat` runs after a warm-up. The paper's figures (its Table; i9 CPU + RTX",
             "4090) are beside; `paper` mode is the paper's route (bounds in the transformation",
             "parameters, then composed), `state` certgym's default (bounds in the state).",
+            "The same bounds timed on a quiet machine: results/observation_runtime.md",
+            "(verify/bench_observation.py).",
             "",
             "## Seconds: certgym (`state`) / the paper's Table (speed-up)",
             "",
@@ -625,10 +627,12 @@ def sweep_speed(cfg) -> dict:
         if threads:
             cmd.append(f"threads={threads}")
         print(f"timing {tag}: {' '.join(cmd[1:])}", file=sys.stderr)
+        load0 = os.getloadavg()[0]
         t0 = time.perf_counter()
         with open(work / f"{tag}.log", "w") as logf:
             proc = subprocess.run(cmd, cwd=cwd, stdout=logf, stderr=subprocess.STDOUT)
         wall = time.perf_counter() - t0
+        load1 = os.getloadavg()[0]
         recs = [r for r in read_records(d) if r.get("app") == "benchmark"]
         ok = [r for r in recs if r.get("status") == "ok"]
         rows.append(
@@ -641,12 +645,18 @@ def sweep_speed(cfg) -> dict:
                 "job_s_sum": sum(r["finished"] - r["started"] for r in ok),
                 "max_parallel": concurrency(ok),
                 "pids": len({r.get("pid") for r in ok}),
+                "load": [round(load0, 1), round(load1, 1)],
                 "command": " ".join(["python", "verify/benchmark.py", *cmd[2:]]),
             }
         )
     base = next((r["wall_s"] for r in rows if r["launcher"] == "serial"), None)
+    base1 = next(
+        (r["wall_s"] for r in rows if r["launcher"] == "serial" and r["threads"] == [1]), None
+    )
     for r in rows:
-        r["speedup"] = base / r["wall_s"] if base and r["returncode"] == 0 else None
+        ok = r["returncode"] == 0
+        r["speedup"] = base / r["wall_s"] if base and ok else None
+        r["speedup_1t"] = base1 / r["wall_s"] if base1 and ok else None
     from certgym.utils import machine_info
 
     lines = [
@@ -666,15 +676,23 @@ def sweep_speed(cfg) -> dict:
         "figures are indicative; the goal (each parallel launcher >= 1.5x faster than serial",
         "on 2 cores) is judged on them as they are.",
         "",
+        "`load` is the machine's 1-minute load average before and after each run (2 cores:",
+        "above 2, other work was competing for them).",
+        "",
         "| launcher | jobs | threads per job | wall s | sum of job s | max parallel | "
-        "processes | speed-up vs serial |",
-        "|---|---|---|---|---|---|---|---|",
+        "processes | load | speed-up vs serial | vs serial, 1 thread |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
+
+    def x(v):
+        return f"{v:.2f}x" if v else ""
+
     for r in rows:
-        sp = f"{r['speedup']:.2f}x" if r["speedup"] else ("failed" if r["returncode"] else "")
+        sp = x(r["speedup"]) if r["returncode"] == 0 else "failed"
         lines.append(
             f"| {r['launcher']} | {r['jobs']} | {r['threads']} | {r['wall_s']:.1f} | "
-            f"{r['job_s_sum']:.1f} | {r['max_parallel']} | {r['pids']} | {sp} |"
+            f"{r['job_s_sum']:.1f} | {r['max_parallel']} | {r['pids']} | "
+            f"{r['load'][0]} / {r['load'][1]} | {sp} | {x(r['speedup_1t'])} |"
         )
     goal = [r for r in rows if r["launcher"] in ("joblib", "ray")]
     if base and goal:
@@ -682,6 +700,16 @@ def sweep_speed(cfg) -> dict:
             f"{r['launcher']} {'met' if (r['speedup'] or 0) >= 1.5 else 'NOT met'}" for r in goal
         ]
         lines += ["", f"Goal (>= 1.5x faster than serial): {', '.join(met)}."]
+    lines += [
+        "",
+        "How to read it: `serial` runs with torch's default threads (one per core), the way a",
+        "plain multirun does; a parallel launcher runs one thread per job. When the cores are",
+        "busy with other work (load above the core count), extra threads make torch's small",
+        "matrix products much slower, so the default serial run is slow and much of the",
+        "parallel launchers' gain over it is that of one thread per job (compare the serial",
+        "run with 1 thread). Two jobs at once can only beat a 1-thread serial run by the idle",
+        "core they find: close to 2x on a quiet 2-core machine, nothing on a saturated one.",
+    ]
     lines += ["", "Commands:", ""] + [f"    {r['command']}" for r in rows]
     out.mkdir(parents=True, exist_ok=True)
     (out / "sweep_speed.md").write_text("\n".join(lines) + "\n")

@@ -15,13 +15,17 @@ are pickled by the backend (numpy arrays and tensors are fine). Each worker caps
     >>> map_chunks(lambda c: [x * x for x in c], [[1, 2], [3]], backend="none")
     [[1, 4], [9]]
 
-A pool started here is shut down by `close()` (or the `with` block): loky's workers are left
+A local Ray cluster started here gives its workers this process's import path (as loky does);
+on an existing cluster, whatever fn refers to must be importable on its nodes. A pool
+started here is shut down by `close()` (or the `with` block): loky's workers are left
 to joblib's reusable executor (they exit when idle), a Ray cluster started here is shut down,
 and one given by address is left running.
 """
 
 from __future__ import annotations
 
+import os
+import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -109,6 +113,11 @@ class Workers:
         kwargs: dict = {"include_dashboard": False, "log_to_driver": False}
         if self.address is None:
             kwargs["num_cpus"] = self.n_workers
+            # the workers see this process's import path, as loky's do, so that fn may refer
+            # to modules importable here only (a script's folder, tests/); on an existing
+            # cluster, its nodes' environment decides
+            path = os.pathsep.join(p for p in sys.path if p)
+            kwargs["runtime_env"] = {"env_vars": {"PYTHONPATH": path}}
         else:
             kwargs["address"] = self.address
         ray.init(**kwargs)
