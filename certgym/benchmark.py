@@ -708,7 +708,7 @@ def sweep_speed(cfg) -> dict:
         "matrix products much slower, so the default serial run is slow and much of the",
         "parallel launchers' gain over it is that of one thread per job (compare the serial",
         "run with 1 thread). Two jobs at once can only beat a 1-thread serial run by the idle",
-        "core they find: close to 2x on a quiet 2-core machine, nothing on a saturated one.",
+        "core they find: at most 2x on 2 free cores, nothing on saturated ones.",
     ]
     lines += ["", "Commands:", ""] + [f"    {r['command']}" for r in rows]
     out.mkdir(parents=True, exist_ok=True)
