@@ -59,7 +59,9 @@ def _live_env(wrapper):
     return env
 
 
-def simulate(pol, system, wrapper, x0: np.ndarray, horizon: int, rng: np.random.Generator):
+def simulate(
+    pol, system, wrapper, x0: np.ndarray, horizon: int, rng: np.random.Generator, show=False
+):
     """Roll states x0 (N, n_x) through the real closed loop: the wrapper's renderer (with fresh
     nuisance draws at every step), the policy (`Deployed.act`, SB3's predict), and the
     environment's own `step`, set to each state with `system.set_state` and read with
@@ -72,7 +74,9 @@ def simulate(pol, system, wrapper, x0: np.ndarray, horizon: int, rng: np.random.
     nuis_hi = np.array([scene.nuisance[k][1] for k in scene.nuisance_names])
     xs = [x0.astype(np.float64)]
     discrete = system.action == "discrete"
-    for _ in range(horizon):
+    from certgym.utils import progress
+
+    for _ in progress(range(horizon), desc=f"sampled check ({N} trajectories)", enabled=show):
         x = xs[-1]
         nuis = None
         if scene.nuisance_names:

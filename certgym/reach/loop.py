@@ -41,6 +41,7 @@ class Trace:
     splits: list[int] = field(default_factory=list)
     merges: list[int] = field(default_factory=list)
     possible: list[float] = field(default_factory=list)
+    seconds: list[float] = field(default_factory=list)
 
     @property
     def steps(self) -> int:
@@ -91,6 +92,7 @@ def run(
         if deadline is not None and time.perf_counter() > deadline:
             break
         cells = trace.cells[-1]
+        t_step = time.perf_counter()
         # DECIDE, splitting undecided cells (within the depth and the evaluation cap)
         parts, dec, splits, evals = _decide(stepper, cells, split_depth, 4 * max_cells)
         if dec.possible is not None:
@@ -108,6 +110,7 @@ def run(
         trace.cells.append(nxt)
         trace.splits.append(splits)
         trace.merges.append(merges)
+        trace.seconds.append(time.perf_counter() - t_step)
         if hasattr(bar, "set_postfix"):
             bar.set_postfix(cells=nxt.batch, split=splits, merged=merges)
     return trace

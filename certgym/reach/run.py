@@ -177,7 +177,38 @@ def reach(
     rng = np.random.default_rng(cfg.seed)
     x0 = check.initial_samples(ib[:, 0], ib[:, 1], cfg.n_samples, rng)
 
-    # RUN
+    # RUN (the workers, if any, are closed whatever happens)
+    try:
+        return _loop_and_check(**locals())
+    finally:
+        stepper.close()
+
+
+def _loop_and_check(
+    *,
+    stepper,
+    cfg,
+    scene,
+    system,
+    env,
+    pol,
+    horizon,
+    ib,
+    props,
+    x0,
+    rng,
+    initial,
+    single,
+    deadline,
+    t_start,
+    policy_path,
+    lo0,
+    hi0,
+    names,
+    wrapped,
+    **_,
+):
+    """The reach loop from `reach`'s checked inputs, then the sampled check; the result."""
     env_boxes = None
     if not single:
         env_boxes = envelope(stepper, initial(ib[None, :, 0], ib[None, :, 1]), horizon, deadline)
@@ -198,6 +229,7 @@ def reach(
             for t in range(steps + 1)
         ]
         splits = [sum(tr.splits[t] for tr in traces) for t in range(steps)]
+        step_s = [sum(tr.seconds[t] for tr in traces) for t in range(steps)]
         merges = [sum(tr.merges[t] for tr in traces) for t in range(steps)]
         possible = [
             float(np.mean([tr.possible[t] for tr in traces]))
@@ -218,7 +250,7 @@ def reach(
             deadline=deadline,
         )
         steps, cell_list = tr.steps, tr.cells
-        splits, merges, possible = tr.splits, tr.merges, tr.possible
+        splits, merges, possible, step_s = tr.splits, tr.merges, tr.possible, tr.seconds
         cells_initial = np.stack([clo, chi], -1)
     if steps < horizon:
         stopped = f"the time budget ({cfg.budget_s} s) after {steps} of {horizon} steps"
@@ -236,11 +268,13 @@ def reach(
         "envelope": t_env,
         "total": total,
         "per_step": total / max(steps, 1),
+        "first_step": step_s[0] if step_s else 0.0,  # the step from the initial cells
+        "steps": step_s,
     }
 
     # CHECK on the real closed loop
     t_s = time.perf_counter()
-    samples = check.simulate(pol, system, env, x0, steps, rng)
+    samples = check.simulate(pol, system, env, x0, steps, rng, show=cfg.progress)
     timings["sampling"] = time.perf_counter() - t_s
     esc = int(check.escapes(cell_boxes, samples, wrapped).sum())
     slack_u, slack_l, ratio = check.slackness(boxes, samples, wrapped)

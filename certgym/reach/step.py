@@ -3,7 +3,9 @@
 Holds `Deployed` (the deployed policy two ways: the module CROWN bounds, and the function the
 real closed loop calls), `Decision` (what the policy bounds say on each cell: the possible
 discrete actions, or the continuous action's linear bounds, and where a cell is best cut when
-its action is undecided) and `Stepper` (`decide` and `successors` for a batch of cells).
+its action is undecided), `Bounder` (the bound computations on one batch of cells, small
+enough to send to worker processes) and `Stepper` (`decide` and `successors` for any number of
+cells, in batches, here or on workers).
 
 On a batch of cells, with z the step's variables (each cell's root variables, then the
 nuisance):
@@ -135,20 +137,24 @@ def _drop_nuisance(A: Tensor, b: Tensor, n: int, w_lo: Tensor, w_hi: Tensor, low
     return A[..., :n], (b + s - pad) if lower else (b + s + pad)
 
 
-class Stepper:
-    """Verified steps of the closed loop for batches of cells."""
+class Bounder:
+    """The bound computations of a step on one batch of cells: what a worker process needs
+    (the network, the scene, the system and the options; not the SB3 model or the env), so
+    that `Stepper` can send batches out (`ReachConfig.workers`)."""
 
-    def __init__(self, pol: Deployed, scene, system, env, cfg: ReachConfig):
-        self.pol, self.scene, self.system, self.cfg = pol, scene, system, cfg
-        self.velocities = tuple(getattr(env, "velocities", ()))
-        self.net = Network(pol.module, tuple(env.observation_space.shape))
+    def __init__(self, net: Network, kind: str, scene, system, velocities, cfg: ReachConfig):
+        self.net, self.kind, self.scene, self.system, self.cfg = net, kind, scene, system, cfg
+        self.velocities = tuple(velocities)
         self.n_x = len(scene.state_names)
         nuis = scene.nuisance
         self.w_lo = torch.tensor([nuis[k][0] for k in scene.nuisance_names], dtype=DTYPE)
         self.w_hi = torch.tensor([nuis[k][1] for k in scene.nuisance_names], dtype=DTYPE)
         self.crown_cfg = CrownConfig(alpha=cfg.alpha == "final", alpha_steps=cfg.alpha_steps)
-        self.full_cfg = CrownConfig(alpha="full", alpha_steps=cfg.alpha_steps)
-        if pol.kind == "discrete":
+        self.full_cfg = CrownConfig(
+            alpha="full", alpha_steps=max(cfg.alpha_steps, 30), alpha_lr=0.05
+        )
+        self.C = self.pairs = None
+        if kind == "discrete":
             n = len(system.inputs)
             # the logits themselves (for the margin's scale), then every difference e_i - e_j
             rows = [(i, j) for i in range(n) for j in range(n) if i != j]
@@ -157,10 +163,8 @@ class Stepper:
             for r, (i, j) in enumerate(rows):
                 C[n + r, i], C[n + r, j] = 1.0, -1.0
             self.C, self.pairs = C, rows
-        self.t_obs = self.t_pol = self.t_dyn = 0.0
 
-    # ------------------------------------------------------------------ helpers
-    def _state(self, cells: Cells, Z: Box) -> LinearBounds:
+    def state(self, cells: Cells, Z: Box) -> LinearBounds:
         """The cells' states as LinearBounds (B, n_x) over the step's variables Z."""
         pad = torch.zeros(cells.batch, self.n_x, Z.dim - cells.lA.shape[2], dtype=DTYPE)
         return LinearBounds(
@@ -178,41 +182,14 @@ class Stepper:
         cell is a box cell (then they are Z itself)."""
         if self.cfg.mode != "symbolic":
             return None
-        x = self._state(cells, Z)
+        x = self.state(cells, Z)
         w = LinearBounds.variables(Z)[:, cells.root_lo.shape[1] :]
         return LinearBounds.cat([x, w], 1)
 
-    def timed(self, which: str, t0: float) -> float:
-        t = time.perf_counter()
-        setattr(self, which, getattr(self, which) + t - t0)
-        return t
-
-    # ------------------------------------------------------------------ the policy
-    def decide(self, cells: Cells, inherit: Decision | None = None, full_alpha=False) -> Decision:
-        """The policy bounds on every cell. With `inherit` (the parents' decisions, one row
-        per cell), the inherited bounds are tried first over each cell's own box, and CROWN
-        runs only where they leave the action undecided; then the tighter of the two counts."""
-        if inherit is None:
-            return self._fresh(cells, full_alpha)
-        dec = self._judge(inherit.out, cells.variables_box())
-        dec.fresh = torch.zeros_like(dec.undecided)
-        redo = dec.undecided.nonzero()[:, 0]
-        if not len(redo):
-            return dec
-        new = self._fresh(cells[redo], full_alpha)
-        old = tuple(t[redo] for t in dec.out)
-        both = new.out[:4] + (torch.maximum(new.out[4], old[4]), torch.minimum(new.out[5], old[5]))
-        new = self._judge(both, cells[redo].variables_box())
-        new.fresh = torch.ones_like(new.undecided)
-        return _replace(dec, redo, new)
-
-    def _fresh(self, cells: Cells, full_alpha: bool) -> Decision:
-        """CROWN on every cell, in batches of `batch_cells`."""
-        k = self.cfg.batch_cells
-        parts = [self._crown(cells[s : s + k], full_alpha) for s in range(0, cells.batch, k)]
-        return Decision.cat(parts)
-
-    def _crown(self, cells: Cells, full_alpha: bool) -> Decision:
+    def crown(self, job) -> tuple[Decision, float, float]:
+        """job = (cells, full_alpha): the observation bounds and CROWN on one batch; returns
+        the decision and the seconds of both stages."""
+        cells, full_alpha = job
         t0 = time.perf_counter()
         Z = cells.variables_box()
         img = observation_bounds(
@@ -223,10 +200,10 @@ class Stepper:
             deployed=True,
         )
         obs = flat_observation(img, self.velocities)
-        t0 = self.timed("t_obs", t0)
+        t1 = time.perf_counter()
         outer = self._outer(cells, Z)
         cfg = self.full_cfg if full_alpha else self.crown_cfg
-        if self.pol.kind == "discrete":
+        if self.kind == "discrete":
             out = crown(self.net, obs, C=self.C, config=cfg, outer=outer)
             raw = (out.lA, out.lb, out.uA, out.ub, out.lo, out.hi)
         else:
@@ -235,19 +212,18 @@ class Stepper:
             pad_l = m * (1.0 + out.lower().abs())
             pad_u = m * (1.0 + out.upper().abs())
             raw = (out.lA, out.lb - pad_l, out.uA, out.ub + pad_u, out.lo - pad_l, out.hi + pad_u)
-        dec = self._judge(raw, Z)
+        dec = self.judge(raw, Z)
         dec.fresh = torch.ones_like(dec.undecided)
-        self.timed("t_pol", t0)
-        return dec
+        return dec, t1 - t0, time.perf_counter() - t1
 
-    def _judge(self, raw: tuple, Z: Box) -> Decision:
+    def judge(self, raw: tuple, Z: Box) -> Decision:
         """The decision that policy bounds `raw` give over the boxes Z."""
         L = LinearBounds(*raw[:4], Z, raw[4], raw[5])
         raw = (L.lA, L.lb, L.uA, L.ub, L.lo, L.hi)
         B = Z.batch
         width = (Z.hi - Z.lo)[:, None]  # (B, 1, d)
         low = L.lo
-        if self.pol.kind == "discrete":
+        if self.kind == "discrete":
             n = len(self.system.inputs)
             scale = torch.maximum(low[:, :n].abs(), L.hi[:, :n].abs()).amax(1)
             margin = self.cfg.float32_margin * (1.0 + scale)  # float32 errors grow with logits
@@ -267,53 +243,26 @@ class Stepper:
         undecided = gap > self.cfg.action_tol
         return Decision(raw, None, undecided, gap, var.argmax(1), undecided)
 
-    # ------------------------------------------------------------------ the dynamics
-    def successors(self, cells: Cells, dec: Decision) -> Cells:
-        """The next step's cells: one per (cell, possible action) for discrete actions (one per
-        cell in `paper` mode), one per cell for continuous ones; in batches."""
+    def advance(self, job) -> tuple[Cells, float]:
+        """job = (cells, input): step the cells' states through the dynamics; `input` is
+        ("const", u (B,)), ("interval", lo, hi) or ("linear", lA, lb, uA, ub, lo, hi) over the
+        step's variables. The result is linear in each cell's root variables (the step's
+        nuisance eliminated)."""
+        cells, spec = job
         t0 = time.perf_counter()
-        k = self.cfg.batch_cells
-        if self.pol.kind == "discrete" and self.cfg.mode != "paper":
-            cell, action = dec.possible.nonzero(as_tuple=True)
-            parts = []
-            for s in range(0, len(cell), k):
-                c, a = cell[s : s + k], action[s : s + k]
-                inputs = torch.tensor(self.system.inputs, dtype=DTYPE)[a]
-                parts.append(self._advance(cells[c], lambda Z, B, u=inputs: u))
-            out = Cells.cat(parts) if parts else cells[:0]
-        else:
-            parts = []
-            for s in range(0, cells.batch, k):
-                parts.append(self._advance(cells[s : s + k], self._input_of(dec[s : s + k])))
-            out = Cells.cat(parts)
-        self.timed("t_dyn", t0)
-        return out
-
-    def _input_of(self, dec: Decision):
-        """The dynamics input of each cell as a function of its step's box Z."""
-        if self.pol.kind == "discrete":  # paper mode: the possible inputs joined
-            inputs = torch.tensor(self.system.inputs, dtype=DTYPE)
-            u_lo = torch.where(dec.possible, inputs, math.inf).amin(1)
-            u_hi = torch.where(dec.possible, inputs, -math.inf).amax(1)
-            return lambda Z, B: LinearBounds.from_interval(u_lo, u_hi, Z)
-        lA, lb, uA, ub, lo, hi = dec.out
-        if self.cfg.mode == "paper":
-            return lambda Z, B: LinearBounds.from_interval(lo[:, 0], hi[:, 0], Z)
-        return lambda Z, B: LinearBounds(
-            lA[:, 0], lb[:, 0], uA[:, 0], ub[:, 0], Z, lo[:, 0], hi[:, 0]
-        )
-
-    def _advance(self, cells: Cells, input_fn) -> Cells:
-        """Step the cells' states through the dynamics with the given input; the result is
-        linear in each cell's root variables (the step's nuisance eliminated)."""
         Z = cells.variables_box()
-        u = input_fn(Z, cells.batch)
-        nb = self.system.step(self._state(cells, Z), u)
+        if spec[0] == "const":
+            u = spec[1]
+        elif spec[0] == "interval":
+            u = LinearBounds.from_interval(spec[1], spec[2], Z)
+        else:
+            u = LinearBounds(*spec[1:5], Z, spec[5], spec[6])
+        nb = self.system.step(self.state(cells, Z), u)
         n = cells.root_lo.shape[1]
         lA, lb = _drop_nuisance(nb.lA, nb.lb, n, cells.w_lo, cells.w_hi, lower=True)
         uA, ub = _drop_nuisance(nb.uA, nb.ub, n, cells.w_lo, cells.w_hi, lower=False)
         B = cells.batch
-        return Cells(
+        out = Cells(
             cells.root_lo,
             cells.root_hi,
             lA,
@@ -326,6 +275,96 @@ class Stepper:
             self.w_hi.expand(B, -1).clone(),
             cells.leaf,
         )
+        return out, time.perf_counter() - t0
+
+
+class Stepper:
+    """Verified steps of the closed loop for batches of cells: the decisions (with splitting
+    handled by the loop) and the successors, in batches of `batch_cells`, in this process or
+    on `certgym.parallel.Workers` (`ReachConfig.workers`). Stage seconds add up each batch's
+    own time (with workers: their time, not the wall clock)."""
+
+    def __init__(self, pol: Deployed, scene, system, env, cfg: ReachConfig):
+        self.pol, self.scene, self.system, self.cfg = pol, scene, system, cfg
+        net = Network(pol.module, tuple(env.observation_space.shape))
+        self.bounder = Bounder(net, pol.kind, scene, system, getattr(env, "velocities", ()), cfg)
+        self.w_lo, self.w_hi = self.bounder.w_lo, self.bounder.w_hi
+        self.n_x = self.bounder.n_x
+        self.t_obs = self.t_pol = self.t_dyn = 0.0
+        self.pool = None
+        if cfg.workers != "none":
+            from certgym.parallel import Workers
+
+            self.pool = Workers(cfg.workers, cfg.n_workers)
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.close()
+            self.pool = None
+
+    def _map(self, fn, jobs: list) -> list:
+        if self.pool is None or len(jobs) < 2:
+            return [fn(j) for j in jobs]
+        return self.pool.map(fn, jobs)
+
+    def _chunks(self, n: int):
+        k = self.cfg.batch_cells
+        return [slice(s, min(n, s + k)) for s in range(0, n, k)]
+
+    # ------------------------------------------------------------------ the policy
+    def decide(self, cells: Cells, inherit: Decision | None = None, full_alpha=False) -> Decision:
+        """The policy bounds on every cell. With `inherit` (the parents' decisions, one row
+        per cell), the inherited bounds are tried first over each cell's own box, and CROWN
+        runs only where they leave the action undecided; then the tighter of the two counts."""
+        if inherit is None:
+            return self._fresh(cells, full_alpha)
+        dec = self.bounder.judge(inherit.out, cells.variables_box())
+        dec.fresh = torch.zeros_like(dec.undecided)
+        redo = dec.undecided.nonzero()[:, 0]
+        if not len(redo):
+            return dec
+        new = self._fresh(cells[redo], full_alpha)
+        old = tuple(t[redo] for t in dec.out)
+        both = new.out[:4] + (torch.maximum(new.out[4], old[4]), torch.minimum(new.out[5], old[5]))
+        new = self.bounder.judge(both, cells[redo].variables_box())
+        new.fresh = torch.ones_like(new.undecided)
+        return _replace(dec, redo, new)
+
+    def _fresh(self, cells: Cells, full_alpha: bool) -> Decision:
+        """CROWN on every cell, in batches."""
+        jobs = [(cells[s], full_alpha) for s in self._chunks(cells.batch)]
+        parts = self._map(self.bounder.crown, jobs)
+        self.t_obs += sum(p[1] for p in parts)
+        self.t_pol += sum(p[2] for p in parts)
+        return Decision.cat([p[0] for p in parts])
+
+    # ------------------------------------------------------------------ the dynamics
+    def successors(self, cells: Cells, dec: Decision) -> Cells:
+        """The next step's cells: one per (cell, possible action) for discrete actions (one per
+        cell in `paper` mode), one per cell for continuous ones; in batches."""
+        if self.pol.kind == "discrete" and self.cfg.mode != "paper":
+            cell, action = dec.possible.nonzero(as_tuple=True)
+            inputs = torch.tensor(self.system.inputs, dtype=DTYPE)[action]
+            jobs = [(cells[cell[s]], ("const", inputs[s])) for s in self._chunks(len(cell))]
+        else:
+            jobs = [(cells[s], self._input_of(dec[s])) for s in self._chunks(cells.batch)]
+        if not jobs:
+            return cells[:0]
+        parts = self._map(self.bounder.advance, jobs)
+        self.t_dyn += sum(p[1] for p in parts)
+        return Cells.cat([p[0] for p in parts])
+
+    def _input_of(self, dec: Decision) -> tuple:
+        """The dynamics input of each cell, as data for `Bounder.advance`."""
+        if self.pol.kind == "discrete":  # paper mode: the possible inputs joined
+            inputs = torch.tensor(self.system.inputs, dtype=DTYPE)
+            u_lo = torch.where(dec.possible, inputs, math.inf).amin(1)
+            u_hi = torch.where(dec.possible, inputs, -math.inf).amax(1)
+            return ("interval", u_lo, u_hi)
+        lA, lb, uA, ub, lo, hi = dec.out
+        if self.cfg.mode == "paper":
+            return ("interval", lo[:, 0], hi[:, 0])
+        return ("linear", lA[:, 0], lb[:, 0], uA[:, 0], ub[:, 0], lo[:, 0], hi[:, 0])
 
 
 def _replace(dec: Decision, idx: Tensor, new: Decision) -> Decision:

@@ -14,3 +14,5 @@ float32_margin: 1.0e-4   # widening of the policy outputs for its float32 evalua
 budget_s: null           # stop at the first step boundary after this many seconds
 batch_cells: 256         # cells per batched bound computation (memory)
 seed: 0
+workers: none            # none | joblib | ray: where the batches of a step's cells are bounded
+n_workers: 2             # worker processes (joblib) or CPUs of a local Ray cluster
