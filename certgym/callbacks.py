@@ -1,49 +1,115 @@
 """Stable-Baselines3 callbacks for certgym training runs.
 
-Holds `CertCallback`, which runs the whole verification pipeline (observation bounds, CROWN,
-dynamics, T steps, the sampled soundness check) on the policy being trained at regular
-intervals and logs `cert/...` metrics and the reachable-set figure (TensorBoard), and
+Holds `CertCallback`, which verifies the policy being trained at regular intervals (the whole
+pipeline: observation bounds, CROWN, the dynamics over T steps, the sampled soundness check),
+for a built-in environment or for any scene with its `System` and wrapper, in the training
+process or in a background process, and logs `cert/...` metrics and the reachable-set figure;
+`CertError`, raised with `raise_errors=True` for a failure in a background run; and
 `ProgressCallback`, which prints training progress.
+
+Where results are logged: every verification run is written as one record at the
+`num_timesteps` its policy was taken at (its snapshot), straight to the output formats of the
+model's SB3 logger: TensorBoard gets it at that `global_step`, CSV and JSON as a row of its own
+carrying `cert/timesteps`. A background run comes back thousands of steps after its snapshot;
+`logger.record` would put it at the step of the next dump, and a `logger.dump(step)` of our own
+would carry training's pending values to the wrong step with it.
 """
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+import math
+import multiprocessing as mp
+import os
+import pickle
+import signal
 import sys
 import time
+import traceback
+import warnings
+import weakref
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+import torch
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.logger import Figure
+from stable_baselines3.common.logger import DISABLED, Image, KVWriter, TensorBoardOutputFormat
 
 from certgym.reach import ReachConfig, reach
-from certgym.scene.builtin import STATE_NAMES, canonical_name, make_scene
+from certgym.scene.builtin import STATE_NAMES, canonical_name
+from certgym.scene.scene import NUISANCE, Scene, check_size
+
+# the timers of `ReachResult.timings_s` logged as cert/seconds/<stage>
+STAGES = ("observation", "policy", "dynamics", "sampling")
+VERDICTS = {"verified": 1, "unknown": 0, "violated": -1}
+# how much lower the background worker's scheduling priority is (os.nice): on a busy machine
+# training keeps the CPU it needs and verification takes what is left
+WORKER_NICE = 10
+_NOT_TEXT = ("stdout", "log")  # per-step series and error strings: not in the printed table
+_IMAGE = ("stdout", "log", "json", "csv")  # images go to TensorBoard only
+
+
+class CertError(RuntimeError):
+    """A verification run failed in the background process (raised with `raise_errors=True`;
+    the message carries the worker's traceback)."""
 
 
 class CertCallback(BaseCallback):
-    """Verify the policy every `every` environment steps during training.
+    """Verify the policy every `every` environment steps during training, and log `cert/...`.
 
-    Logged (namespace `cert/`): `escapes` (sampled trajectories leaving a box; 0 when sound),
-    `seconds` (verification time), `width/<var>` (final box width per state variable),
-    `slackness_upper` and `slackness_lower` (Eq. slack at the final step), `undecided` (mean
-    number of possible discrete actions per cell and step), `property/<var>` (1 verified,
-    0 unknown, -1 violated) and, when `figure`, the reachable-set figure `cert/reach`.
-    Every run is also kept in `self.results` as a dict.
+    The environment is either built in (`CertCallback("pendulum", 25, box)`) or your own: its
+    `Scene`, `certgym.dynamics.System` and `EntityLayerObservation` wrapper
+    (`CertCallback(scene=..., system=..., env=..., initial_box=...)`; `scene` defaults to the
+    wrapper's). The wrapper is used for the sampled check only; a private copy of its inner
+    environment is stepped, so it may be one that training uses.
+
+    A run that raises is logged (`cert/failed` = 1, its one-line summary to the logger's text
+    output and, when `verbose >= 1`, to stderr) and kept in `results`, and training continues.
+    The README lists every logged key; every run is also kept in `results` as a dict, and the
+    latest successful run's `ReachResult` in `last_result`.
 
     Args:
-        env: built-in environment name ("pendulum", "cartpole", "acrobot" or a Gymnasium id).
-        image_size: the observation size the policy trains on.
-        initial_box: {state variable: (lo, hi)}.
+        env: a built-in environment name ("pendulum", "cartpole", "acrobot" or a Gymnasium id),
+            or your own `EntityLayerObservation` (with `system`).
+        image_size: the observation size the policy trains on (built-in environments).
+        initial_box: {state variable: (lo, hi)}, or (n_x, 2) in the scene's state order.
         horizon: T.
         every: interval in environment steps (the first run happens after `every` steps).
-        config: the `ReachConfig` (fewer samples than a final verification by default).
+        config: the `ReachConfig` (by default 200 samples and no progress bars).
         properties, nuisance: as in `certgym.reach.reach`.
+        figure: log the reachable-set figure `cert/reach` (TensorBoard).
+        verbose: 1 prints a line per run (and per skipped or failed run) to stderr.
+        scene, system: your own environment's scene and dynamics.
+        budget_s: seconds a run may take: it stops at the first step boundary past it and
+            reports the steps it completed (`cert/horizon_done`); passed to
+            `ReachConfig(budget_s=...)`. None: no budget (or the config's).
+        background: verify in a separate process, on a snapshot of the actor's weights taken
+            when the run is due; training does not wait. At most one run is in flight: a run
+            due while one is in flight is skipped and counted (`cert/skipped`). Results are
+            logged at the snapshot's `num_timesteps` when they come back; the one in flight
+            at the end of training is waited for. The worker runs at a lower priority with
+            one torch thread.
+        raise_errors: let a failing run raise (for debugging); a background run's failure
+            raises `CertError` with its traceback.
+        start_method: how the background process starts: "fork" (the default where the
+            platform has it: the worker inherits the scene, its pose maps and the system as
+            they are) or "spawn"/"forkserver" (the job is pickled: built-in environments are
+            rebuilt in the worker; your own need picklable pose maps and step function).
+
+    Example:
+        >>> cb = CertCallback("pendulum", 25, {"theta": (0.70, 0.79), "theta_dot": (0, 0)},
+        ...                   horizon=3, every=20_000, budget_s=30.0, background=True)
+        >>> cb.config.budget_s, cb.in_flight
+        (30.0, None)
     """
 
     def __init__(
         self,
-        env: str,
-        image_size: int,
-        initial_box: dict,
+        env=None,
+        image_size: int | None = None,
+        initial_box=None,
         horizon: int = 5,
         every: int = 10_000,
         config: ReachConfig | None = None,
@@ -51,84 +117,319 @@ class CertCallback(BaseCallback):
         nuisance: dict | None = None,
         figure: bool = True,
         verbose: int = 0,
+        *,
+        scene: Scene | None = None,
+        system=None,
+        budget_s: float | None = None,
+        background: bool = False,
+        raise_errors: bool = False,
+        start_method: str | None = None,
     ):
         super().__init__(verbose)
-        if every < 1:
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
             raise ValueError(f"CertCallback: every must be a positive number of steps, got {every}")
+        if isinstance(horizon, bool) or not isinstance(horizon, int):
+            raise ValueError(f"CertCallback: horizon must be an integer, got {horizon!r}")
         if horizon < 1:
             raise ValueError(f"CertCallback: horizon must be >= 1, got {horizon}")
-        self.env_name = canonical_name(env)
-        names = STATE_NAMES[self.env_name]
-        unknown = [k for k in initial_box if k not in names]
-        if unknown or len(initial_box) != len(names):
-            raise ValueError(f"CertCallback: initial_box needs {names}, got {sorted(initial_box)}")
-        self.image_size, self.initial_box, self.horizon, self.every = (
-            image_size,
-            initial_box,
-            horizon,
-            every,
-        )
-        self.config = config or ReachConfig(n_samples=200, progress=False)
-        self.properties, self.nuisance, self.figure = properties, nuisance, figure
+        for flag, value in (
+            ("figure", figure),
+            ("background", background),
+            ("raise_errors", raise_errors),
+        ):
+            if not isinstance(value, bool):
+                raise TypeError(f"CertCallback: {flag} must be True or False, got {value!r}")
+        nuisance = _check_nuisance(nuisance)
+
+        # THE ENVIRONMENT: a built-in name, or scene + system + wrapper
+        self.env_name: str | None = None
+        self.scene = self.system = self.env = None
+        if isinstance(env, str):
+            if scene is not None or system is not None:
+                raise ValueError(
+                    f"CertCallback: env={env!r} names a built-in environment; scene= and "
+                    "system= are for your own one, with env=EntityLayerObservation(...)"
+                )
+            self.env_name = canonical_name(env)
+            if image_size is None:
+                raise ValueError(
+                    f"CertCallback: the built-in {self.env_name!r} needs image_size (the "
+                    "observation size the policy trains on)"
+                )
+            image_size = check_size(image_size, "CertCallback")
+            names = STATE_NAMES[self.env_name]
+        else:
+            self.scene, self.system, self.env = _check_custom(env, scene, system, image_size)
+            if nuisance is not None:
+                self.scene = self.scene.with_nuisance(nuisance)
+            image_size = self.scene.size
+            names = self.scene.state_names
+        self.image_size, self.horizon, self.every = image_size, horizon, every
+        self.initial_box = _check_box(initial_box, names)
+        self.properties = _check_properties(properties, names)
+        self.nuisance = nuisance
+
+        # THE RUN
+        if config is None:
+            config = ReachConfig(n_samples=200, progress=False)
+        if not isinstance(config, ReachConfig):
+            raise TypeError(
+                f"CertCallback: config must be a ReachConfig, got {type(config).__name__}"
+            )
+        if budget_s is not None:
+            ok = isinstance(budget_s, (int, float)) and not isinstance(budget_s, bool)
+            if not ok or not math.isfinite(budget_s) or budget_s <= 0:
+                raise ValueError(
+                    "CertCallback: budget_s must be a positive number of seconds (or None), got "
+                    f"{budget_s!r}"
+                )
+            config = dataclasses.replace(config, budget_s=float(budget_s))
+        if background and config.progress:  # the worker's bars would cut through training's
+            config = dataclasses.replace(config, progress=False)
+        self.config = config
+        methods = mp.get_all_start_methods()
+        if start_method is None:
+            start_method = "fork" if "fork" in methods else "spawn"
+        if start_method not in methods:
+            raise ValueError(
+                f"CertCallback: start_method must be one of {methods}, got {start_method!r}"
+            )
+        self.figure, self.background, self.raise_errors = figure, background, raise_errors
+        self.start_method = start_method
         self.results: list[dict] = []
+        self.last_result = None  # the latest successful run's ReachResult
+        self.skipped = 0
         self._next = every
+        self._job: _Job | None = None
+        self._worker: _Worker | None = None
 
+    # ------------------------------------------------------------------ the SB3 template
     def _init_callback(self) -> None:
-        self.scene = make_scene(self.env_name, self.image_size, self.nuisance)
-        self._next = self.every
-
-    def _on_step(self) -> bool:
-        if self.num_timesteps >= self._next:
-            self._next += self.every
-            self._certify()
-        return True
-
-    def _certify(self) -> None:
-        t0 = time.perf_counter()
-        r = reach(
-            self.model,
-            self.scene,
-            self.horizon,
-            self.initial_box,
+        if self.env_name is not None:  # built once per learn(): scene, System and a private env
+            parts = _builtin_parts(self.env_name, self.image_size, self.nuisance)
+            self.scene, self.system, self.env = parts["scene"], parts["system"], parts["env"]
+        action = _check_model(self.model, self.system, self.env)
+        self._job = _Job(
+            scene=self.scene,
+            system=self.system,
+            env=self.env,
+            horizon=self.horizon,
+            initial_box=self.initial_box,
             config=self.config,
             properties=self.properties,
+            action=action,
+            figure=self.figure,
+            builtin=None
+            if self.env_name is None
+            else (self.env_name, self.image_size, self.nuisance),
         )
-        seconds = time.perf_counter() - t0
-        rec = {
-            "timesteps": self.num_timesteps,
-            "escapes": r.escapes,
-            "seconds": seconds,
-            "slackness_upper": r.slackness_upper[-1],
-            "slackness_lower": r.slackness_lower[-1],
-            "final_box": r.boxes[-1].tolist(),
-            "properties": r.properties,
-        }
-        self.results.append(rec)
-        log = self.logger.record
-        log("cert/escapes", r.escapes)
-        log("cert/seconds", seconds)
-        log("cert/slackness_upper", r.slackness_upper[-1])
-        log("cert/slackness_lower", r.slackness_lower[-1])
-        for k, name in enumerate(r.state_names):
-            log(f"cert/width/{name}", float(r.boxes[-1, k, 1] - r.boxes[-1, k, 0]))
-        if r.possible_actions:
-            log("cert/undecided", float(np.mean(r.possible_actions)))
-        for p in r.properties:
-            log(
-                f"cert/property/{p['variable']}",
-                {"verified": 1, "unknown": 0, "violated": -1}[p["status"]],
-            )
-        if self.figure:
-            from certgym.plotting import reach_figure
+        self._next = (self.num_timesteps // self.every + 1) * self.every
+        self._scalar_layout()
+        if self.background:
+            self._start_worker()
 
-            fig = reach_figure(r, title=f"{r.env} at {self.num_timesteps} steps")
-            log("cert/reach", Figure(fig, close=True), exclude=("stdout", "log", "json", "csv"))
+    def _on_step(self) -> bool:
+        try:
+            if self._worker is not None and self._worker.in_flight is not None:
+                rec = self._worker.poll()
+                if rec is not None:
+                    self._done(rec)
+            if self.num_timesteps >= self._next:
+                self._next = (self.num_timesteps // self.every + 1) * self.every
+                self._due()
+        except BaseException:  # KeyboardInterrupt, or raise_errors: nothing stays behind
+            self.close()
+            raise
+        return True
+
+    def _on_training_end(self) -> None:
+        try:
+            self.wait()
+        finally:
+            self.close()
+
+    # ------------------------------------------------------------------ public
+    @property
+    def in_flight(self) -> int | None:
+        """The snapshot `num_timesteps` of the background run in flight, or None."""
+        return None if self._worker is None else self._worker.in_flight
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until the background run in flight (if any) is back, and log it; False if
+        `timeout` seconds passed first."""
+        if self._worker is None or self._worker.in_flight is None:
+            return True
+        rec = self._worker.poll(timeout)
+        if rec is None:
+            return False
+        self._done(rec)
+        return True
+
+    def close(self) -> None:
+        """Stop the background worker now (a run in flight is abandoned). The end of training
+        does this; so does an exception out of this callback, and the interpreter's exit.
+        Call it after catching an exception out of `learn()` in a process that goes on."""
+        if self._worker is not None:
+            self._worker.close()
+            self._worker = None
+
+    # ------------------------------------------------------------------ runs
+    def _due(self) -> None:
+        t = self.num_timesteps
+        if not self.background:
+            rec = _verify(self._job, self.model, t, raise_errors=self.raise_errors)
+            rec["skipped"] = self.skipped
+            self._done(rec)
+            return
+        if self._worker.in_flight is not None:
+            self.skipped += 1
+            self._write(t, {"cert/skipped": self.skipped})
+            if self.verbose >= 1:
+                print(
+                    f"cert at {t}: skipped (the run of {self._worker.in_flight} steps is still "
+                    f"in flight; {self.skipped} skipped so far)",
+                    file=sys.stderr,
+                )
+            return
+        if not self._worker.alive:  # it died (killed, out of memory): start another
+            self._start_worker()
+        try:
+            actor = _snapshot(self.model)
+            self._worker.submit(t, actor, self.skipped)
+        except Exception as err:
+            if self.raise_errors:
+                raise
+            rec = _failure(t, err, 0.0)
+            rec["skipped"] = self.skipped
+            self._done(rec)
+
+    def _done(self, rec: dict) -> None:
+        """Keep and log a finished run's record (at its snapshot's step)."""
+        rec["logged_at"] = self.num_timesteps
+        images = rec.pop("images", {})
+        result = rec.pop("result", None)
+        if result is not None:
+            self.last_result = result
+        self.results.append(rec)
+        self._log(rec, images)
+        if rec["failed"] and self.raise_errors:
+            raise CertError(
+                f"CertCallback: the verification of the policy at {rec['timesteps']} steps "
+                f"failed: {rec['error']}\n{rec.get('traceback', '')}"
+            )
+
+    def _start_worker(self) -> None:
+        self.close()
+        job = self._job
+        if self.start_method != "fork":
+            job = job.portable()
+            try:
+                pickle.dumps(job)
+            except Exception as err:
+                raise TypeError(
+                    f"CertCallback: start_method={self.start_method!r} pickles the scene, "
+                    f"system and env, and these cannot be pickled ({_one_line(err)}); use "
+                    "start_method='fork', or pose maps and a step function defined at module "
+                    "level"
+                ) from None
+        self._worker = _Worker(job, self.start_method)
+
+    # ------------------------------------------------------------------ logging
+    def _log(self, rec: dict, images: dict) -> None:
+        t = rec["timesteps"]
+        lag = "" if rec["logged_at"] == t else f", logged at {rec['logged_at']}"
+        v: dict[str, Any] = {
+            "cert/timesteps": t,
+            "cert/failed": int(rec["failed"]),
+            "cert/seconds": rec["seconds"],
+            "cert/skipped": rec.get("skipped", self.skipped),
+        }
+        ex: dict[str, tuple] = {}
+        if rec["failed"]:
+            v["cert/error"] = rec["error"]
+            ex["cert/error"] = _NOT_TEXT
+            line = f"cert at {t} steps: failed: {rec['error']}"
+            self.logger.log(line)
+            if self.verbose >= 1:
+                print(line + lag, file=sys.stderr)
+            self._write(t, v, ex)
+            return
+        v["cert/escapes"] = rec["escapes"]
+        v["cert/horizon_done"] = rec["horizon_done"]
+        v["cert/cells"] = rec["cells"]
+        for stage, s in rec["seconds_by_stage"].items():
+            v[f"cert/seconds/{stage}"] = s
+        v["cert/slackness_upper"] = rec["slackness_upper"]
+        v["cert/slackness_lower"] = rec["slackness_lower"]
+        width = len(str(rec["horizon"]))
+        for side in ("upper", "lower"):
+            for k, s in enumerate(rec[f"slackness_{side}_per_step"][1:], start=1):
+                key = f"cert/slackness_{side}/step_{k:0{width}d}"
+                v[key], ex[key] = s, _NOT_TEXT
+        for name, w in rec["width"].items():
+            v[f"cert/width/{name}"] = w
+        for name, w in rec["width_ratio"].items():
+            v[f"cert/width_ratio/{name}"] = w
+        v["cert/undecided"] = rec["undecided"]
+        for p in rec["properties"]:
+            v[f"cert/property/{p['variable']}"] = VERDICTS[p["status"]]
+        for key, img in images.items():
+            v[key], ex[key] = Image(img, "HWC"), _IMAGE
+        if rec.get("figure_error"):
+            self.logger.log(f"cert at {t} steps: the figure failed: {rec['figure_error']}")
         if self.verbose >= 1:
+            done = rec["horizon_done"]
+            cut = "" if done == rec["horizon"] else f", {done} of {rec['horizon']} steps"
             print(
-                f"cert at {self.num_timesteps}: {r.escapes} escapes, final widths "
-                f"{np.round(r.boxes[-1, :, 1] - r.boxes[-1, :, 0], 4).tolist()} ({seconds:.1f} s)",
+                f"cert at {t}: {rec['escapes']} escapes, final widths "
+                f"{np.round(list(rec['width'].values()), 4).tolist()} ({rec['seconds']:.1f} s"
+                f"{cut}{lag})",
                 file=sys.stderr,
             )
+            if rec.get("figure_error"):
+                print(f"cert at {t}: the figure failed: {rec['figure_error']}", file=sys.stderr)
+        self._write(t, v, ex)
+
+    def _write(self, step: int, values: dict, excluded: dict | None = None) -> None:
+        """Write `values` at `step` to every key-value output of the logger (what
+        `Logger.dump(step)` does, without the values training has recorded meanwhile)."""
+        logger = self.logger
+        if logger is None or logger.level == DISABLED:
+            return
+        values = {k: v for k, v in values.items() if v is not None}
+        excluded = {k: (excluded or {}).get(k, ("",)) for k in values}
+        for fmt in logger.output_formats:
+            if isinstance(fmt, KVWriter):
+                try:
+                    fmt.write(values, excluded, step)
+                except Exception as err:  # noqa: BLE001 (a log output must not stop training)
+                    warnings.warn(
+                        f"CertCallback: {type(fmt).__name__} could not write the cert/ record: "
+                        f"{_one_line(err)}",
+                        stacklevel=2,
+                    )
+
+    def _scalar_layout(self) -> None:
+        """TensorBoard's Custom Scalars tab: one chart per horizon step's slackness, the stage
+        times and the width ratios, each across training."""
+        layout = {
+            "cert": {
+                "upper slackness, by horizon step": [
+                    "Multiline",
+                    [r"cert/slackness_upper/step_\d+"],
+                ],
+                "lower slackness, by horizon step": [
+                    "Multiline",
+                    [r"cert/slackness_lower/step_\d+"],
+                ],
+                "seconds by stage": ["Multiline", [r"cert/seconds/.+"]],
+                "width ratio by variable": ["Multiline", [r"cert/width_ratio/.+"]],
+            }
+        }
+        for fmt in getattr(self.logger, "output_formats", ()):
+            if isinstance(fmt, TensorBoardOutputFormat) and not getattr(fmt, "_is_closed", 0):
+                with contextlib.suppress(Exception):
+                    fmt.writer.add_custom_scalars(layout)
 
 
 class ProgressCallback(BaseCallback):
@@ -166,3 +467,382 @@ class ProgressCallback(BaseCallback):
                     flush=True,
                 )
         return True
+
+
+# ---------------------------------------------------------------------------- checks
+def _pair(v, what: str, finite: bool) -> tuple[float, float]:
+    try:
+        lo, hi = (float(t) for t in v)
+    except (TypeError, ValueError):
+        raise ValueError(f"CertCallback: {what} must be (lo, hi), got {v!r}") from None
+    bad = math.isnan(lo) or math.isnan(hi) or lo > hi
+    if bad or (finite and not (math.isfinite(lo) and math.isfinite(hi))):
+        kind = "finite numbers" if finite else "numbers, not NaN,"
+        raise ValueError(f"CertCallback: {what} must be (lo, hi), {kind} with lo <= hi; got {v!r}")
+    return lo, hi
+
+
+def _check_box(box, names) -> dict:
+    if box is None:
+        raise ValueError(f"CertCallback: initial_box is required: (lo, hi) for each of {names}")
+    if not isinstance(box, dict):
+        rows = np.asarray(box, dtype=object)
+        if rows.ndim != 2 or rows.shape != (len(names), 2):
+            raise ValueError(
+                f"CertCallback: initial_box must be {{name: (lo, hi)}} or ({len(names)}, 2) for "
+                f"{names}, got {box!r}"
+            )
+        box = dict(zip(names, rows.tolist(), strict=True))
+    missing = [n for n in names if n not in box]
+    unknown = [n for n in box if n not in names]
+    if missing or unknown:
+        raise ValueError(
+            f"CertCallback: initial_box needs {names}; missing {missing}, unknown {unknown}"
+        )
+    return {n: _pair(box[n], f"initial_box[{n!r}]", finite=True) for n in names}
+
+
+def _check_properties(properties, names) -> dict | None:
+    if properties is None:
+        return None
+    if not isinstance(properties, dict):
+        raise TypeError(
+            f"CertCallback: properties must be {{state variable: (lo, hi)}}, got {properties!r}"
+        )
+    unknown = [n for n in properties if n not in names]
+    if unknown:
+        raise ValueError(
+            f"CertCallback: properties on unknown state variables {unknown}; variables are {names}"
+        )
+    return {n: _pair(v, f"property {n!r}", finite=False) for n, v in properties.items()}
+
+
+def _check_nuisance(nuisance) -> dict | None:
+    if nuisance is None:
+        return None
+    if not isinstance(nuisance, dict):
+        raise TypeError(f"CertCallback: nuisance must be {{name: (lo, hi)}}, got {nuisance!r}")
+    unknown = [k for k in nuisance if k not in NUISANCE]
+    if unknown:
+        raise ValueError(
+            f"CertCallback: unknown nuisance parameters {unknown}; known: {list(NUISANCE)}"
+        )
+    return {k: _pair(v, f"nuisance {k!r}", finite=True) for k, v in nuisance.items()}
+
+
+def _check_custom(env, scene, system, image_size):
+    """Your own environment: the wrapper, its scene (the wrapper's by default) and the System,
+    consistent with each other."""
+    from certgym.dynamics import System
+    from certgym.wrappers import EntityLayerObservation
+
+    if env is None:
+        raise TypeError(
+            "CertCallback: env is needed: a built-in environment name "
+            "(CertCallback('pendulum', 25, box)) or, with scene= and system=, the "
+            "EntityLayerObservation your policy observes"
+        )
+    if not isinstance(env, EntityLayerObservation):
+        raise TypeError(
+            "CertCallback: env must be a built-in environment name or the "
+            f"EntityLayerObservation the policy observes, got {type(env).__name__}"
+        )
+    if scene is None:
+        scene = env.scene
+    if not isinstance(scene, Scene):
+        raise TypeError(f"CertCallback: scene must be a certgym Scene, got {type(scene).__name__}")
+    if system is None:
+        raise TypeError(
+            "CertCallback: your own environment needs system=certgym.dynamics.System(...), its "
+            "step function written with certgym.ops"
+        )
+    if not isinstance(system, System):
+        raise TypeError(
+            f"CertCallback: system must be a certgym.dynamics.System, got {type(system).__name__}"
+        )
+    if tuple(system.state_names) != tuple(scene.state_names):
+        raise ValueError(
+            f"CertCallback: the system's state {system.state_names} differs from the scene's "
+            f"{scene.state_names}"
+        )
+    if env.scene.state_names != scene.state_names or env.scene.size != scene.size:
+        raise ValueError(
+            f"CertCallback: env renders {env.scene.state_names} at {env.scene.size} px but the "
+            f"scene is {scene.state_names} at {scene.size} px"
+        )
+    if image_size is not None and check_size(image_size, "CertCallback") != scene.size:
+        raise ValueError(
+            f"CertCallback: image_size={image_size} but the scene is {scene.size} px (leave "
+            "image_size out with your own scene)"
+        )
+    return scene, system, env
+
+
+def _check_model(model, system, env) -> str:
+    """The model's action kind; a model that cannot drive this env fails every run, so it
+    stops training before it starts."""
+    from certgym.policy import action_kind
+
+    try:
+        action = action_kind(model)
+    except ValueError as err:
+        raise ValueError(f"CertCallback: {err}") from None
+    if action != system.action:
+        raise ValueError(
+            f"CertCallback: the model has {action} actions but {system.name!r} has "
+            f"{system.action} ones"
+        )
+    got, want = model.observation_space.shape, env.observation_space.shape
+    if got != want:
+        raise ValueError(
+            f"CertCallback: the model observes shape {got} but the env gives {want} (at "
+            f"{env.scene.size} px); was it made for another image size?"
+        )
+    return action
+
+
+# ---------------------------------------------------------------------------- one run
+@dataclass
+class _Job:
+    """What a verification run needs besides the policy. A forked worker inherits it as it is
+    (pose maps and step functions are often lambdas); under spawn it is pickled, and a built-in
+    environment (`builtin`: name, size, nuisance) is rebuilt in the worker."""
+
+    scene: Any
+    system: Any
+    env: Any
+    horizon: int
+    initial_box: dict
+    config: ReachConfig
+    properties: dict | None
+    action: str
+    figure: bool
+    builtin: tuple | None = None
+
+    def portable(self) -> _Job:
+        if self.builtin is None:
+            return self
+        return dataclasses.replace(self, scene=None, system=None, env=None)
+
+    def built(self) -> _Job:
+        if self.scene is not None:
+            return self
+        return dataclasses.replace(self, **_builtin_parts(*self.builtin))
+
+
+def _builtin_parts(name: str, size: int, nuisance) -> dict:
+    from certgym.dynamics import get_system
+    from certgym.envs import make_env
+
+    env = make_env(name, image_size=size, nuisance=nuisance)
+    return {"scene": env.scene, "system": get_system(name), "env": env}
+
+
+def _one_line(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    line = f"{type(err).__name__}: {text[0]}" if text else type(err).__name__
+    return line if len(line) <= 300 else line[:297] + "..."
+
+
+def _failure(timesteps: int, err: BaseException, seconds: float) -> dict:
+    return {
+        "timesteps": timesteps,
+        "failed": True,
+        "error": _one_line(err),
+        "traceback": "".join(traceback.format_exception(type(err), err, err.__traceback__)),
+        "seconds": seconds,
+    }
+
+
+def _verify(job: _Job, policy, timesteps: int, raise_errors: bool = False) -> dict:
+    """One verification run of `policy` (the model, or the actor snapshot taken at
+    `timesteps`), as the record `CertCallback` keeps and logs. A failure is a record too,
+    unless `raise_errors`. Runs in the training process or in the worker."""
+    t0 = time.perf_counter()
+    try:
+        r = reach(
+            policy,
+            job.scene,
+            job.horizon,
+            job.initial_box,
+            config=job.config,
+            properties=job.properties,
+            action=job.action,
+            system=job.system,
+            env=job.env,
+        )
+    except Exception as err:
+        if raise_errors:
+            raise
+        return _failure(timesteps, err, time.perf_counter() - t0)
+    names = r.state_names
+    rec = {
+        "timesteps": timesteps,
+        "failed": False,
+        "error": None,
+        "escapes": r.escapes,
+        "seconds": time.perf_counter() - t0,
+        "seconds_by_stage": {s: float(r.timings_s[s]) for s in STAGES if s in r.timings_s},
+        "horizon": r.horizon,
+        "horizon_done": r.horizon_done,
+        "stopped": r.stopped,
+        "cells": r.cells_per_step[-1] if r.cells_per_step else None,
+        "slackness_upper": r.slackness_upper[-1],
+        "slackness_lower": r.slackness_lower[-1],
+        "slackness_upper_per_step": list(r.slackness_upper),
+        "slackness_lower_per_step": list(r.slackness_lower),
+        "width": {n: float(r.boxes[-1, k, 1] - r.boxes[-1, k, 0]) for k, n in enumerate(names)},
+        "width_ratio": dict(zip(names, r.width_ratio[-1], strict=True)),
+        "final_box": r.boxes[-1].tolist(),
+        "properties": r.properties,
+        "undecided": float(np.mean(r.possible_actions)) if r.possible_actions else None,
+        "result": r,
+    }
+    if job.figure:
+        try:
+            rec["images"] = {"cert/reach": _reach_image(r, timesteps)}
+        except Exception as err:  # noqa: BLE001 (the bounds stand without their picture)
+            rec["figure_error"] = _one_line(err)
+    return rec
+
+
+def _reach_image(r, timesteps: int) -> np.ndarray:
+    """The reachable-set figure as an (H, W, 3) uint8 image (drawn where the run ran)."""
+    import matplotlib.pyplot as plt
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from certgym.plotting import reach_figure
+
+    title = f"{r.env} at {timesteps} steps"
+    if r.horizon_done < r.horizon:  # the figure draws `horizon` steps: the completed ones
+        title += f" (time budget: {r.horizon_done} of {r.horizon} steps)"
+        r = dataclasses.replace(r, horizon=r.horizon_done)
+    fig = reach_figure(r, title=title)
+    try:
+        canvas = FigureCanvasAgg(fig)
+        canvas.draw()
+        return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+    finally:
+        plt.close(fig)
+
+
+def _snapshot(model) -> torch.nn.Module:
+    """The deployed actor (`extract_actor`: copies of the weights), on the CPU."""
+    from certgym.policy import extract_actor
+
+    return extract_actor(model).cpu().eval()
+
+
+# ---------------------------------------------------------------------------- the worker
+class _Worker:
+    """The background verification process and its pipe; one run in flight at most.
+
+    Messages are pickled by hand (`send_bytes`): through `Connection.send`, torch would move
+    the actor's tensors into shared memory."""
+
+    def __init__(self, job: _Job, method: str):
+        ctx = mp.get_context(method)
+        self._conn, child = ctx.Pipe()
+        # a forked child inherits our end too and must close it, or it never sees us go
+        ours = self._conn if method == "fork" else None
+        self.process = ctx.Process(
+            target=_worker_main, args=(child, job, ours), name="certgym-cert", daemon=True
+        )
+        self.process.start()
+        child.close()
+        self.in_flight: int | None = None
+        self._skipped, self._t0 = 0, 0.0
+        self._state = {"busy": False}
+        self._stop = weakref.finalize(self, _shutdown, self.process, self._conn, self._state)
+
+    @property
+    def alive(self) -> bool:
+        return self.process.is_alive()
+
+    def submit(self, timesteps: int, actor, skipped: int) -> None:
+        self._conn.send_bytes(pickle.dumps((timesteps, actor), pickle.HIGHEST_PROTOCOL))
+        self.in_flight, self._skipped, self._t0 = timesteps, skipped, time.perf_counter()
+        self._state["busy"] = True
+
+    def poll(self, timeout: float | None = 0.0) -> dict | None:
+        """The record of the run in flight if it is back (waiting up to `timeout` seconds;
+        None: as long as it takes), else None."""
+        if self.in_flight is None:
+            return None
+        try:
+            if not self._conn.poll(timeout):
+                return None
+            rec = pickle.loads(self._conn.recv_bytes())
+        except (EOFError, OSError):
+            self.process.join(1.0)
+            rec = _failure(
+                self.in_flight,
+                RuntimeError(f"the background worker stopped (exit code {self.process.exitcode})"),
+                time.perf_counter() - self._t0,
+            )
+        rec["timesteps"], rec["skipped"] = self.in_flight, self._skipped
+        self.in_flight = None
+        self._state["busy"] = False
+        return rec
+
+    def close(self) -> None:
+        self._stop()
+
+
+def _shutdown(process, conn, state: dict, grace: float = 5.0) -> None:
+    """Stop a worker: an idle one is asked to (an empty message) and joined; a busy one, or
+    one that does not stop, is terminated."""
+    if not state["busy"]:
+        with contextlib.suppress(OSError, ValueError):
+            conn.send_bytes(b"")
+        process.join(grace)
+    if process.is_alive():
+        process.terminate()
+        process.join(grace)
+    if process.is_alive():
+        process.kill()
+        process.join()
+    conn.close()
+
+
+def _worker_main(conn, job: _Job, ours=None) -> None:
+    """The worker's loop: verify each (timesteps, actor) it is sent and send the record back;
+    stop on an empty message, or when the training process has gone."""
+    if ours is not None:
+        ours.close()
+    # Ctrl-C reaches the whole process group; the training process decides when we stop
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    with contextlib.suppress(OSError):
+        os.nice(WORKER_NICE)
+    torch.set_num_threads(1)  # also keeps a forked OpenMP runtime out of parallel regions
+    if "matplotlib.pyplot" in sys.modules:  # an interactive backend has no place here
+        sys.modules["matplotlib.pyplot"].switch_backend("agg")
+    broken = None
+    try:
+        job = job.built()
+    except Exception as err:  # noqa: BLE001 (reported with every request)
+        broken = err
+    while True:
+        try:
+            msg = conn.recv_bytes()
+        except (EOFError, OSError):
+            return
+        if not msg:
+            return
+        timesteps = -1
+        try:
+            timesteps, actor = pickle.loads(msg)
+            if broken is not None:
+                raise broken
+        except Exception as err:  # noqa: BLE001
+            rec = _failure(timesteps, err, 0.0)
+        else:
+            rec = _verify(job, actor, timesteps)
+        try:
+            blob = pickle.dumps(rec, pickle.HIGHEST_PROTOCOL)
+        except Exception as err:  # noqa: BLE001
+            blob = pickle.dumps(_failure(timesteps, err, rec["seconds"]))
+        try:
+            conn.send_bytes(blob)
+        except (OSError, ValueError):
+            return
