@@ -44,8 +44,8 @@ from certgym.scene.scene import NUISANCE, Scene, check_size
 # the timers of `ReachResult.timings_s` logged as cert/seconds/<stage>
 STAGES = ("observation", "policy", "dynamics", "sampling")
 VERDICTS = {"verified": 1, "unknown": 0, "violated": -1}
-# how much lower the background worker's scheduling priority is (os.nice): on a busy machine
-# training keeps the CPU it needs and verification takes what is left
+# how much lower the background worker's scheduling priority is by default (os.nice): on a
+# busy machine training keeps the CPU it needs and verification takes what is left
 WORKER_NICE = 10
 _NOT_TEXT = ("stdout", "log")  # per-step series and error strings: not in the printed table
 _IMAGE = ("stdout", "log", "json", "csv")  # images go to TensorBoard only
@@ -89,14 +89,17 @@ class CertCallback(BaseCallback):
             when the run is due; training does not wait. At most one run is in flight: a run
             due while one is in flight is skipped and counted (`cert/skipped`). Results are
             logged at the snapshot's `num_timesteps` when they come back; the one in flight
-            at the end of training is waited for. The worker runs at a lower priority with
-            one torch thread.
+            at the end of training is waited for. The worker runs one torch thread, at a
+            lower priority (`worker_nice`).
         raise_errors: let a failing run raise (for debugging); a background run's failure
             raises `CertError` with its traceback.
         start_method: how the background process starts: "fork" (the default where the
             platform has it: the worker inherits the scene, its pose maps and the system as
             they are) or "spawn"/"forkserver" (the job is pickled: built-in environments are
             rebuilt in the worker; your own need picklable pose maps and step function).
+        worker_nice: how much lower the worker's scheduling priority is (`os.nice`): on a
+            machine whose cores are all busy, training keeps its share and the worker's runs
+            take longer (and more due runs are skipped); 0 gives it training's priority.
 
     Example:
         >>> cb = CertCallback("pendulum", 25, {"theta": (0.70, 0.79), "theta_dot": (0, 0)},
@@ -124,6 +127,7 @@ class CertCallback(BaseCallback):
         background: bool = False,
         raise_errors: bool = False,
         start_method: str | None = None,
+        worker_nice: int = WORKER_NICE,
     ):
         super().__init__(verbose)
         if isinstance(every, bool) or not isinstance(every, int) or every < 1:
@@ -196,6 +200,11 @@ class CertCallback(BaseCallback):
             )
         self.figure, self.background, self.raise_errors = figure, background, raise_errors
         self.start_method = start_method
+        if isinstance(worker_nice, bool) or not isinstance(worker_nice, int) or worker_nice < 0:
+            raise ValueError(
+                f"CertCallback: worker_nice must be an integer >= 0, got {worker_nice!r}"
+            )
+        self.worker_nice = worker_nice
         self.results: list[dict] = []
         self.last_result = None  # the latest successful run's ReachResult
         self.skipped = 0
@@ -332,7 +341,7 @@ class CertCallback(BaseCallback):
                     "start_method='fork', or pose maps and a step function defined at module "
                     "level"
                 ) from None
-        self._worker = _Worker(job, self.start_method)
+        self._worker = _Worker(job, self.start_method, self.worker_nice)
 
     # ------------------------------------------------------------------ logging
     def _log(self, rec: dict, images: dict) -> None:
@@ -740,13 +749,13 @@ class _Worker:
     Messages are pickled by hand (`send_bytes`): through `Connection.send`, torch would move
     the actor's tensors into shared memory."""
 
-    def __init__(self, job: _Job, method: str):
+    def __init__(self, job: _Job, method: str, nice: int):
         ctx = mp.get_context(method)
         self._conn, child = ctx.Pipe()
         # a forked child inherits our end too and must close it, or it never sees us go
         ours = self._conn if method == "fork" else None
         self.process = ctx.Process(
-            target=_worker_main, args=(child, job, ours), name="certgym-cert", daemon=True
+            target=_worker_main, args=(child, job, nice, ours), name="certgym-cert", daemon=True
         )
         self.process.start()
         child.close()
@@ -805,7 +814,7 @@ def _shutdown(process, conn, state: dict, grace: float = 5.0) -> None:
     conn.close()
 
 
-def _worker_main(conn, job: _Job, ours=None) -> None:
+def _worker_main(conn, job: _Job, nice: int = 0, ours=None) -> None:
     """The worker's loop: verify each (timesteps, actor) it is sent and send the record back;
     stop on an empty message, or when the training process has gone."""
     if ours is not None:
@@ -813,7 +822,7 @@ def _worker_main(conn, job: _Job, ours=None) -> None:
     # Ctrl-C reaches the whole process group; the training process decides when we stop
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     with contextlib.suppress(OSError):
-        os.nice(WORKER_NICE)
+        os.nice(nice)
     torch.set_num_threads(1)  # also keeps a forked OpenMP runtime out of parallel regions
     if "matplotlib.pyplot" in sys.modules:  # an interactive backend has no place here
         sys.modules["matplotlib.pyplot"].switch_backend("agg")

@@ -276,6 +276,8 @@ def test_cert_callback_bad_input():
         CertCallback("pendulum", 10, box, config={"n_samples": 10})
     with pytest.raises(TypeError, match="background must be True or False, got 'yes'"):
         CertCallback("pendulum", 10, box, background="yes")
+    with pytest.raises(ValueError, match="worker_nice must be an integer >= 0, got -1"):
+        CertCallback("pendulum", 10, box, worker_nice=-1)
     with pytest.raises(ValueError, match="start_method must be one of"):
         CertCallback("pendulum", 10, box, start_method="thread")
     with pytest.raises(ValueError, match="names a built-in environment; scene= and system="):

@@ -200,6 +200,8 @@ def test_an_interrupted_learn_leaves_the_worker_to_close(slow_reach):
         model.learn(total_timesteps=10_000, callback=[probe, cert])
     # SB3 skips _on_training_end: close() (or the interpreter's exit) stops the worker
     assert cert.in_flight == 64 and len(mp.active_children()) == 1
+    (pid,) = probe.pids  # it runs at a lower priority than training
+    assert os.getpriority(os.PRIO_PROCESS, pid) == min(os.getpriority(os.PRIO_PROCESS, 0) + 10, 19)
     cert.close()
     cert.close()  # idempotent
     assert mp.active_children() == [] and all(gone(p) for p in probe.pids)
