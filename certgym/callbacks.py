@@ -290,7 +290,7 @@ class CertCallback(BaseCallback):
             rec["skipped"] = self.skipped
             self._done(rec)
             return
-        if self._worker.in_flight is not None:
+        if self._worker is not None and self._worker.in_flight is not None:
             self.skipped += 1
             self._write(t, {"cert/skipped": self.skipped})
             if self.verbose >= 1:
@@ -300,9 +300,9 @@ class CertCallback(BaseCallback):
                     file=sys.stderr,
                 )
             return
-        if not self._worker.alive:  # it died (killed, out of memory): start another
-            self._start_worker()
         try:
+            if self._worker is None or not self._worker.alive:  # closed, or it died: another
+                self._start_worker()
             actor = _snapshot(self.model)
             self._worker.submit(t, actor, self.skipped)
         except Exception as err:
@@ -789,6 +789,8 @@ class _Worker:
                 RuntimeError(f"the background worker stopped (exit code {self.process.exitcode})"),
                 time.perf_counter() - self._t0,
             )
+        except Exception as err:  # noqa: BLE001 (a record that does not unpickle)
+            rec = _failure(self.in_flight, err, time.perf_counter() - self._t0)
         rec["timesteps"], rec["skipped"] = self.in_flight, self._skipped
         self.in_flight = None
         self._state["busy"] = False

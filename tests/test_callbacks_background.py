@@ -207,6 +207,22 @@ def test_an_interrupted_learn_leaves_the_worker_to_close(slow_reach):
     assert mp.active_children() == [] and all(gone(p) for p in probe.pids)
 
 
+def test_a_worker_closed_during_training_is_started_again(slow_reach):
+    env = make_env("pendulum", image_size=10)
+    model = tiny_ppo(env)
+    with_capture(model)
+    cert = CertCallback("pendulum", 10, BOX, horizon=1, every=128, background=True)
+
+    def close_early(probe):
+        if probe.num_timesteps == 140:
+            cert.close()  # the run of 128 steps is abandoned
+
+    probe = Probe(cert, action=close_early)
+    model.learn(total_timesteps=320, callback=[probe, cert])
+    assert [r["timesteps"] for r in cert.results] == [256] and not cert.results[0]["failed"]
+    assert len(probe.pids) == 2 and mp.active_children() == []
+
+
 def test_spawn_needs_a_picklable_scene():
     sprite = Canvas(2, 2).rect(0, 0, 1, 1, (0.0, 0.0, 1.0)).sprite()
     scene = Scene(

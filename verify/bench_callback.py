@@ -106,6 +106,7 @@ def one_run(variant: str, steps: int, horizon: int, seed: int, logdir: str) -> d
         callbacks.append(cert)
 
     # LOOP
+    load = os.getloadavg()[0]
     t0, c0 = time.perf_counter(), time.process_time()
     model.learn(total_timesteps=steps, callback=callbacks)
     t1, c1 = time.perf_counter(), time.process_time()
@@ -115,6 +116,7 @@ def one_run(variant: str, steps: int, horizon: int, seed: int, logdir: str) -> d
         "training_s": clock.end - t0,
         "learn_s": t1 - t0,
         "cpu_s": c1 - c0,
+        "load": load,
         "runs": 0,
         "skipped": 0,
         "failed": 0,
@@ -173,7 +175,9 @@ def main(argv=None) -> None:
         "properties, `ReachConfig(max_cells=16, split_depth=4, n_samples=200)`, the figure "
         "on). `training s`: wall time until the last PPO update; `learn() s`: until `learn()` "
         "returns, which with `background=True` includes waiting for the run in flight at the "
-        "end; `CPU s`: the training process's own CPU time (not the worker's); each `vs none` "
+        "end; `CPU s`: the training process's own CPU time (not the worker's), and `share` "
+        "that over `training s` (the fraction of a core training got: 1.0 on a quiet machine); "
+        "`load`: the 1-minute load average when the run started; each `vs none` "
         "against the same round's run without a callback. `runs`: verification runs logged "
         "(of 10 due); `run s`: their mean wall time (in the worker for background runs); "
         "`lag`: the most training steps between a snapshot and its result being logged.",
@@ -184,18 +188,19 @@ def main(argv=None) -> None:
         f"Machine: {machine_info()}; load average {load0[0]:.1f} at the start, "
         f"{load1[0]:.1f} at the end.",
         "",
-        "| round | callback | training s | vs none | learn() s | vs none | CPU s | vs none | "
-        "runs | skipped | escapes | run s | lag (steps) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| round | callback | load | training s | vs none | learn() s | vs none | CPU s | vs none "
+        "| share | runs | skipped | escapes | run s | lag (steps) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         rs = "" if r["run_s"] is None else f"{r['run_s']:.1f}"
         lag = "" if r["lag_steps"] is None else str(r["lag_steps"])
         lines.append(
-            f"| {r['round']} | {r['variant']} | {r['training_s']:.1f} | "
+            f"| {r['round']} | {r['variant']} | {r['load']:.1f} | {r['training_s']:.1f} | "
             f"{100 * rel(r, 'training_s'):+.1f}% | {r['learn_s']:.1f} | "
             f"{100 * rel(r, 'learn_s'):+.1f}% | {r['cpu_s']:.1f} | {100 * rel(r, 'cpu_s'):+.1f}% | "
-            f"{r['runs']} | {r['skipped']} | {r['escapes']} | {rs} | {lag} |"
+            f"{r['cpu_s'] / r['training_s']:.2f} | {r['runs']} | {r['skipped']} | "
+            f"{r['escapes']} | {rs} | {lag} |"
         )
     lines += ["", "Goal (background at most 10% slower than no callback), mean over rounds:"]
     for variant in VARIANTS:
@@ -208,6 +213,16 @@ def main(argv=None) -> None:
                 f"- {variant}: {verdict} ({100 * le:+.1f}% in learn() time, {100 * tr:+.1f}% "
                 "in training time)."
             )
+    lines += [
+        "",
+        "Where `share` is well below 1 the cores were busy with other work, and the worker "
+        "competes with training for what this session gets (Linux's autogroup scheduling "
+        "divides the CPU between sessions, then between a session's processes by their nice "
+        "values): at the default `worker_nice=10` training keeps its share and the worker's "
+        "runs take longer, so more due runs are skipped; at `worker_nice=0` every run "
+        "completes and training waits for the CPU. With a free core for the worker, both "
+        "should cost training nothing but the snapshots and the logging.",
+    ]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "callback_overhead.md").write_text("\n".join(lines) + "\n")
