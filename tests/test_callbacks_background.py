@@ -19,7 +19,7 @@ import pytest
 from stable_baselines3.common.callbacks import BaseCallback
 from test_callbacks import BOX, tiny_ppo, with_capture
 
-import certgym.callbacks as callbacks
+import certgym.callbacks.run as cert_run
 from certgym import Canvas, Entity, Pose, Scene
 from certgym.callbacks import CertCallback, CertError
 from certgym.dynamics import get_system
@@ -65,13 +65,13 @@ class Probe(BaseCallback):
 @pytest.fixture
 def slow_reach(monkeypatch):
     """reach as it is, after a second's sleep: a forked worker inherits the patch."""
-    real = callbacks.reach
+    real = cert_run.reach
 
     def slow(*args, **kwargs):
         time.sleep(1.0)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(callbacks, "reach", slow)
+    monkeypatch.setattr(cert_run, "reach", slow)
 
 
 def test_training_goes_on_while_a_run_is_in_flight(slow_reach):
@@ -102,13 +102,13 @@ def test_training_goes_on_while_a_run_is_in_flight(slow_reach):
 
 
 def test_a_due_run_while_one_is_in_flight_is_skipped_and_counted(monkeypatch):
-    real = callbacks.reach
+    real = cert_run.reach
 
     def slow(*args, **kwargs):
         time.sleep(4.0)  # longer than the 3 x 64 steps to the next due runs
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(callbacks, "reach", slow)
+    monkeypatch.setattr(cert_run, "reach", slow)
     env = make_env("pendulum", image_size=10)
     model = tiny_ppo(env)
     cap = with_capture(model)
@@ -122,7 +122,7 @@ def test_a_due_run_while_one_is_in_flight_is_skipped_and_counted(monkeypatch):
 
 
 def test_a_failing_background_run_is_contained(monkeypatch, capsys):
-    real = callbacks.reach
+    real = cert_run.reach
     calls = {"n": 0}
 
     def flaky(*args, **kwargs):
@@ -131,7 +131,7 @@ def test_a_failing_background_run_is_contained(monkeypatch, capsys):
             raise RuntimeError("injected failure in the worker")
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(callbacks, "reach", flaky)
+    monkeypatch.setattr(cert_run, "reach", flaky)
     env = make_env("pendulum", image_size=10)
     model = tiny_ppo(env)
     cap = with_capture(model)
@@ -154,7 +154,7 @@ def test_raise_errors_in_the_background_raises_and_stops_the_worker(monkeypatch)
     def broken(*args, **kwargs):
         raise RuntimeError("injected failure in the worker")
 
-    monkeypatch.setattr(callbacks, "reach", broken)
+    monkeypatch.setattr(cert_run, "reach", broken)
     env = make_env("pendulum", image_size=10)
     model = tiny_ppo(env)
     with_capture(model)
@@ -279,15 +279,15 @@ def test_ctrl_c_stops_the_worker(tmp_path):
             sys.path.insert(0, {str(Path(__file__).parent)!r})
             from stable_baselines3.common.callbacks import BaseCallback
             from test_callbacks import BOX, tiny_ppo, with_capture
-            import certgym.callbacks as callbacks
+            import certgym.callbacks.run as cert_run
             from certgym.callbacks import CertCallback
             from certgym.envs import make_env
 
-            real = callbacks.reach
+            real = cert_run.reach
             def slow(*args, **kwargs):
                 time.sleep(60)
                 return real(*args, **kwargs)
-            callbacks.reach = slow
+            cert_run.reach = slow
             model = tiny_ppo(make_env("pendulum", image_size=10))
             with_capture(model)
             cert = CertCallback("pendulum", 10, BOX, horizon=1, every=64, background=True)

@@ -1,11 +1,4 @@
-"""Stable-Baselines3 callbacks for certgym training runs.
-
-Holds `CertCallback`, which verifies the policy being trained at regular intervals (the whole
-pipeline: observation bounds, CROWN, the dynamics over T steps, the sampled soundness check),
-for a built-in environment or for any scene with its `System` and wrapper, in the training
-process or in a background process, and logs `cert/...` metrics and the reachable-set figure;
-`CertError`, raised with `raise_errors=True` for a failure in a background run; and
-`ProgressCallback`, which prints training progress.
+"""`CertCallback`: verification during training, logged as `cert/...`; and `CertError`.
 
 Where results are logged: every verification run is written as one record at the
 `num_timesteps` its policy was taken at (its snapshot), straight to the output formats of the
@@ -21,32 +14,22 @@ import contextlib
 import dataclasses
 import math
 import multiprocessing as mp
-import os
 import pickle
-import signal
 import sys
-import time
-import traceback
 import warnings
-import weakref
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import torch
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import DISABLED, Image, KVWriter, TensorBoardOutputFormat
 
-from certgym.reach import ReachConfig, reach
+from certgym.callbacks.run import Job, builtin_parts, certify, failure, one_line, snapshot
+from certgym.callbacks.worker import WORKER_NICE, Worker
+from certgym.reach import ReachConfig
 from certgym.scene.builtin import STATE_NAMES, canonical_name
 from certgym.scene.scene import NUISANCE, Scene, check_size
 
-# the timers of `ReachResult.timings_s` logged as cert/seconds/<stage>
-STAGES = ("observation", "policy", "dynamics", "sampling")
 VERDICTS = {"verified": 1, "unknown": 0, "violated": -1}
-# how much lower the background worker's scheduling priority is by default (os.nice): on a
-# busy machine training keeps the CPU it needs and verification takes what is left
-WORKER_NICE = 10
 _NOT_TEXT = ("stdout", "log")  # per-step series and error strings: not in the printed table
 _IMAGE = ("stdout", "log", "json", "csv")  # images go to TensorBoard only
 
@@ -209,16 +192,16 @@ class CertCallback(BaseCallback):
         self.last_result = None  # the latest successful run's ReachResult
         self.skipped = 0
         self._next = every
-        self._job: _Job | None = None
-        self._worker: _Worker | None = None
+        self._job: Job | None = None
+        self._worker: Worker | None = None
 
     # ------------------------------------------------------------------ the SB3 template
     def _init_callback(self) -> None:
         if self.env_name is not None:  # built once per learn(): scene, System and a private env
-            parts = _builtin_parts(self.env_name, self.image_size, self.nuisance)
+            parts = builtin_parts(self.env_name, self.image_size, self.nuisance)
             self.scene, self.system, self.env = parts["scene"], parts["system"], parts["env"]
         action = _check_model(self.model, self.system, self.env)
-        self._job = _Job(
+        self._job = Job(
             scene=self.scene,
             system=self.system,
             env=self.env,
@@ -286,7 +269,7 @@ class CertCallback(BaseCallback):
     def _due(self) -> None:
         t = self.num_timesteps
         if not self.background:
-            rec = _verify(self._job, self.model, t, raise_errors=self.raise_errors)
+            rec = certify(self._job, self.model, t, raise_errors=self.raise_errors)
             rec["skipped"] = self.skipped
             self._done(rec)
             return
@@ -303,12 +286,12 @@ class CertCallback(BaseCallback):
         try:
             if self._worker is None or not self._worker.alive:  # closed, or it died: another
                 self._start_worker()
-            actor = _snapshot(self.model)
+            actor = snapshot(self.model)
             self._worker.submit(t, actor, self.skipped)
         except Exception as err:
             if self.raise_errors:
                 raise
-            rec = _failure(t, err, 0.0)
+            rec = failure(t, err, 0.0)
             rec["skipped"] = self.skipped
             self._done(rec)
 
@@ -337,11 +320,11 @@ class CertCallback(BaseCallback):
             except Exception as err:
                 raise TypeError(
                     f"CertCallback: start_method={self.start_method!r} pickles the scene, "
-                    f"system and env, and these cannot be pickled ({_one_line(err)}); use "
+                    f"system and env, and these cannot be pickled ({one_line(err)}); use "
                     "start_method='fork', or pose maps and a step function defined at module "
                     "level"
                 ) from None
-        self._worker = _Worker(job, self.start_method, self.worker_nice)
+        self._worker = Worker(job, self.start_method, self.worker_nice)
 
     # ------------------------------------------------------------------ logging
     def _log(self, rec: dict, images: dict) -> None:
@@ -414,7 +397,7 @@ class CertCallback(BaseCallback):
                 except Exception as err:  # noqa: BLE001 (a log output must not stop training)
                     warnings.warn(
                         f"CertCallback: {type(fmt).__name__} could not write the cert/ record: "
-                        f"{_one_line(err)}",
+                        f"{one_line(err)}",
                         stacklevel=2,
                     )
 
@@ -439,43 +422,6 @@ class CertCallback(BaseCallback):
             if isinstance(fmt, TensorBoardOutputFormat) and not getattr(fmt, "_is_closed", 0):
                 with contextlib.suppress(Exception):
                     fmt.writer.add_custom_scalars(layout)
-
-
-class ProgressCallback(BaseCallback):
-    """Print `steps/total  rate  mean return` every `every` environment steps.
-
-    Args:
-        total: total timesteps of the run (for the percentage).
-        every: print interval in environment steps.
-    """
-
-    def __init__(self, total: int, every: int = 10_000, verbose: int = 1):
-        super().__init__(verbose)
-        if every < 1:
-            raise ValueError(f"ProgressCallback: every must be positive, got {every}")
-        self.total, self.every = total, every
-        self._next = every
-        self._t0 = 0.0
-
-    def _init_callback(self) -> None:
-        self._t0 = time.perf_counter()
-        self._next = self.every
-
-    def _on_step(self) -> bool:
-        if self.num_timesteps >= self._next or self.num_timesteps >= self.total:
-            self._next += self.every
-            if self.verbose >= 1:
-                rate = self.num_timesteps / max(time.perf_counter() - self._t0, 1e-9)
-                buf = self.model.ep_info_buffer
-                ret = f"{np.mean([e['r'] for e in buf]):8.1f}" if buf else "     n/a"
-                pct = 100.0 * self.num_timesteps / max(self.total, 1)
-                print(
-                    f"  {self.num_timesteps:>9d}/{self.total} ({pct:5.1f}%)  {rate:7.0f} steps/s  "
-                    f"mean return {ret}",
-                    file=sys.stderr,
-                    flush=True,
-                )
-        return True
 
 
 # ---------------------------------------------------------------------------- checks
@@ -608,252 +554,3 @@ def _check_model(model, system, env) -> str:
             f"{env.scene.size} px); was it made for another image size?"
         )
     return action
-
-
-# ---------------------------------------------------------------------------- one run
-@dataclass
-class _Job:
-    """What a verification run needs besides the policy. A forked worker inherits it as it is
-    (pose maps and step functions are often lambdas); under spawn it is pickled, and a built-in
-    environment (`builtin`: name, size, nuisance) is rebuilt in the worker."""
-
-    scene: Any
-    system: Any
-    env: Any
-    horizon: int
-    initial_box: dict
-    config: ReachConfig
-    properties: dict | None
-    action: str
-    figure: bool
-    builtin: tuple | None = None
-
-    def portable(self) -> _Job:
-        if self.builtin is None:
-            return self
-        return dataclasses.replace(self, scene=None, system=None, env=None)
-
-    def built(self) -> _Job:
-        if self.scene is not None:
-            return self
-        return dataclasses.replace(self, **_builtin_parts(*self.builtin))
-
-
-def _builtin_parts(name: str, size: int, nuisance) -> dict:
-    from certgym.dynamics import get_system
-    from certgym.envs import make_env
-
-    env = make_env(name, image_size=size, nuisance=nuisance)
-    return {"scene": env.scene, "system": get_system(name), "env": env}
-
-
-def _one_line(err: BaseException) -> str:
-    text = str(err).strip().splitlines()
-    line = f"{type(err).__name__}: {text[0]}" if text else type(err).__name__
-    return line if len(line) <= 300 else line[:297] + "..."
-
-
-def _failure(timesteps: int, err: BaseException, seconds: float) -> dict:
-    return {
-        "timesteps": timesteps,
-        "failed": True,
-        "error": _one_line(err),
-        "traceback": "".join(traceback.format_exception(type(err), err, err.__traceback__)),
-        "seconds": seconds,
-    }
-
-
-def _verify(job: _Job, policy, timesteps: int, raise_errors: bool = False) -> dict:
-    """One verification run of `policy` (the model, or the actor snapshot taken at
-    `timesteps`), as the record `CertCallback` keeps and logs. A failure is a record too,
-    unless `raise_errors`. Runs in the training process or in the worker."""
-    t0 = time.perf_counter()
-    try:
-        r = reach(
-            policy,
-            job.scene,
-            job.horizon,
-            job.initial_box,
-            config=job.config,
-            properties=job.properties,
-            action=job.action,
-            system=job.system,
-            env=job.env,
-        )
-    except Exception as err:
-        if raise_errors:
-            raise
-        return _failure(timesteps, err, time.perf_counter() - t0)
-    names = r.state_names
-    rec = {
-        "timesteps": timesteps,
-        "failed": False,
-        "error": None,
-        "escapes": r.escapes,
-        "seconds": time.perf_counter() - t0,
-        "seconds_by_stage": {s: float(r.timings_s[s]) for s in STAGES if s in r.timings_s},
-        "horizon": r.horizon,
-        "horizon_done": r.horizon_done,
-        "stopped": r.stopped,
-        "cells": r.cells_per_step[-1] if r.cells_per_step else None,
-        "slackness_upper": r.slackness_upper[-1],
-        "slackness_lower": r.slackness_lower[-1],
-        "slackness_upper_per_step": list(r.slackness_upper),
-        "slackness_lower_per_step": list(r.slackness_lower),
-        "width": {n: float(r.boxes[-1, k, 1] - r.boxes[-1, k, 0]) for k, n in enumerate(names)},
-        "width_ratio": dict(zip(names, r.width_ratio[-1], strict=True)),
-        "final_box": r.boxes[-1].tolist(),
-        "properties": r.properties,
-        "undecided": float(np.mean(r.possible_actions)) if r.possible_actions else None,
-        "result": r,
-    }
-    if job.figure:
-        try:
-            rec["images"] = {"cert/reach": _reach_image(r, timesteps)}
-        except Exception as err:  # noqa: BLE001 (the bounds stand without their picture)
-            rec["figure_error"] = _one_line(err)
-    return rec
-
-
-def _reach_image(r, timesteps: int) -> np.ndarray:
-    """The reachable-set figure as an (H, W, 3) uint8 image (drawn where the run ran)."""
-    import matplotlib.pyplot as plt
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-
-    from certgym.plotting import reach_figure
-
-    title = f"{r.env} at {timesteps} steps"
-    if r.horizon_done < r.horizon:  # the figure draws `horizon` steps: the completed ones
-        title += f" (time budget: {r.horizon_done} of {r.horizon} steps)"
-        r = dataclasses.replace(r, horizon=r.horizon_done)
-    fig = reach_figure(r, title=title)
-    try:
-        canvas = FigureCanvasAgg(fig)
-        canvas.draw()
-        return np.asarray(canvas.buffer_rgba())[..., :3].copy()
-    finally:
-        plt.close(fig)
-
-
-def _snapshot(model) -> torch.nn.Module:
-    """The deployed actor (`extract_actor`: copies of the weights), on the CPU."""
-    from certgym.policy import extract_actor
-
-    return extract_actor(model).cpu().eval()
-
-
-# ---------------------------------------------------------------------------- the worker
-class _Worker:
-    """The background verification process and its pipe; one run in flight at most.
-
-    Messages are pickled by hand (`send_bytes`): through `Connection.send`, torch would move
-    the actor's tensors into shared memory."""
-
-    def __init__(self, job: _Job, method: str, nice: int):
-        ctx = mp.get_context(method)
-        self._conn, child = ctx.Pipe()
-        # a forked child inherits our end too and must close it, or it never sees us go
-        ours = self._conn if method == "fork" else None
-        self.process = ctx.Process(
-            target=_worker_main, args=(child, job, nice, ours), name="certgym-cert", daemon=True
-        )
-        self.process.start()
-        child.close()
-        self.in_flight: int | None = None
-        self._skipped, self._t0 = 0, 0.0
-        self._state = {"busy": False}
-        self._stop = weakref.finalize(self, _shutdown, self.process, self._conn, self._state)
-
-    @property
-    def alive(self) -> bool:
-        return self.process.is_alive()
-
-    def submit(self, timesteps: int, actor, skipped: int) -> None:
-        self._conn.send_bytes(pickle.dumps((timesteps, actor), pickle.HIGHEST_PROTOCOL))
-        self.in_flight, self._skipped, self._t0 = timesteps, skipped, time.perf_counter()
-        self._state["busy"] = True
-
-    def poll(self, timeout: float | None = 0.0) -> dict | None:
-        """The record of the run in flight if it is back (waiting up to `timeout` seconds;
-        None: as long as it takes), else None."""
-        if self.in_flight is None:
-            return None
-        try:
-            if not self._conn.poll(timeout):
-                return None
-            rec = pickle.loads(self._conn.recv_bytes())
-        except (EOFError, OSError):
-            self.process.join(1.0)
-            rec = _failure(
-                self.in_flight,
-                RuntimeError(f"the background worker stopped (exit code {self.process.exitcode})"),
-                time.perf_counter() - self._t0,
-            )
-        except Exception as err:  # noqa: BLE001 (a record that does not unpickle)
-            rec = _failure(self.in_flight, err, time.perf_counter() - self._t0)
-        rec["timesteps"], rec["skipped"] = self.in_flight, self._skipped
-        self.in_flight = None
-        self._state["busy"] = False
-        return rec
-
-    def close(self) -> None:
-        self._stop()
-
-
-def _shutdown(process, conn, state: dict, grace: float = 5.0) -> None:
-    """Stop a worker: an idle one is asked to (an empty message) and joined; a busy one, or
-    one that does not stop, is terminated."""
-    if not state["busy"]:
-        with contextlib.suppress(OSError, ValueError):
-            conn.send_bytes(b"")
-        process.join(grace)
-    if process.is_alive():
-        process.terminate()
-        process.join(grace)
-    if process.is_alive():
-        process.kill()
-        process.join()
-    conn.close()
-
-
-def _worker_main(conn, job: _Job, nice: int = 0, ours=None) -> None:
-    """The worker's loop: verify each (timesteps, actor) it is sent and send the record back;
-    stop on an empty message, or when the training process has gone."""
-    if ours is not None:
-        ours.close()
-    # Ctrl-C reaches the whole process group; the training process decides when we stop
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    with contextlib.suppress(OSError):
-        os.nice(nice)
-    torch.set_num_threads(1)  # also keeps a forked OpenMP runtime out of parallel regions
-    if "matplotlib.pyplot" in sys.modules:  # an interactive backend has no place here
-        sys.modules["matplotlib.pyplot"].switch_backend("agg")
-    broken = None
-    try:
-        job = job.built()
-    except Exception as err:  # noqa: BLE001 (reported with every request)
-        broken = err
-    while True:
-        try:
-            msg = conn.recv_bytes()
-        except (EOFError, OSError):
-            return
-        if not msg:
-            return
-        timesteps = -1
-        try:
-            timesteps, actor = pickle.loads(msg)
-            if broken is not None:
-                raise broken
-        except Exception as err:  # noqa: BLE001
-            rec = _failure(timesteps, err, 0.0)
-        else:
-            rec = _verify(job, actor, timesteps)
-        try:
-            blob = pickle.dumps(rec, pickle.HIGHEST_PROTOCOL)
-        except Exception as err:  # noqa: BLE001
-            blob = pickle.dumps(_failure(timesteps, err, rec["seconds"]))
-        try:
-            conn.send_bytes(blob)
-        except (OSError, ValueError):
-            return
