@@ -32,6 +32,19 @@ pytestmark = pytest.mark.skipif(
 )
 
 
+
+@pytest.fixture(autouse=True)
+def _no_children_of_other_tests():
+    """Processes other tests left (joblib's reusable loky workers live on for minutes) are not
+    this callback's: stop them, so `active_children()` shows the callback's alone."""
+    try:
+        from joblib.externals.loky import get_reusable_executor
+    except ImportError:
+        pass
+    else:
+        get_reusable_executor().shutdown(wait=True)
+    yield
+
 def gone(pid: int) -> bool:
     """The process has exited (and been reaped, or is a zombie)."""
     try:
