@@ -811,31 +811,32 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         raise AppError(str(err)) from err
     callbacks = [ProgressCallback(total, every=max(total // 20, 1))]
     if cert_every:
-        from certgym.reach import ReachConfig
 
         # a built-in env by name; a user's as its (scene, system, env)
-        target = spec.name if spec.builtin else first
+        where = (
+            dict(env=spec.name, image_size=size)
+            if spec.builtin
+            else dict(env=first.env, scene=first.scene, system=first.system)
+        )
+        cert_cfg = reach_config(
+            cert, "train.cert", n_samples=cert_samples, progress=False
+        )
         try:
             callbacks.append(
                 CertCallback(
-                    target,
-                    size,
-                    cert_box,
+                    **where,
+                    initial_box=cert_box,
                     horizon=cert_horizon,
                     every=cert_every,
-                    config=ReachConfig(n_samples=cert_samples, progress=False),
+                    config=cert_cfg,
                     properties=cert_props,
-                    nuisance=spec.nuisance,
+                    nuisance=spec.nuisance if spec.builtin else None,
+                    budget_s=cert.get("budget_s"),
+                    background=bool(cert.get("background", False)),
                     verbose=1,
                 )
             )
         except (ValueError, TypeError) as err:
-            if not spec.builtin:
-                raise AppError(
-                    "train.cert.every: CertCallback did not take this env's (scene, system, env) "
-                    f"({type(err).__name__}: {err}); verify it after training with "
-                    "verify/verify.py, or set train.cert.every=0"
-                ) from err
             raise AppError(f"train.cert: {err}") from err
     run_dir.mkdir(parents=True, exist_ok=True)
     model = PPO(

@@ -376,10 +376,14 @@ def test_train_app_takes_a_users_env_through_its_factory(tmp_path):
             "env.ppo.n_epochs=1",
             "env.max_episode_steps=20",
             f"train.out={tmp_path / 'rail.zip'}",
+            "train.cert.every=32",  # CertCallback on the user's (scene, system, env)
+            "train.cert.horizon=2",
+            "train.cert.n_samples=50",
         ],
     )
     report = train(cfg, tmp_path / "run")
     assert report["env"] == "custom" and report["eval_episodes"] == 1
+    assert report["cert"] and all(r["escapes"] == 0 for r in report["cert"])
     model = PPO.load(tmp_path / "rail.zip", device="cpu")
     assert model.observation_space.shape == (3 * 10 * 10 + 1,)
 

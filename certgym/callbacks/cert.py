@@ -157,8 +157,8 @@ class CertCallback(BaseCallback):
         self.nuisance = nuisance
 
         # THE RUN
-        if config is None:
-            config = ReachConfig(n_samples=200, progress=False)
+        if config is None:  # light enough to run during training (conf/verify/split.yaml)
+            config = ReachConfig(max_cells=16, split_depth=3, n_samples=200, progress=False)
         if not isinstance(config, ReachConfig):
             raise TypeError(
                 f"CertCallback: config must be a ReachConfig, got {type(config).__name__}"

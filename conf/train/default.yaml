@@ -13,3 +13,10 @@ cert:
   every: 0
   horizon: 5
   n_samples: 200
+  # the verifier's settings for these runs (certgym.reach.ReachConfig keys, as in verify.*):
+  # light enough to run during training
+  mode: symbolic
+  max_cells: 16
+  split_depth: 3
+  budget_s: null       # stop a run at the first step boundary after this many seconds
+  background: false    # run in a worker process on a snapshot of the actor; training goes on

@@ -10,3 +10,8 @@ cert:
   every: 0
   horizon: 5
   n_samples: 200
+  mode: symbolic
+  max_cells: 8
+  split_depth: 2
+  budget_s: null
+  background: false
