@@ -723,6 +723,9 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     size = spec.image_size
     ppo = _plain(cfg.env.ppo)
     n_envs = int(ppo.pop("n_envs"))
+    # rewards scaled by a running estimate of the return's spread (SB3's VecNormalize on the
+    # rewards only): training's business, the actor (and so what is verified) is unchanged
+    norm_reward = bool(ppo.pop("norm_reward", False))
     total = _int(cfg.train.total_timesteps, "train.total_timesteps")
     cert = cfg.train.get("cert")
     cert_every = _int(cert.every, "train.cert.every", 0) if cert else 0
@@ -802,6 +805,10 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
             return make
 
         venv = BatchedVecEnv([factory(i) for i in range(n_envs)])
+    if norm_reward:
+        from stable_baselines3.common.vec_env import VecNormalize
+
+        venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=ppo.get("gamma", 0.99))
     ppo["batch_size"] = min(int(ppo.get("batch_size", 64)), n_envs * int(ppo.get("n_steps", 2048)))
     try:
         center = centering(first.env, None if pixel_scale is None else float(pixel_scale))

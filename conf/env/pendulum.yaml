@@ -29,6 +29,7 @@ ppo:
   clip_range: 0.2
   use_sde: true
   sde_sample_freq: 4
+  norm_reward: true  # rewards only (VecNormalize): the actor, and so the verified policy, is unchanged
 total_timesteps: 300000
 # The actor's activation for this env (null: the policy preset's).
 activation: null
