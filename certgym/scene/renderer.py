@@ -85,9 +85,10 @@ class Renderer:
         True
     """
 
-    # Above this many window pixels (images x rows x columns) an entity is drawn image by
-    # image (slices of the output); below it, for all images in one set of array operations.
-    batch_points = 4096
+    # Up to this many window pixels (images x rows x columns) an entity is drawn for many
+    # images in one set of array operations (a larger batch in groups of that size); an image
+    # whose window alone is larger is drawn on its own (a slice of the output).
+    batch_points = 1 << 16
 
     def __init__(self, scene: Scene, dtype: torch.dtype = torch.float32, scale: int = 1):
         if not isinstance(scene, Scene):
@@ -132,10 +133,11 @@ class Renderer:
         self._base = base.astype(self.dtype)
 
     # ------------------------------------------------------------------ per entity
-    def _coefficients(self, i: int, vals: dict, B: int) -> list[list[float]]:
+    def _coefficients(self, i: int, vals: dict, B: int):
         """Entity i's pose per batch element: [tx, ty, cos(-angle), sin(-angle), 1 / scale,
         scale], from the same float64 operations as `render` (`inverse_map` rotates by
-        -angle with `ops.cos`/`ops.sin`, i.e. torch)."""
+        -angle with `ops.cos`/`ops.sin`, i.e. torch): a list of one list for B = 1, else a
+        (B, 6) array."""
         scene, e = self.scene, self.scene.entities[i]
         pose = scene.world_pose(i, vals)
         tx = _field(pose.tx, B, e.name, "tx")
@@ -157,7 +159,9 @@ class Renderer:
         rows = np.empty((B, 6))
         rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3] = tx, ty, c, s
         rows[:, 4], rows[:, 5] = 1.0 / scale, scale
-        return rows.tolist()
+        # one pose as Python floats (the single-image path's scalar arithmetic is fastest on
+        # them); a batch as an array
+        return rows.tolist() if B == 1 else rows
 
     def _rectangle(self, i: int, coef: list[float]):
         """(i0, i1, j0, j1), inclusive output rows and columns whose pixel centres may see
@@ -189,6 +193,33 @@ class Renderer:
         if i1 < i0 or j1 < j0:
             return None
         return i0, i1, j0, j1
+
+    def _rectangles(self, i: int, coefs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`_rectangle` for a batch of poses (B, 6), in array operations (the same float64
+        operations elementwise, so the same rectangles): (B, 4) int rows (i0, i1, j0, j1) and
+        (B,) whether each is there."""
+        tx, ty, c, s, sc = coefs[:, 0], coefs[:, 1], coefs[:, 2], coefs[:, 3], coefs[:, 5]
+        xs = np.stack([ax * c - ay * s for ax, ay in self._geometry[i][2]], 1)  # (B, 4)
+        ys = np.stack([ay * c + ax * s for ax, ay in self._geometry[i][2]], 1)
+        pos = sc >= 0
+        lo_x = np.where(pos, xs.min(1), xs.max(1))
+        hi_x = np.where(pos, xs.max(1), xs.min(1))
+        lo_y = np.where(pos, ys.min(1), ys.max(1))
+        hi_y = np.where(pos, ys.max(1), ys.min(1))
+        k, n = self.scale, self.size
+        lo_y = ((ty + sc * lo_y) - _MARGIN) * k - 0.5
+        hi_y = ((ty + sc * hi_y) + _MARGIN) * k - 0.5
+        lo_x = ((tx + sc * lo_x) - _MARGIN) * k - 0.5
+        hi_x = ((tx + sc * hi_x) + _MARGIN) * k - 0.5
+        nan = np.isnan(lo_y) | np.isnan(hi_y) | np.isnan(lo_x) | np.isnan(hi_x)
+        with np.errstate(invalid="ignore"):
+            i0 = np.maximum(np.ceil(np.minimum(np.maximum(lo_y, -1.0), n)), 0)
+            i1 = np.minimum(np.floor(np.minimum(np.maximum(hi_y, -1.0), n)), n - 1)
+            j0 = np.maximum(np.ceil(np.minimum(np.maximum(lo_x, -1.0), n)), 0)
+            j1 = np.minimum(np.floor(np.minimum(np.maximum(hi_x, -1.0), n)), n - 1)
+        ok = ~nan & (i1 >= i0) & (j1 >= j0)
+        rect = np.where(ok[:, None], np.stack([i0, i1, j0, j1], 1), 0).astype(np.int64)
+        return rect, ok
 
     def _sample(self, i: int, coef: list[float], rect) -> np.ndarray:
         """Premultiplied RGBA samples (4, h, w) of entity i on the pixel rectangle."""
@@ -247,34 +278,50 @@ class Renderer:
         )
         return out[0].numpy().reshape(4, V, H, W).transpose(1, 0, 2, 3)
 
-    def _draw(self, i: int, coefs: list[list[float]], out: np.ndarray) -> None:
-        """Composite moving entity i onto every image of the batch `out`."""
-        rects = [self._rectangle(i, coef) for coef in coefs]
-        live = [b for b, r in enumerate(rects) if r is not None]
-        if len(live) > 1:
-            H = max(rects[b][1] - rects[b][0] for b in live) + 1
-            W = max(rects[b][3] - rects[b][2] for b in live) + 1
-            if len(live) * H * W <= self.batch_points:
-                # Every image gets an H x W window holding its rectangle (moved inward at the
-                # image's edge). Its extra pixels lie outside the entity's footprint, where the
-                # samples are exactly 0 and compositing changes nothing.
-                n = self.size
-                top = np.array([(min(rects[b][0], n - H), min(rects[b][2], n - W)) for b in live])
-                samples = self._sample_together(i, np.array([coefs[b] for b in live]), top, H, W)
-                flat, steps = _flat(out)
-                at = (
-                    (np.array(live) * steps[0])[:, None, None, None]
-                    + (np.arange(3) * steps[1])[None, :, None, None]
-                    + ((top[:, 0, None] + np.arange(H)) * steps[2])[:, None, :, None]
-                    + ((top[:, 1, None] + np.arange(W)) * steps[3])[:, None, None, :]
-                )
-                new = flat[at].astype(np.float64)
-                new *= 1.0 - samples[:, 3:4]
-                new += samples[:, :3]
-                flat[at] = new
-                return
-        for b in live:
-            _composite(out[b], rects[b], self._sample(i, coefs[b], rects[b]))
+    def _draw(self, i: int, coefs, out: np.ndarray) -> None:
+        """Composite moving entity i onto every image of the batch `out` (`coefs`: one pose
+        as a list, or a batch's as an array)."""
+        if isinstance(coefs, list):  # one image
+            rect = self._rectangle(i, coefs[0])
+            if rect is not None:
+                _composite(out[0], rect, self._sample(i, coefs[0], rect))
+            return
+        rect, ok = self._rectangles(i, coefs)
+        live = np.nonzero(ok)[0]
+        if not len(live):
+            return
+        r = rect[live]
+        H = int((r[:, 1] - r[:, 0]).max()) + 1
+        W = int((r[:, 3] - r[:, 2]).max()) + 1
+        # windows of many images at once, up to `batch_points` points per group (a big batch
+        # goes in several groups); an image whose window alone exceeds it, on its own
+        group = max(self.batch_points // (H * W), 1)
+        if group == 1:
+            for b, rb in zip(live.tolist(), r.tolist(), strict=True):
+                _composite(out[b], tuple(rb), self._sample(i, coefs[b].tolist(), tuple(rb)))
+            return
+        n = self.size
+        top = np.stack([np.minimum(r[:, 0], n - H), np.minimum(r[:, 2], n - W)], 1)
+        for s in range(0, len(live), group):
+            self._draw_together(i, live[s : s + group], coefs, top[s : s + group], out, H, W)
+
+    def _draw_together(self, i, live, coefs, top, out, H, W) -> None:
+        """Every image of `live` gets an H x W window (top-left pixels `top`) holding its
+        rectangle (moved inward at the image's edge). Its extra pixels lie outside the
+        entity's footprint, where the samples are exactly 0 and compositing changes
+        nothing."""
+        samples = self._sample_together(i, coefs[live], top, H, W)
+        flat, steps = _flat(out)
+        at = (
+            (live * steps[0])[:, None, None, None]
+            + (np.arange(3) * steps[1])[None, :, None, None]
+            + ((top[:, 0, None] + np.arange(H)) * steps[2])[:, None, :, None]
+            + ((top[:, 1, None] + np.arange(W)) * steps[3])[:, None, None, :]
+        )
+        new = flat[at].astype(np.float64)
+        new *= 1.0 - samples[:, 3:4]
+        new += samples[:, :3]
+        flat[at] = new
 
     # ------------------------------------------------------------------ images
     def render(self, states, nuisance=None, out: np.ndarray | None = None) -> np.ndarray:

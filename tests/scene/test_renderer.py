@@ -158,3 +158,30 @@ def test_renderer_bad_input_is_named():
         fast.render(np.zeros((2, 2)), out=np.zeros((2, 3, 10, 10)))
     with pytest.raises(ValueError, match=r"state must have 2 components"):
         fast.render(np.zeros((2, 3)))
+
+
+def test_batched_rectangles_equal_one_by_one():
+    """The rectangles of a batch, in array operations, are those of one pose at a time, at
+    ordinary, edge, off-image, scaled and NaN poses."""
+    import numpy as np
+
+    from certgym.scene import Renderer, make_scene
+
+    scene = make_scene("acrobot", 25)
+    r = Renderer(scene)
+    rng = np.random.default_rng(0)
+    for i in range(len(scene.entities)):
+        coefs = np.column_stack(
+            [
+                rng.uniform(-40, 60, 300),
+                rng.uniform(-40, 60, 300),
+                *(lambda a: (np.cos(a), np.sin(a)))(rng.uniform(-7, 7, 300)),
+                np.ones(300),
+                rng.choice([1.0, 2.5, -1.5], 300),
+            ]
+        )
+        coefs[:3, 0] = [np.nan, np.inf, -1e300]
+        coefs[:, 4] = 1.0 / coefs[:, 5]
+        rect, ok = r._rectangles(i, coefs)
+        batched = [tuple(x) if v else None for x, v in zip(rect.tolist(), ok.tolist())]
+        assert batched == [r._rectangle(i, list(c)) for c in coefs.tolist()]

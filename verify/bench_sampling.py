@@ -1,0 +1,128 @@
+"""The sampled soundness check's speed: this checkout against a base commit, in one run.
+
+    python verify/bench_sampling.py [--base 55cca63]      # writes results/sampling_speed.md
+
+The main command's sampled check (`python verify/verify.py env=cartpole`: the shipped CartPole
+25 px policy, 2000 trajectories, T = 10, from the paper's box) rolls the real closed loop: the
+wrapper's renderer, the SB3 policy and Gymnasium's step. This script times exactly that stage
+(`simulate`) with this checkout's code and with the base commit's (its tree extracted with `git
+archive` into a temporary folder), each in its own subprocess, alternating, best of `--repeat`.
+Both runs use the same samples, and the final states are compared (they must agree).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# runs inside a subprocess whose sys.path starts with one code tree
+WORKER = r"""
+import json, sys, time
+import numpy as np, torch
+torch.set_num_threads(int(sys.argv[2]))
+from stable_baselines3 import PPO
+from certgym.envs import make_env
+try:  # this checkout
+    from certgym.reach.check import simulate
+    from certgym.reach.step import Deployed as Pol
+    from certgym.dynamics import get_system
+except ImportError:  # the base commit: certgym/reach.py
+    from certgym.reach import simulate, _Policy as Pol
+    from certgym.dynamics import get_system
+model = PPO.load(sys.argv[1], device="cpu")
+env = make_env("cartpole", image_size=25)
+system = get_system("cartpole")
+rng = np.random.default_rng(0)
+lo = np.array([-0.1, 0.0, -0.05235987755982988, 0.0]); hi = -lo
+x0 = np.concatenate([lo + rng.random((2000, 4)) * (hi - lo)])
+pol = Pol(model, None)
+simulate(pol, system, env, x0[:50], 2, np.random.default_rng(1))  # warm-up
+t = time.perf_counter()
+out = simulate(pol, system, env, x0, 10, np.random.default_rng(1))
+dt = time.perf_counter() - t
+print(json.dumps({"seconds": dt, "final": out[-1].tolist()}))
+"""
+
+
+def run(tree: Path, policy: str, threads: int) -> dict:
+    env = {"PYTHONPATH": str(tree), "PATH": "/usr/bin:/bin", "OMP_NUM_THREADS": str(threads)}
+    out = subprocess.run(
+        [sys.executable, "-c", WORKER, policy, str(threads)],
+        cwd=tree,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=1800,
+    )
+    if out.returncode:
+        raise RuntimeError(out.stderr[-3000:])
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--base", default="55cca63")
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", default="results")
+    args = parser.parse_args(argv)
+    import numpy as np
+
+    from certgym.utils import machine_info
+
+    policy = str(ROOT / "results" / "policies" / "cartpole_25px.zip")
+    with tempfile.TemporaryDirectory() as tmp:
+        base = Path(tmp) / "base"
+        base.mkdir()
+        archive = subprocess.run(
+            ["git", "archive", args.base], cwd=ROOT, capture_output=True, check=True
+        ).stdout
+        subprocess.run(["tar", "-x", "-C", str(base)], input=archive, check=True)
+        times = {"base": [], "this": []}
+        finals = {}
+        for _ in range(args.repeat):
+            for side, tree in (("base", base), ("this", ROOT)):
+                r = run(tree, policy, args.threads)
+                times[side].append(r["seconds"])
+                finals[side] = np.asarray(r["final"])
+    same = float(np.abs(finals["base"] - finals["this"]).max())
+    tb, tt = min(times["base"]), min(times["this"])
+    lines = [
+        "# The sampled soundness check: seconds",
+        "",
+        "The main command's sampled check (CartPole 25 px, the shipped policy, 2000 trajectories,",
+        "T = 10: the wrapper's renderer, SB3's predict, Gymnasium's step), timed with the base",
+        f"commit's code and this checkout's, alternating in one run, best of {args.repeat}, "
+        f"{args.threads} torch thread(s).",
+        "",
+        f"Machine: {machine_info()}",
+        "",
+        "| code | seconds (best) | all runs |",
+        "|---|---|---|",
+        f"| base commit {args.base} | {tb:.3f} | {', '.join(f'{t:.3f}' for t in times['base'])} |",
+        f"| this checkout | {tt:.3f} | {', '.join(f'{t:.3f}' for t in times['this'])} |",
+        "",
+        f"Speed-up: {tb / tt:.1f}x (goal: at least 5x). The final states of both agree to "
+        f"{same:.1e}.",
+        "",
+        "Where the time went: the base rendered each batch with `certgym.scene.render` and "
+        "stepped Gymnasium one state at a time; this checkout renders with the compiled "
+        "`Renderer` and steps CartPole through Gymnasium's own vectorised `CartPoleVectorEnv` "
+        "(`System.step_batch`).",
+        "",
+        f"Reproduce: `python verify/bench_sampling.py --base {args.base}`.",
+    ]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "sampling_speed.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
