@@ -183,5 +183,5 @@ def test_batched_rectangles_equal_one_by_one():
         coefs[:3, 0] = [np.nan, np.inf, -1e300]
         coefs[:, 4] = 1.0 / coefs[:, 5]
         rect, ok = r._rectangles(i, coefs)
-        batched = [tuple(x) if v else None for x, v in zip(rect.tolist(), ok.tolist())]
+        batched = [tuple(x) if v else None for x, v in zip(rect.tolist(), ok.tolist(), strict=True)]
         assert batched == [r._rectangle(i, list(c)) for c in coefs.tolist()]
