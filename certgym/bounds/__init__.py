@@ -15,6 +15,7 @@ from certgym.bounds.relax import (
     get_relaxation,
     register_relaxation,
 )
+from certgym.bounds.rounding import split_edges, widen
 from certgym.bounds.sparse import ObservationBounds
 
 __all__ = [
@@ -30,4 +31,6 @@ __all__ = [
     "get_relaxation",
     "ops",
     "register_relaxation",
+    "split_edges",
+    "widen",
 ]

@@ -7,10 +7,16 @@ against. Arithmetic is inclusion-isotone: a narrower input never gives a wider o
 
 from __future__ import annotations
 
+import numbers
+
+import numpy as np
 import torch
 from torch import Tensor
 
 from certgym.bounds.relax import Relaxation, get_relaxation
+from certgym.bounds.rounding import down, up
+
+_CONSTANTS = (Tensor, numbers.Real, np.ndarray, np.generic)
 
 
 def _tensor(v, like: Tensor) -> Tensor:
@@ -67,16 +73,22 @@ class Interval:
 
     def __add__(self, other) -> Interval:
         if isinstance(other, Interval):
-            return Interval(self.lo + other.lo, self.hi + other.hi)
+            return Interval(down(self.lo + other.lo), up(self.hi + other.hi))
+        if not isinstance(other, _CONSTANTS):
+            return NotImplemented
         c = _tensor(other, self.lo)
-        return Interval(self.lo + c, self.hi + c)
+        return Interval(down(self.lo + c), up(self.hi + c))
 
     __radd__ = __add__
 
     def __sub__(self, other) -> Interval:
+        if not isinstance(other, (Interval,) + _CONSTANTS):
+            return NotImplemented
         return self + (-other)
 
     def __rsub__(self, other) -> Interval:
+        if not isinstance(other, _CONSTANTS):
+            return NotImplemented
         return (-self) + other
 
     def __mul__(self, other) -> Interval:
@@ -85,22 +97,29 @@ class Interval:
             c, d = self.hi * other.lo, self.hi * other.hi
             lo = torch.minimum(torch.minimum(a, b), torch.minimum(c, d))
             hi = torch.maximum(torch.maximum(a, b), torch.maximum(c, d))
-            return Interval(lo, hi)
+            return Interval(down(lo), up(hi))
+        if not isinstance(other, _CONSTANTS):
+            return NotImplemented
         c = _tensor(other, self.lo)
         a, b = self.lo * c, self.hi * c
-        return Interval(torch.minimum(a, b), torch.maximum(a, b))
+        return Interval(down(torch.minimum(a, b)), up(torch.maximum(a, b)))
 
     __rmul__ = __mul__
 
     def __truediv__(self, other) -> Interval:
         if isinstance(other, Interval):
             return self * other.apply(get_relaxation("reciprocal"))
+        if not isinstance(other, _CONSTANTS):
+            return NotImplemented
         c = _tensor(other, self.lo)
         if bool((c == 0).any()):
             raise ValueError("Interval: division by the constant 0")
-        return self * (1.0 / c)
+        a, b = self.lo / c, self.hi / c  # true quotients (not products with fl(1 / c))
+        return Interval(down(torch.minimum(a, b)), up(torch.maximum(a, b)))
 
     def __rtruediv__(self, other) -> Interval:
+        if not isinstance(other, _CONSTANTS):
+            return NotImplemented
         return self.apply(get_relaxation("reciprocal")) * other
 
     def __pow__(self, n) -> Interval:

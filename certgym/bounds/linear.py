@@ -13,15 +13,28 @@ by that constant (and likewise above), so the linear part is never dominated poi
 
 The leading dimension of every tensor is the batch of cells B; `lA` has shape `S + (d,)` with
 `S = (B, ...)`. All work is vectorised and follows the device of the box.
+
+Rounding (issue 10). The stored floats are a claim about exact reals: for every REAL z in the
+box, `lA @ z + lb <= v(z) <= uA @ z + ub` with the dot products taken exactly, and
+`lo <= v(z) <= hi`. Every operation keeps the claim although it computes its new A and b in
+float64: it lowers the lower offset (raises the upper) by a pad that covers `|error in A| .
+max|z| + |error in b|`. Each LinearBounds carries `mag`, an upper bound of
+`sum_j |A_j| max|z_j| + |b|` over both sides (computed with the concretisation, for free), so
+the pads are a few operations on tensors of shape S, never of shape S + (d,). The interval part
+is rounded with `nextafter` (one operation per result). Every pad below states its argument;
+the constants carry a factor of about 2 of slack for the rounding of the pads themselves.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor
 
 from certgym.bounds.interval import Interval
 from certgym.bounds.relax import Relaxation, get_relaxation, mccormick
+from certgym.bounds.rounding import EPS, TINY, down, gamma, up
 
 DTYPE = torch.float64
 
@@ -38,7 +51,7 @@ class Box:
         [[0.5, 1.0]]
     """
 
-    __slots__ = ("lo", "hi", "names", "centre", "radius", "_spread")
+    __slots__ = ("lo", "hi", "names", "centre", "radius", "floor", "_spread")
 
     def __init__(self, lo, hi, names: tuple[str, ...] | None = None, device=None):
         lo = torch.as_tensor(lo, dtype=DTYPE, device=device)
@@ -71,9 +84,14 @@ class Box:
         # box is concretised with them), so a caller changing its tensors must not reach lo/hi
         self.lo, self.hi, self.names = lo.clone(), hi.clone(), names
         lo, hi = self.lo, self.hi
-        self.centre = 0.5 * (lo + hi)
+        # 0.5 lo + 0.5 hi cannot overflow; both are exact halvings (up to underflow), so the
+        # centre and radius carry one rounding each, which `concrete`'s pad covers
+        self.centre = 0.5 * lo + 0.5 * hi
         self.radius = 0.5 * (hi - lo)
         self._spread = torch.stack([self.radius, self.centre.abs()], -1)  # (B, d, 2)
+        # The absolute floor of every offset pad, per cell: a coefficient that underflows
+        # (error up to 2^-1075) moves A z by up to 2^-1075 sum_j max|z_j|.
+        self.floor = TINY * (1.0 + (self.centre.abs() + self.radius).sum(1))
 
     @staticmethod
     def _name(names, j):
@@ -136,20 +154,33 @@ def _dot(A: Tensor, v: Tensor) -> Tensor:
     return torch.bmm(A.reshape(B, -1, d), v.view(B, d, 1)).view(A.shape[:-1])
 
 
-_EPS = 2.0**-52
+_EPS = EPS  # kept for importers
+
+
+def _concrete(A: Tensor, b: Tensor, box: Box) -> tuple[Tensor, Tensor, Tensor]:
+    """`concrete` and the magnitude `M = |A| @ (|centre| + radius) + |b|` (>= max |A z| + |b|
+    over the box, up to a relative (d + 3) UNIT)."""
+    c = _dot(A, box.centre) + b
+    B, d = box.centre.shape
+    # |A| @ radius (the half-range) and |A| @ |centre| in one product
+    sm = torch.bmm(A.abs().reshape(B, -1, d), box._spread)
+    s, m = sm[..., 0].view(c.shape), sm[..., 1].view(c.shape)
+    M = s + m + b.abs()
+    pad = (d + 4.0) * EPS * M + 1e-300
+    return c - s - pad, c + s + pad, M
 
 
 def concrete(A: Tensor, b: Tensor, box: Box) -> tuple[Tensor, Tensor]:
-    """min and max over the box of `A @ z + b` (A: (B, ..., d)), rounded outward: widened by
-    (d + 4) ulps of the magnitudes summed, which covers the float64 rounding of d-term dot
-    products (at most d/2 ulps of the summed magnitudes) and of the final sums."""
-    c = _dot(A, box.centre) + b
-    B, d = box.centre.shape
-    # |A| @ radius (the half-range) and |A| @ |centre| (for the rounding pad) in one product
-    sm = torch.bmm(A.abs().reshape(B, -1, d), box._spread)
-    s, m = sm[..., 0].view(c.shape), sm[..., 1].view(c.shape)
-    pad = (d + 4.0) * _EPS * (c.abs() + s + m + b.abs()) + 1e-300
-    return c - s - pad, c + s + pad
+    """min and max over the box of `A @ z + b` (A: (B, ..., d)), rounded outward.
+
+    The pad `(d + 4) EPS M + 1e-300` with `M = |A| @ (|centre| + radius) + |b|` covers, in
+    units of UNIT = EPS / 2: the (d + 1)-term dot product `A @ centre + b` and the d-term
+    `|A| @ radius` (gamma_{d+1} M, gamma_d M), the rounding of the box's centre and radius
+    (one UNIT of m and s each), and the two final subtractions (2 UNIT M); together
+    (2d + 5) UNIT M, below the pad's (2d + 8) UNIT M. 1e-300 covers underflowing products.
+    """
+    lo, hi, _ = _concrete(A, b, box)
+    return lo, hi
 
 
 def _at_centre(A: Tensor, b: Tensor, box: Box) -> Tensor:
@@ -178,7 +209,7 @@ class LinearBounds:
         True
     """
 
-    __slots__ = ("lA", "lb", "uA", "ub", "lo", "hi", "box")
+    __slots__ = ("lA", "lb", "uA", "ub", "lo", "hi", "box", "mag")
     __array_priority__ = 1000  # so `tensor * bounds` defers to LinearBounds.__rmul__
 
     def __init__(self, lA, lb, uA, ub, box: Box, lo=None, hi=None):
@@ -193,8 +224,18 @@ class LinearBounds:
             )
         self.lA, self.lb, self.uA, self.ub, self.box = lA, lb, uA, ub, box
         # both sides in one product (one call instead of two on this hot path)
-        mins, maxs = concrete(torch.stack([lA, uA], 1), torch.stack([lb, ub], 1), box)
+        mins, maxs, M = _concrete(torch.stack([lA, uA], 1), torch.stack([lb, ub], 1), box)
         cl, lmax, umin, cu = mins[:, 0], maxs[:, 0], mins[:, 1], maxs[:, 1]
+        # mag bounds |A z| + |b| on both sides; a side replaced by its constant below keeps a
+        # valid mag, since lo and hi lie within the concretised range of the linear sides
+        self.mag = torch.maximum(M[:, 0], M[:, 1])
+        total = float(self.mag.sum()) if self.mag.numel() else 0.0
+        if not math.isfinite(total) and not bool(torch.isfinite(self.mag).all()):
+            i = tuple((~torch.isfinite(self.mag)).nonzero()[0].tolist())
+            raise ValueError(
+                f"LinearBounds: the bound at index {i} is not finite (an operation overflowed "
+                "float64 or was given NaN); bound values must stay finite"
+            )
         if lo is None:
             lo, hi = cl, cu
         else:
@@ -259,16 +300,20 @@ class LinearBounds:
         return Interval(self.lo, self.hi)
 
     def evaluate(self, z: Tensor) -> tuple[Tensor, Tensor]:
-        """The lower and upper bound functions at points z of shape (B, n, d).
+        """The lower and upper bound functions at points z of shape (B, n, d) of the box.
 
-        Returns two tensors of shape (B, n, *S[1:]), clipped to the concrete interval.
+        Returns two tensors of shape (B, n, *S[1:]), clipped to the concrete interval, rounded
+        outward: each value is moved by `2 gamma(d + 2) mag`, which covers the (d + 1)-term dot
+        product (`|A z| + |b| <= mag` for z in the box), so a sampled value that escapes them
+        escapes the exact bound functions too.
         """
         B, d = self.box.lo.shape
         S = self.lb.shape
         lA = self.lA.reshape(B, -1, d)
         uA = self.uA.reshape(B, -1, d)
-        lo_v = torch.einsum("bmd,bnd->bnm", lA, z) + self.lb.reshape(B, 1, -1)
-        up_v = torch.einsum("bmd,bnd->bnm", uA, z) + self.ub.reshape(B, 1, -1)
+        pad = (2.0 * gamma(d + 2) * self.mag).reshape(B, 1, -1)
+        lo_v = torch.einsum("bmd,bnd->bnm", lA, z) + (self.lb.reshape(B, 1, -1) - pad)
+        up_v = torch.einsum("bmd,bnd->bnm", uA, z) + (self.ub.reshape(B, 1, -1) + pad)
         lo_v = torch.maximum(lo_v, self.lo.reshape(B, 1, -1))
         up_v = torch.minimum(up_v, self.hi.reshape(B, 1, -1))
         n = z.shape[1]
@@ -317,8 +362,15 @@ class LinearBounds:
                 f"LinearBounds: mismatched shapes {tuple(self.shape)} and {tuple(c.shape)}"
             ) from None
 
+    def _floor(self) -> Tensor:
+        """The box's absolute pad floor, shaped to broadcast against S."""
+        return self.box.floor.view((-1,) + (1,) * (self.lb.ndim - 1))
+
     def _scaled(self, k: Tensor, lower: bool) -> tuple[Tensor, Tensor]:
-        """(A, b) of an affine lower (or upper) bound of `k * v` for a constant tensor k."""
+        """(A, b) of an affine lower (or upper) bound of `k * v` for a constant tensor k,
+        unpadded: each coefficient is ONE rounded product (one of k+, k- is 0, and adding the
+        exact 0 rounds nothing), so A is off by at most UNIT |k| |A| and b by UNIT |k| |b|;
+        as a function that is at most UNIT |k| mag over the box. Callers pad for it."""
         kp, kn = k.clamp(min=0), k.clamp(max=0)
         if lower:
             return kp[..., None] * self.lA + kn[..., None] * self.uA, kp * self.lb + kn * self.ub
@@ -326,10 +378,18 @@ class LinearBounds:
 
     def compose(self, kl: Tensor, bl: Tensor, ku: Tensor, bu: Tensor, lo: Tensor, hi: Tensor):
         """Bounds of g(v) from lines `kl v + bl <= g(v) <= ku v + bu` valid on [lo(v), hi(v)]
-        and a sound interval [lo, hi] of g; the composition rule of DESIGN §2."""
+        and a sound interval [lo, hi] of g; the composition rule of DESIGN §2.
+
+        Rounding: `_scaled` is off by UNIT |k| mag as a function, adding bl rounds by
+        UNIT (|k| mag + |bl|), and the pad's own subtraction by as much again: 3 UNIT
+        (|k| mag + |bl|) in all, below the pad `2 EPS (|k| mag + |bl|)` (= 4 UNIT), plus the
+        box's floor for underflow."""
         lA, lb = self._scaled(kl, lower=True)
         uA, ub = self._scaled(ku, lower=False)
-        return LinearBounds(lA, lb + bl, uA, ub + bu, self.box, lo, hi)
+        f = self._floor()
+        pl = torch.add(f, kl.abs() * self.mag + bl.abs(), alpha=2.0 * EPS)
+        pu = torch.add(f, ku.abs() * self.mag + bu.abs(), alpha=2.0 * EPS)
+        return LinearBounds(lA, (lb + bl) - pl, uA, (ub + bu) + pu, self.box, lo, hi)
 
     # ---------------------------------------------------------------- arithmetic
     def __neg__(self) -> LinearBounds:
@@ -337,23 +397,29 @@ class LinearBounds:
 
     def __add__(self, other) -> LinearBounds:
         if isinstance(other, LinearBounds):
+            # A and b: one rounded sum per coefficient, UNIT (mag_a + mag_b) as a function,
+            # and the shift by as much: the pad 2 EPS (mag_a + mag_b) = 4 UNIT (...) covers it
             self._check_box(other)
             shape = torch.broadcast_shapes(self.shape, other.shape)
             a, b = self._broadcast_to(shape), other._broadcast_to(shape)
+            p = torch.add(a._floor(), a.mag + b.mag, alpha=2.0 * EPS)
             return LinearBounds(
                 a.lA + b.lA,
-                a.lb + b.lb,
+                (a.lb + b.lb) - p,
                 a.uA + b.uA,
-                a.ub + b.ub,
+                (a.ub + b.ub) + p,
                 self.box,
-                a.lo + b.lo,
-                a.hi + b.hi,
+                down(a.lo + b.lo),
+                up(a.hi + b.hi),
             )
         if isinstance(other, Interval):
             return self + LinearBounds.from_interval(other.lo, other.hi, self.box)
+        # a constant: A is unchanged and each offset is one rounded sum
         c = _const(other, self.lb)
         a = self._broadcast_to(self._shape_with(c))
-        return LinearBounds(a.lA, a.lb + c, a.uA, a.ub + c, self.box, a.lo + c, a.hi + c)
+        return LinearBounds(
+            a.lA, down(a.lb + c), a.uA, up(a.ub + c), self.box, down(a.lo + c), up(a.hi + c)
+        )
 
     __radd__ = __add__
 
@@ -369,14 +435,28 @@ class LinearBounds:
         if isinstance(other, Interval):
             return self._mul_bounds(LinearBounds.from_interval(other.lo, other.hi, self.box))
         c = _const(other, self.lb)
-        a = self._broadcast_to(self._shape_with(c))
-        c = c.expand(a.shape)
-        lA, lb = a._scaled(c, lower=True)
-        uA, ub = a._scaled(c, lower=False)
-        p, q = a.lo * c, a.hi * c
-        return LinearBounds(lA, lb, uA, ub, self.box, torch.minimum(p, q), torch.maximum(p, q))
+        return self._scale(c, c, 2.0)
 
     __rmul__ = __mul__
+
+    def _scale(self, k: Tensor, div: Tensor, factor: float) -> LinearBounds:
+        """`v * k` (`div` is k) or `v / div` with k = fl(1 / div). `_scaled` is off by
+        UNIT |k| mag and the shift by as much: pad `factor EPS |k| mag` with factor 2; a
+        quotient adds |v| |1/div - k| <= UNIT |k| mag (so factor 4). The interval part is
+        computed as products (or quotients) of the end points, each rounded outward."""
+        quotient = div is not k
+        a = self._broadcast_to(self._shape_with(k))
+        k = k.expand(a.shape)
+        lA, lb = a._scaled(k, lower=True)
+        uA, ub = a._scaled(k, lower=False)
+        pad = torch.add(a._floor(), k.abs() * a.mag, alpha=factor * EPS)
+        if quotient:
+            p, q = a.lo / div, a.hi / div
+        else:
+            p, q = a.lo * k, a.hi * k
+        return LinearBounds(
+            lA, lb - pad, uA, ub + pad, self.box, down(torch.minimum(p, q)), up(torch.maximum(p, q))
+        )
 
     def _mul_bounds(self, other: LinearBounds) -> LinearBounds:
         """McCormick envelopes of x*y; per element the plane with the better value at the
@@ -404,8 +484,14 @@ class LinearBounds:
         lb = torch.where(first_l, b1, b2)
         uA = torch.where(first_u[..., None], A3, A4)
         ub = torch.where(first_u, b3, b4)
-        iv = Interval(lx, ux) * Interval(ly, uy)
-        return LinearBounds(lA, lb, uA, ub, box, iv.lo, iv.hi)
+        # Rounding of a plane `a x + b y + c` (a, b, -c/ab: end points of x and y): A is two
+        # rounded products and a sum per coefficient, b three products and two sums, so as a
+        # function it is off by 3 UNIT (|a| mag_x + |b| mag_y + |c|) and the shift by one UNIT
+        # more; |a|, |b| <= mag_y, mag_x (up to the concretisation's slack) and |c| <= mag_x
+        # mag_y, so 12 UNIT mag_x mag_y covers it: the pad is 8 EPS mag_x mag_y (16 UNIT).
+        pad = torch.add(x._floor(), x.mag * y.mag, alpha=8.0 * EPS)
+        iv = Interval(lx, ux) * Interval(ly, uy)  # rounded outward
+        return LinearBounds(lA, lb - pad, uA, ub + pad, box, iv.lo, iv.hi)
 
     def __truediv__(self, other) -> LinearBounds:
         if isinstance(other, (LinearBounds, Interval)):
@@ -415,7 +501,7 @@ class LinearBounds:
         c = _const(other, self.lb)
         if bool((c == 0).any()):
             raise ValueError("LinearBounds: division by the constant 0")
-        return self * (1.0 / c)
+        return self._scale(1.0 / c, c, 4.0)
 
     def __rtruediv__(self, other) -> LinearBounds:
         return self.apply(get_relaxation("reciprocal")) * other
@@ -451,11 +537,17 @@ class LinearBounds:
         uA = torch.einsum("...nd,nm->...md", self.uA, Wp) + torch.einsum(
             "...nd,nm->...md", self.lA, Wn
         )
+        # Each coefficient (and offset, and interval end) is a sum of 2n products: off by at
+        # most gamma(2n) of its terms' magnitudes, which sum to (mag @ |W|) over the box (the
+        # interval ends are within mag too); the pad 2 gamma(2n + 2) (mag @ |W|) covers that
+        # and the shift.
+        n = W.shape[0]
+        pad = torch.add(self._floor(), self.mag @ W.abs(), alpha=2.0 * gamma(2 * n + 2))
         lb = self.lb @ Wp + self.ub @ Wn
         ub = self.ub @ Wp + self.lb @ Wn
         lo = self.lo @ Wp + self.hi @ Wn
         hi = self.hi @ Wp + self.lo @ Wn
-        return LinearBounds(lA, lb, uA, ub, self.box, lo, hi)
+        return LinearBounds(lA, lb - pad, uA, ub + pad, self.box, lo - pad, hi + pad)
 
     # ---------------------------------------------------------------- shape
     def _key(self, key):
@@ -510,14 +602,18 @@ class LinearBounds:
         s = self._sdim(dim)
         if s == 0:
             raise ValueError("LinearBounds: cannot sum over the batch dimension")
+        # an n-term sum per coefficient: gamma(n) of the magnitudes (see __matmul__)
+        n = self.lb.shape[s]
+        pad = self.mag.sum(s) * (2.0 * gamma(n + 2))
+        pad = pad + self.box.floor.view((-1,) + (1,) * (pad.ndim - 1))
         return LinearBounds(
             self.lA.sum(s),
-            self.lb.sum(s),
+            self.lb.sum(s) - pad,
             self.uA.sum(s),
-            self.ub.sum(s),
+            self.ub.sum(s) + pad,
             self.box,
-            self.lo.sum(s),
-            self.hi.sum(s),
+            self.lo.sum(s) - pad,
+            self.hi.sum(s) + pad,
         )
 
     def unsqueeze(self, dim: int) -> LinearBounds:

@@ -15,6 +15,13 @@ ANY slope and ANY interval width: for `sin` the critical points form two familie
 the middle, zero); the lower line keeps the candidate with the largest value at the middle of
 the interval (the largest mean over it), the upper line the smallest.
 
+Rounding. Offsets and images are rounded outward so that they hold for the exact real `f` and
+for torch's float64 evaluation of it (which the renderer and the simulation use): see
+`PointSlope._extremes` for the pad and its proof. Inputs whose results would overflow float64
+are refused with a ValueError that names the value (`square` beyond 2^510, `reciprocal` within
+2^-1015 of 0, `f32` beyond float32's largest finite value); `sin` and `cos` beyond 2^50, where
+float64 cannot place a period any more, get the sound constant lines -1 and 1.
+
 All functions are pure and vectorised; CROWN, interval arithmetic and the forward
 `LinearBounds` mode all read this one table.
 """
@@ -27,10 +34,15 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
+from certgym.bounds.rounding import EPS, TINY, widen
+
 TWO_PI = 2.0 * math.pi
-_EPS = 2.0**-52  # float64 machine epsilon
+_EPS = EPS  # float64 machine epsilon (kept for importers)
 _F32_UNIT = 2.0**-24  # unit roundoff of float32
 _F32_TINY = 2.0**-149  # smallest float32 subnormal: the absolute error floor
+# Values at or beyond this round to float32 infinity (2^128 (1 - 2^-25), half an ulp above the
+# largest finite float32).
+F32_OVERFLOW = 2.0**128 * (1.0 - 2.0**-25)
 
 
 # Up to this many elements, a relaxation evaluates all its candidate points (and slopes) as one
@@ -89,12 +101,31 @@ class PointSlope(Relaxation):
             (points outside [l, u] are allowed; they are clamped onto an endpoint).
         fmin, fmax: the global range of `f` when it is bounded (images are clipped to it).
         domain: `(l, u) -> None`, raises ValueError when [l, u] is outside the domain.
+        curvature: an upper bound of |f''| near the computed critical points (0 when they
+            are exact: kinks, or `square`'s k / 2), for the location term of the pad.
+        crit_max: an upper bound of |critical point| (the location term uses
+            min(max|v|, crit_max)).
+        limit: beyond this |v| the lines are the constants fmin and fmax (for sin and cos,
+            where float64 cannot place a period any more); needs a bounded f.
     """
 
-    def __init__(self, name, f, df, critical, fmin=-math.inf, fmax=math.inf, domain=None):
+    def __init__(
+        self,
+        name,
+        f,
+        df,
+        critical,
+        fmin=-math.inf,
+        fmax=math.inf,
+        domain=None,
+        curvature: float = 2.0,
+        crit_max: float = math.inf,
+        limit: float = math.inf,
+    ):
         self.name = name
         self._f, self.df, self.critical = f, df, critical
         self.fmin, self.fmax, self.domain = fmin, fmax, domain
+        self.curvature, self.crit_max, self.limit = float(curvature), float(crit_max), limit
 
     def f(self, v: Tensor) -> Tensor:
         return self._f(v)
@@ -104,34 +135,57 @@ class PointSlope(Relaxation):
             self.domain(l, u)
 
     def _extremes(self, k: Tensor, l: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
-        """Sound min and max of h(v) = f(v) - k v over [l, u]: the exact extremes over the
-        endpoints and critical points, each padded for its own float64 rounding (of f, of k v
-        and of their difference) and for its location: a critical point computed to within
-        delta = 4 eps |v| of the true one changes h by at most delta^2 |h''| / 2 <= 16 eps^2 v^2
-        (|f''| <= 2 for every smooth entry; kinks are exact constants)."""
+        """Sound min and max of h(v) = f(v) - k v over [l, u], for the exact real f and for
+        torch's float64 f alike.
+
+        The extremes of h lie at the endpoints and at its critical points; `hmin`, `hmax` are
+        the float values there, and one pad, applied after the reduction, covers
+        - the float64 error of f at any point v of [l, u]: at most 2 ulps of |f(v)| for the
+          torch functions used (measured against 300-bit mpmath: below 1 ulp), and
+          |f(v)| <= |h(v)| + |k| |v| <= M_h + |k| max|v|;
+        - the rounding of k v and of the difference: one ulp each of the same magnitudes;
+        - the location: a critical point computed within delta = 8 UNIT (1 + |v|) of the true
+          one v* (acos/atanh/acosh/logit evaluated where they are well conditioned, plus the
+          period sum `base + 2 pi n`) changes h by at most delta^2 |f''| / 2
+          <= 16 EPS^2 |f''| (1 + v^2), since h'(v*) = 0 (Taylor at v*). Where acos is badly
+          conditioned (slopes within 1e-16 of ±1) delta is larger but |f''| = |sin v*| is
+          small in proportion, and the term 8 EPS |k| max|v| covers it.
+        So pad = 8 EPS (M_h + |k| max|v|) + 16 EPS^2 curvature (min(max|v|, crit_max)^2 + 1)
+        + TINY, which is 4 times the sum of the first two items."""
         shape = torch.broadcast_shapes(k.shape, l.shape, u.shape)
         cands = [l, u] + [_clamp_into(p, l, u) for p in self.critical(k, l, u)]
-        stacked = len(cands) * math.prod(shape) <= _STACK_MAX
-        if stacked:
-            cands = [torch.stack([c.expand(shape) for c in cands])]  # all points at once
-        lo = hi = None
-        for p in cands:
-            fv = self._f(p)
-            kp = k * p
-            h = fv - kp
-            pad = 8.0 * _EPS * (fv.abs() + kp.abs()) + 16.0 * _EPS**2 * p * p + 1e-300
-            if stacked:
-                return (h - pad).amin(0), (h + pad).amax(0)
-            if lo is None:
-                lo, hi = h - pad, h + pad
-            else:
-                lo, hi = torch.minimum(lo, h - pad), torch.maximum(hi, h + pad)
-        return lo, hi
+        if len(cands) * math.prod(shape) <= _STACK_MAX:
+            p = torch.stack([c.expand(shape) for c in cands])  # all points at once
+            h = self._f(p) - k * p
+            lo, hi = h.amin(0), h.amax(0)
+        else:
+            lo = hi = None
+            for p in cands:
+                h = self._f(p) - k * p
+                lo = h if lo is None else torch.minimum(lo, h)
+                hi = h if hi is None else torch.maximum(hi, h)
+        vmax = torch.maximum(l.abs(), u.abs())
+        pad = 8.0 * EPS * (torch.maximum(lo.abs(), hi.abs()) + k.abs() * vmax) + TINY
+        if self.curvature > 0:
+            w = vmax.clamp(max=self.crit_max)
+            pad = pad + (16.0 * EPS * EPS * self.curvature) * (w * w + 1.0)
+        return lo - pad, hi + pad
+
+    def _wide(self, l: Tensor, u: Tensor):
+        """Where |v| exceeds `limit` (None when nowhere)."""
+        if math.isinf(self.limit):
+            return None
+        wide = torch.maximum(l.abs(), u.abs()) > self.limit
+        return wide if bool(wide.any()) else None
 
     def image(self, l: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
         self.check(l, u)
         lo, hi = self._extremes(torch.zeros_like(l), l, u)
-        return lo.clamp(min=self.fmin), hi.clamp(max=self.fmax)
+        lo, hi = lo.clamp(min=self.fmin), hi.clamp(max=self.fmax)
+        wide = self._wide(l, u)
+        if wide is not None:
+            lo, hi = torch.where(wide, self.fmin, lo), torch.where(wide, self.fmax, hi)
+        return lo, hi
 
     def candidate_slopes(self, l: Tensor, u: Tensor) -> list[Tensor]:
         """Chord, tangents at both ends and the middle, and zero."""
@@ -144,13 +198,27 @@ class PointSlope(Relaxation):
 
     def lines(self, l: Tensor, u: Tensor, slopes=None):
         self.check(l, u)
+        out = self._lines(l, u, slopes)
+        wide = self._wide(l, u)
+        if wide is None:
+            return out
+        kl, bl, ku, bu = out
+        zero = torch.zeros_like(kl)
+        return (
+            torch.where(wide, zero, kl),
+            torch.where(wide, self.fmin, bl),
+            torch.where(wide, zero, ku),
+            torch.where(wide, self.fmax, bu),
+        )
+
+    def _lines(self, l: Tensor, u: Tensor, slopes=None):
         if slopes is not None:
             kl, ku = slopes
             bl, _ = self._extremes(kl, l, u)
             _, bu = self._extremes(ku, l, u)
             return kl, bl, ku, bu
         # each side keeps the candidate slope whose line is best at the midpoint (the first of
-        # equals)
+        # equals); a NaN or infinite candidate (an overflowing tangent) is never kept
         ks = torch.broadcast_tensors(*self.candidate_slopes(l, u))
         mid = 0.5 * (l + u)
         if len(ks) * ks[0].numel() <= _STACK_MAX:  # every slope at once: (n_slopes, *shape)
@@ -165,7 +233,8 @@ class PointSlope(Relaxation):
         best = None
         for k in ks:
             bl, bu = self._extremes(k, l, u)
-            vl, vu = k * mid + bl, k * mid + bu
+            vl = torch.nan_to_num(k * mid + bl, nan=-math.inf)
+            vu = torch.nan_to_num(k * mid + bu, nan=math.inf)
             if best is None:
                 kl, ku, bbl, bbu, best = k, k, bl, bu, (vl, vu)
                 continue
@@ -179,8 +248,10 @@ class PointSlope(Relaxation):
 class Float32Rounding(Relaxation):
     """`v -> float32(v)`: round to the nearest float32, as NumPy does in Gymnasium's `step`.
 
-    |fl32(v) - v| <= 2^-24 |v| + 2^-149 for every finite v in float32 range, so the lines have
-    slope 1 and offsets of that size at the interval's largest magnitude.
+    |fl32(v) - v| <= 2^-24 |v| (normal range) or 2^-150 (subnormal range), so the lines have
+    slope 1 and offsets `2^-24 max|v| + 2^-149` (2^-24 max|v| is exact in float64, a power of
+    two times a float; adding 2^-149 only rounds once the first term is far larger). Beyond
+    float32's range the value is infinite: such intervals are refused.
     """
 
     name = "f32"
@@ -188,14 +259,26 @@ class Float32Rounding(Relaxation):
     def f(self, v: Tensor) -> Tensor:
         return v.to(torch.float32).to(v.dtype)
 
+    def check(self, l, u):
+        vmax = torch.maximum(l.abs(), u.abs())
+        bad = ~(vmax < F32_OVERFLOW)  # also NaN
+        if bool(bad.any()):
+            i = tuple(bad.nonzero()[0].tolist())
+            raise ValueError(
+                f"f32: the interval [{float(l[i])}, {float(u[i])}] at index {i} reaches "
+                f"{float(vmax[i])}, which rounds to float32 infinity (float32's largest finite "
+                f"value is {float(torch.finfo(torch.float32).max)})"
+            )
+
     def _pad(self, l, u):
         return _F32_UNIT * torch.maximum(l.abs(), u.abs()) + _F32_TINY
 
     def image(self, l, u):
-        pad = self._pad(l, u)
-        return l - pad, u + pad
+        self.check(l, u)
+        return widen(l, u, self._pad(l, u))
 
     def lines(self, l, u, slopes=None):
+        self.check(l, u)
         pad = self._pad(l, u)
         one = torch.ones_like(l)
         return one, -pad, one, pad
@@ -230,9 +313,12 @@ def _cos_critical(k, l, u):
 
 
 def _tanh_critical(k, l, u):
-    # 1 - tanh(v)^2 = k  <=>  cosh(v)^2 = 1 / k  <=>  v = ±acosh(1 / sqrt(k)), for 0 < k <= 1.
-    # (The form atanh(sqrt(1 - k)) loses the point once k < 1e-16: sqrt(1 - k) rounds to 1.)
-    v = torch.acosh(1.0 / torch.sqrt(k.clamp(1e-300, 1.0)))
+    # 1 - tanh(v)^2 = k  <=>  v = ±atanh(sqrt(1 - k)) = ±acosh(1 / sqrt(k)), for 0 < k <= 1.
+    # Each form where it is well conditioned (relative error a few ulps of v): atanh for
+    # k >= 1/2 (1 - k is exact there; acosh near 1 is not), acosh below (atanh(sqrt(1 - k))
+    # loses the point once k < 1e-16: sqrt(1 - k) rounds to 1).
+    kk = k.clamp(1e-300, 1.0)
+    v = torch.where(kk >= 0.5, torch.atanh(torch.sqrt(1.0 - kk)), torch.acosh(1.0 / torch.sqrt(kk)))
     return [v, -v]
 
 
@@ -245,6 +331,9 @@ def _sigmoid_critical(k, l, u):
     return [v, -v]
 
 
+RECIPROCAL_MIN = 2.0**-1015  # |v| below this: 1/v comes within 2^9 of float64's overflow
+
+
 def _reciprocal_domain(l, u):
     bad = (l <= 0) & (u >= 0)
     if bool(bad.any()):
@@ -252,6 +341,30 @@ def _reciprocal_domain(l, u):
         raise ValueError(
             f"division by an interval containing 0: [{float(l[tuple(i)])}, {float(u[tuple(i)])}]"
             f" at index {tuple(i)}"
+        )
+    near = torch.minimum(l.abs(), u.abs())
+    bad = ~(near >= RECIPROCAL_MIN)  # also NaN
+    if bool(bad.any()):
+        i = tuple(bad.nonzero()[0].tolist())
+        raise ValueError(
+            f"reciprocal: the interval [{float(l[i])}, {float(u[i])}] at index {i} reaches "
+            f"{float(near[i])}, whose reciprocal overflows float64 (|v| must be at least "
+            f"2^-1015 = {RECIPROCAL_MIN:.3g})"
+        )
+
+
+SQUARE_MAX = 2.0**510  # |v| beyond this: v^2 (and k v) come within 2^4 of float64's overflow
+
+
+def _square_domain(l, u):
+    vmax = torch.maximum(l.abs(), u.abs())
+    bad = ~(vmax <= SQUARE_MAX)  # also NaN
+    if bool(bad.any()):
+        i = tuple(bad.nonzero()[0].tolist())
+        raise ValueError(
+            f"square: the interval [{float(l[i])}, {float(u[i])}] at index {i} reaches "
+            f"{float(vmax[i])}, whose square overflows float64 (|v| must be at most "
+            f"2^510 = {SQUARE_MAX:.3g})"
         )
 
 
@@ -269,21 +382,66 @@ def _sigmoid(v):
     return torch.sigmoid(v)
 
 
-SIN = PointSlope("sin", torch.sin, torch.cos, _sin_critical, -1.0, 1.0)
-COS = PointSlope("cos", torch.cos, lambda v: -torch.sin(v), _cos_critical, -1.0, 1.0)
-TANH = PointSlope("tanh", torch.tanh, lambda v: 1.0 - torch.tanh(v) ** 2, _tanh_critical, -1.0, 1.0)
-SIGMOID = PointSlope(
-    "sigmoid", _sigmoid, lambda v: _sigmoid(v) * (1.0 - _sigmoid(v)), _sigmoid_critical, 0.0, 1.0
+_TRIG_LIMIT = 2.0**50  # beyond this, one float64 ulp is 1/4 and a period is a few ulps
+
+SIN = PointSlope(
+    "sin", torch.sin, torch.cos, _sin_critical, -1.0, 1.0, curvature=1.0, limit=_TRIG_LIMIT
 )
-RELU = PointSlope("relu", torch.relu, lambda v: (v > 0).to(v.dtype), _kinks(0.0), 0.0)
-ABS = PointSlope("abs", torch.abs, torch.sign, _kinks(0.0), 0.0)
-SQUARE = PointSlope("square", torch.square, lambda v: 2.0 * v, lambda k, l, u: [0.5 * k], 0.0)
+COS = PointSlope(
+    "cos",
+    torch.cos,
+    lambda v: -torch.sin(v),
+    _cos_critical,
+    -1.0,
+    1.0,
+    curvature=1.0,
+    limit=_TRIG_LIMIT,
+)
+# |tanh''| <= 0.77, |sigmoid''| <= 0.1; critical points for slopes >= 1e-300 lie within
+# acosh(1e150) = 346.1 and logit(1e-300) = 690.8
+TANH = PointSlope(
+    "tanh",
+    torch.tanh,
+    lambda v: 1.0 - torch.tanh(v) ** 2,
+    _tanh_critical,
+    -1.0,
+    1.0,
+    curvature=1.0,
+    crit_max=400.0,
+)
+SIGMOID = PointSlope(
+    "sigmoid",
+    _sigmoid,
+    lambda v: _sigmoid(v) * (1.0 - _sigmoid(v)),
+    _sigmoid_critical,
+    0.0,
+    1.0,
+    curvature=1.0,
+    crit_max=700.0,
+)
+RELU = PointSlope(
+    "relu", torch.relu, lambda v: (v > 0).to(v.dtype), _kinks(0.0), 0.0, curvature=0.0
+)
+ABS = PointSlope("abs", torch.abs, torch.sign, _kinks(0.0), 0.0, curvature=0.0)
+# the critical point k / 2 is exact
+SQUARE = PointSlope(
+    "square",
+    torch.square,
+    lambda v: 2.0 * v,
+    lambda k, l, u: [0.5 * k],
+    0.0,
+    domain=_square_domain,
+    curvature=0.0,
+)
+# The critical points ±sqrt(-1/k) are computed to a few ulps; there |f''| = 2/|v|^3, so the
+# location term 16 EPS^2 / |v| is below EPS |h| (|h| = 2/|v| there): curvature 0.
 RECIPROCAL = PointSlope(
     "reciprocal",
     torch.reciprocal,
     lambda v: -1.0 / v**2,
     _reciprocal_critical,
     domain=_reciprocal_domain,
+    curvature=0.0,
 )
 F32 = Float32Rounding()
 
@@ -296,6 +454,7 @@ def leaky_relu(negative_slope: float = 0.01) -> PointSlope:
         lambda v: torch.where(v >= 0, v, a * v),
         lambda v: torch.where(v > 0, torch.ones_like(v), torch.full_like(v, a)),
         _kinks(0.0),
+        curvature=0.0,
     )
 
 
@@ -313,6 +472,7 @@ def clamp(min: float | None = None, max: float | None = None) -> PointSlope:  # 
         _kinks(*kinks),
         lo,
         hi,
+        curvature=0.0,
     )
 
 

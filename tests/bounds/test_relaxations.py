@@ -3,7 +3,7 @@
 Each property test draws a batch of random boxes (1 to 6 variables) and random affine input
 bounds over them, samples at least 1000 points per box (all corners first), takes input values
 anywhere between the input's lower and upper functions (their extremes included), and asserts
-`lower - 1e-9 <= f <= upper + 1e-9` for the op's bounds evaluated at the same point, and for
+`lower <= f <= upper` (tolerance 0) for the op's bounds evaluated at the same point, and for
 its concrete interval.
 """
 
