@@ -22,6 +22,11 @@ and the leading static layers; brightness and contrast then give
 `Y <- clamp(contrast * Y + brightness, 0, 1)`. With `deployed=True` the bounds also cover the
 float32 observation the wrapper returns: the exact pixels are the float32 values and every
 bounded pixel is widened by one float32 rounding per compositing step.
+
+The bounds hold for the float64 renderer's own arithmetic (issue 10): the pixel ranges pad for
+grid_sample (`pixels.bilinear_range`), and every compositing step `Y (1 - a) + C` (values in
+[0, 1]: three roundings of at most UNIT each) is widened by `_COMPOSITE_PAD`, brightness and
+contrast by two roundings of their magnitude.
 """
 
 from __future__ import annotations
@@ -41,6 +46,7 @@ from certgym.bounds import (
     get_relaxation,
     ops,
 )
+from certgym.bounds.rounding import EPS, gamma, widen
 from certgym.perception.pixels import (
     CellIntervals,
     Footprint,
@@ -51,12 +57,16 @@ from certgym.perception.pixels import (
     footprint,
     footprint_intervals,
     share_cells,
+    unit_top,
 )
 from certgym.scene.scene import NUISANCE, Scene
 from certgym.scene.transforms import Pose
 
 OBSERVATION_MODES = ("state", "paper", "joint", "ibp")
 _F32 = 2.0**-24
+# The renderer's fl(fl(Y fl(1 - a)) + C) with Y, a, C in [0, 1]: three roundings of at most
+# UNIT each; the pad is 4 UNIT.
+_COMPOSITE_PAD = 2.0 * EPS
 
 
 class Layer:
@@ -266,6 +276,10 @@ def _entity_paper(scene: Scene, i: int, box: Box, cells: int) -> tuple[Tensor, L
     LA = torch.zeros(B, P, C, d, dtype=DTYPE, device=box.device)
     UA = torch.zeros_like(LA)
     LB, UB = lb.clone(), ub.clone()
+    # Rounding: each field adds two rounded products and a rounded sum per coefficient, whose
+    # function magnitudes are |a_k| mag(mu_k); over all fields the error is within
+    # gamma(2 n + 2) (|b| + sum_k |a_k| mag(mu_k)) (n fields), padded with a factor 2.
+    size_l, size_u = lb.abs(), ub.abs()
     for k, f in enumerate(fields):
         m = getattr(mu_lin, f)
         mlA, mlb, muA, mub = (
@@ -279,6 +293,11 @@ def _entity_paper(scene: Scene, i: int, box: Box, cells: int) -> tuple[Tensor, L
         LB = LB + al.clamp(min=0) * mlb + al.clamp(max=0) * mub
         UA = UA + au.clamp(min=0)[..., None] * muA + au.clamp(max=0)[..., None] * mlA
         UB = UB + au.clamp(min=0) * mub + au.clamp(max=0) * mlb
+        mag = m.mag[:, None, None]
+        size_l, size_u = size_l + al.abs() * mag, size_u + au.abs() * mag
+    g = 2.0 * gamma(2 * len(fields) + 2)
+    floor = box.floor.view(B, 1, 1)
+    LB, UB = LB - (g * size_l + floor), UB + (g * size_u + floor)
     return ci.index, LinearBounds(LA, LB, UA, UB, box, ci.lo.amin(2), ci.hi.amax(2))
 
 
@@ -347,8 +366,24 @@ def _brightness_contrast(scene: Scene, box: Box, base: Tensor, index: Tensor, Y:
         c = c.reshape(B, 1, 1)
     if isinstance(b, LinearBounds):
         b = b.reshape(B, 1, 1)
-    out = ops.clamp(dense * c + b, 0.0, 1.0)
+    # the renderer's fl(fl(Y c) + b): two roundings of at most UNIT (|Y c| + |b|) each
+    size = _magnitude(c) * unit_top(scene.entities) + _magnitude(b)
+    out = ops.clamp(_widen(dense * c + b, 2.0 * EPS * size), 0.0, 1.0)
     return full_index, out
+
+
+def _magnitude(v):
+    """max |v| as a number or a (B, 1, 1) tensor."""
+    if isinstance(v, LinearBounds):
+        return torch.maximum(v.lo.abs(), v.hi.abs())
+    return abs(float(v))
+
+
+def _widen(Y: LinearBounds, pad) -> LinearBounds:
+    """Y widened outward by pad (a number or a tensor broadcasting to Y's shape)."""
+    lb, ub = widen(Y.lb, Y.ub, pad)
+    lo, hi = widen(Y.lo, Y.hi, pad)
+    return LinearBounds(Y.lA, lb, Y.uA, ub, Y.box, lo, hi)
 
 
 def _composite(scene, box, base, first, results) -> tuple[Tensor, LinearBounds | None]:
@@ -358,10 +393,11 @@ def _composite(scene, box, base, first, results) -> tuple[Tensor, LinearBounds |
     index, pos = _union([idx for idx, _ in results], B, NN, base.device)
     P = index.shape[1]
     Y = LinearBounds.constant(_pixels_of(base, index), box)  # (B, P, 3)
+    top = unit_top(scene.entities)
     for idx, lb in results:
         layer = _gather_into(lb, idx, pos, P, box)  # (B, P, 4)
         alpha = layer[:, :, 3:4]
-        Y = _in_unit(Y * (1.0 - alpha) + layer[:, :, 0:3])
+        Y = _in_unit(_widen(Y * (1.0 - alpha) + layer[:, :, 0:3], _COMPOSITE_PAD), top)
     return index, Y
 
 
@@ -411,9 +447,11 @@ def _select(mask: Tensor, a: LinearBounds, b: LinearBounds) -> LinearBounds:
     )
 
 
-def _in_unit(Y: LinearBounds) -> LinearBounds:
-    """Every composited pixel lies in [0, 1]: Y (1 - a) + C <= (1 - a) + a when Y <= 1, C <= a."""
-    return LinearBounds(Y.lA, Y.lb, Y.uA, Y.ub, Y.box, Y.lo.clamp(min=0.0), Y.hi.clamp(max=1.0))
+def _in_unit(Y: LinearBounds, top: float = 1.0) -> LinearBounds:
+    """Every composited pixel lies in [0, 1]: Y (1 - a) + C <= (1 - a) + a when Y <= 1, C <= a,
+    in float64 too (`pixels.unit_top`; `top` is above 1 only for sprites whose colour exceeds
+    their alpha)."""
+    return LinearBounds(Y.lA, Y.lb, Y.uA, Y.ub, Y.box, Y.lo.clamp(min=0.0), Y.hi.clamp(max=top))
 
 
 def _composite_state(scene, box, base, first, cells):
@@ -429,6 +467,7 @@ def _composite_state(scene, box, base, first, cells):
         return torch.full((B, 0), NN, dtype=torch.long, device=base.device), None, entities
     index, pos = _union([fp.index for fp in fps], B, NN, base.device)
     Y = LinearBounds.constant(_pixels_of(base, index), box)  # (B, P, 3)
+    top = unit_top(scene.entities)
     for i, fp in zip(dyn, fps, strict=True):
         e = scene.entities[i]
         where = pos.gather(1, fp.index)  # (B, P_e); P for padding
@@ -440,8 +479,9 @@ def _composite_state(scene, box, base, first, cells):
         new = _lines(CellIntervals(fp.index, clo, chi, fp.grid), box)
         if not bool(exact.all()):
             lb = layer.bounds
-            new = _select(exact, new, under * (1.0 - lb[:, :, 3:4]) + lb[:, :, 0:3])
-        Y = _put(Y, where, _in_unit(new))
+            blend = _widen(under * (1.0 - lb[:, :, 3:4]) + lb[:, :, 0:3], _COMPOSITE_PAD)
+            new = _select(exact, new, blend)
+        Y = _put(Y, where, _in_unit(new, top))
     return index, Y, entities
 
 
@@ -470,6 +510,7 @@ def _joint(scene: Scene, box: Box, base: Tensor, first: int, cells: int):
         own.append(footprint_intervals(e, scene.size, grid, cp, bp).index)
     index, _ = _union(own, B, NN, base.device)
     Q = grid.size
+    top = unit_top(scene.entities)
     ylo = _pixels_of(base, index)[:, :, None].expand(-1, -1, Q, -1)  # (B, P, Q, 3)
     yhi = ylo
     entities = {}
@@ -481,7 +522,8 @@ def _joint(scene: Scene, box: Box, base: Tensor, first: int, cells: int):
         a = Interval(ci.lo[..., 3:4], ci.hi[..., 3:4])
         col = Interval(ci.lo[..., :3], ci.hi[..., :3])
         y = Interval(ylo, yhi) * (1.0 - a) + col
-        ylo, yhi = y.lo.clamp(0.0, 1.0), y.hi.clamp(0.0, 1.0)
+        lo, hi = widen(y.lo, y.hi, _COMPOSITE_PAD)
+        ylo, yhi = lo.clamp(0.0, top), hi.clamp(0.0, top)
     return index, _lines(CellIntervals(index, ylo, yhi, grid), box), entities
 
 
@@ -551,7 +593,7 @@ def observation_bounds(
         if "contrast" in scene.nuisance:
             gain = max(1.0, abs(scene.nuisance["contrast"][0]), abs(scene.nuisance["contrast"][1]))
         pad = ((len(scene.entities) + 1) * gain + 1) * _F32
-        Y = LinearBounds(Y.lA, Y.lb - pad, Y.uA, Y.ub + pad, box, Y.lo - pad, Y.hi + pad)
+        Y = _widen(Y, pad)
     return ImageBounds(scene, box, base, index, Y, mode, entities, deployed)
 
 
@@ -579,8 +621,7 @@ def flat_observation(
         cols = [scene.variables.index(v) for v in velocities]
         v = z[:, cols]
         if deployed:
-            pad = get_relaxation("f32")._pad(v.lo, v.hi)  # 2^-24 |v| + the subnormal floor
-            v = LinearBounds(v.lA, v.lb - pad, v.uA, v.ub + pad, box, v.lo - pad, v.hi + pad)
+            v = _widen(v, get_relaxation("f32")._pad(v.lo, v.hi))  # 2^-24 |v| + the floor
         parts.append(v)
         idx.append(torch.arange(3 * NN, F, device=box.device).expand(B, len(velocities)))
     return ObservationBounds(base, torch.cat(idx, 1), LinearBounds.cat(parts, 1))

@@ -26,6 +26,14 @@ The recipe, vectorised over boxes, pixels, cells and channels:
 
 No solver is involved (DeepG solves an LP per pixel and then runs Lipschitz optimisation to
 shift it); the guarantee is the same.
+
+Soundness against the float64 renderer, to the last ulp (issue 10):
+- cells come from `split_edges`: exact, shared end points, so they cover every real state of
+  the box (and the renderer evaluates floats inside it);
+- interval arithmetic is rounded outward, and float rounding is monotone, so the rectangle of
+  a cell contains the sprite point the renderer's own float64 inverse map computes;
+- `bilinear_range` pads for `grid_sample`'s float64 arithmetic (its coordinate unnormalisation
+  and its weighted sum), see `coordinate_error` and `_VALUE_PAD`.
 """
 
 from __future__ import annotations
@@ -36,19 +44,49 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from certgym.bounds import DTYPE, Box, Interval
+from certgym.bounds import DTYPE, Box, Interval, split_edges
+from certgym.bounds.rounding import EPS, up
 from certgym.scene.scene import Entity, Scene, bilinear
 from certgym.scene.transforms import Pose, apply, inverse_map
 
-_RECT_PAD = 1e-10  # sprite-coordinate widening of every rectangle, for float rounding
 _K_MAX = 8  # lattice points per axis; wider rectangles fall back to the sprite's range
+# grid_sample's weighted sum of four texels in [0, 1] with weights from rounded distances:
+# at most 16 UNIT (8 EPS) from the exact bilinear value at its coordinate; a lattice value and
+# the rendered value each carry that, a composite over a colour adds 3 UNIT more per value.
+_VALUE_PAD = 36.0 * EPS
+
+
+def coordinate_error(a0: Tensor, a1: Tensor, size: int) -> Tensor:
+    """Bound on |x - q| where x is the texel coordinate `grid_sample` computes for a sprite
+    coordinate q in [a0, a1] (size: the sprite's width, or height for y).
+
+    `bilinear` passes g = (2 q + 1) / size - 1 and the kernel (align_corners=False, zero
+    padding) unnormalises x = (g + 1) size / 2 - 0.5: six rounded operations on magnitudes
+    |q| and size, which add up to UNIT (6 |q| + size / 2 + 3) (worked through in the notes).
+    Returned with a factor 2 of slack (and one more |q| for the caller's own widening), as
+    EPS (5 |q| + size + 4)."""
+    return EPS * (5.0 * torch.maximum(a0.abs(), a1.abs()) + (size + 4.0))
+
+
+def unit_top(entities) -> float:
+    """Upper bound of any composited value, for the renderer's float64 arithmetic: 1 when every
+    sprite's colour is at most its alpha texel by texel (the built-in ones: then
+    Y (1 - a) + C <= 1 holds in float64 too, by monotone rounding), else 1 plus twice the
+    largest excess summed over the entities (a user sprite may exceed by up to 1e-12)."""
+    excess = 0.0
+    for e in entities:
+        excess += max(0.0, float((e.sprite[:3] - e.sprite[3:]).max()))
+    return 1.0 if excess == 0.0 else 1.0 + 2.0 * excess + 8.0 * EPS
 
 
 @dataclass
 class Grid:
     """Cells over `dims` (indices into the box's variables) of every box in a batch.
 
-    `centres` (B, Q, m) and `radius` (B, m): cell q of box b is centres[b, q] ± radius[b].
+    Cell q of box b is the box `lo[b, q] <= z <= hi[b, q]` (B, Q, m), with end points from
+    `split_edges`: the first cell starts exactly at the box's lower end, the last ends exactly
+    at its upper end, and neighbours share their end points. `centres` (B, Q, m) are the cell
+    midpoints and `radius` (B, m) a sound bound of |z - centre| over every cell (rounded up).
     `counts` is the number of cells per variable (the same for every box).
     """
 
@@ -56,6 +94,8 @@ class Grid:
     counts: tuple[int, ...]
     centres: Tensor
     radius: Tensor
+    lo: Tensor | None = None
+    hi: Tensor | None = None
 
     @property
     def size(self) -> int:
@@ -66,38 +106,35 @@ class Grid:
         B = box.batch
         lo, hi = box.lo[:, list(dims)], box.hi[:, list(dims)]
         if not dims:
+            empty = torch.zeros(B, 1, 0, dtype=DTYPE, device=box.device)
             return cls(
-                (),
-                (),
-                torch.zeros(B, 1, 0, dtype=DTYPE, device=box.device),
-                torch.zeros(B, 0, dtype=DTYPE, device=box.device),
+                (), (), empty, torch.zeros(B, 0, dtype=DTYPE, device=box.device), empty, empty
             )
-        axes = []
-        for j, n in enumerate(counts):
-            t = (torch.arange(n, dtype=DTYPE, device=box.device) + 0.5) / n  # (n,)
-            axes.append(lo[:, j : j + 1] + t[None] * (hi - lo)[:, j : j + 1])  # (B, n)
-        mesh = torch.stack(
-            [
-                a.reshape((B,) + (1,) * j + (-1,) + (1,) * (len(axes) - j - 1)).expand(
-                    (B,) + tuple(counts)
-                )
-                for j, a in enumerate(axes)
-            ],
-            -1,
-        )
-        n_total = math.prod(counts)
-        radius = 0.5 * (hi - lo) / torch.tensor(counts, dtype=DTYPE, device=box.device)
-        return cls(tuple(dims), tuple(counts), mesh.reshape(B, n_total, len(dims)), radius)
+        m = len(dims)
+
+        def mesh(axes):  # per-variable (B, n_j) values -> (B, Q, m) over the product grid
+            return torch.stack(
+                [
+                    a.reshape((B,) + (1,) * j + (-1,) + (1,) * (m - j - 1)).expand(
+                        (B,) + tuple(counts)
+                    )
+                    for j, a in enumerate(axes)
+                ],
+                -1,
+            ).reshape(B, math.prod(counts), m)
+
+        edges = [split_edges(lo[:, j], hi[:, j], n) for j, n in enumerate(counts)]  # (B, n + 1)
+        clo = mesh([e[:, :-1] for e in edges])
+        chi = mesh([e[:, 1:] for e in edges])
+        centres = 0.5 * clo + 0.5 * chi
+        # each difference is one rounded operation, so up() bounds it; the max over cells
+        # then bounds |z - centre| on every cell
+        radius = up(torch.maximum(chi - centres, centres - clo).amax(1))
+        return cls(tuple(dims), tuple(counts), centres, radius, clo, chi)
 
     def intervals(self) -> list[Interval]:
-        """One Interval (B, Q) per gridded variable."""
-        return [
-            Interval(
-                self.centres[..., j] - self.radius[:, j : j + 1],
-                self.centres[..., j] + self.radius[:, j : j + 1],
-            )
-            for j in range(len(self.dims))
-        ]
+        """One Interval (B, Q) per gridded variable: the cells' exact end points."""
+        return [Interval(self.lo[..., j], self.hi[..., j]) for j in range(len(self.dims))]
 
 
 def choose_grid(
@@ -160,7 +197,25 @@ def bilinear_range(
     With `under` (*x0.shape, 3), the exact range of the layer composited over that constant
     colour, `under (1 - alpha) + C`, is returned too (a linear combination of the channels, so
     also bilinear per texel square): then four tensors.
+
+    The ranges hold for what the float64 renderer computes at any float point of the
+    rectangle: the rectangle is widened by `coordinate_error` (grid_sample's texel coordinate
+    may leave it by that much), and the range by that error (the interpolant moves by at most
+    one sprite value per texel of coordinate) plus `_VALUE_PAD` for the rounded weighted sums.
     """
+    W, H = entity.width, entity.height
+    ex, ey = coordinate_error(x0, x1, W), coordinate_error(y0, y1, H)
+    x0, x1, y0, y1 = x0 - ex, x1 + ex, y0 - ey, y1 + ey
+    pad = ex + ey + _VALUE_PAD
+    got = _bilinear_range(entity, x0, x1, y0, y1, under)
+    out = []
+    p = pad[..., None]
+    for k, t in enumerate(got):
+        out.append(t - p if k % 2 == 0 else t + p)
+    return tuple(out)
+
+
+def _bilinear_range(entity: Entity, x0, x1, y0, y1, under):
     fx0 = torch.floor(x0)
     fy0 = torch.floor(y0)
     wide = ((x1 - fx0) > _K_MAX - 1) | ((y1 - fy0) > _K_MAX - 1)
@@ -176,7 +231,8 @@ def bilinear_range(
     if under is not None:
         a = Interval(lo[..., 3:4], hi[..., 3:4])
         c = Interval(under, under) * (1.0 - a) + Interval(lo[..., :3], hi[..., :3])
-        clo, chi = c.lo.clamp(min=0.0), c.hi.clamp(max=1.0)  # a layer over [0, 1] stays there
+        # a layer over [0, 1] stays there (also in float64, see `unit_top`)
+        clo, chi = c.lo.clamp(min=0.0), c.hi.clamp(max=unit_top([entity]))
     keep = ~wide
     if bool(keep.any()):
         part = [t[keep] for t in (x0, x1, y0, y1, fx0, fy0)]
@@ -241,10 +297,13 @@ def _window(pose: Pose, e: Entity, N: int, B: int, device) -> tuple[Tensor, Tens
     )
     xlo, xhi = X.lo.expand(B, 4).amin(1), X.hi.expand(B, 4).amax(1)
     ylo, yhi = Y.lo.expand(B, 4).amin(1), Y.hi.expand(B, 4).amax(1)
-    j0 = torch.ceil(xlo - 0.5 - 1e-6).clamp(0, N).long()
-    j1 = torch.floor(xhi - 0.5 + 1e-6).clamp(-1, N - 1).long()
-    i0 = torch.ceil(ylo - 0.5 - 1e-6).clamp(0, N).long()
-    i1 = torch.floor(yhi - 0.5 + 1e-6).clamp(-1, N - 1).long()
+    # 1e-6 px (as the renderer's own window) plus a relative term for large coordinates
+    mx = 1e-6 + 16.0 * EPS * torch.maximum(xlo.abs(), xhi.abs())
+    my = 1e-6 + 16.0 * EPS * torch.maximum(ylo.abs(), yhi.abs())
+    j0 = torch.ceil(xlo - 0.5 - mx).clamp(0, N).long()
+    j1 = torch.floor(xhi - 0.5 + mx).clamp(-1, N - 1).long()
+    i0 = torch.ceil(ylo - 0.5 - my).clamp(0, N).long()
+    i1 = torch.floor(yhi - 0.5 + my).clamp(-1, N - 1).long()
     W = int((j1 - j0 + 1).clamp(min=0).max()) if B else 0
     H = int((i1 - i0 + 1).clamp(min=0).max()) if B else 0
     jj = j0[:, None] + torch.arange(W, device=device)[None]
@@ -325,11 +384,15 @@ def footprint(
         py = torch.div(idx, N, rounding_mode="floor").to(DTYPE) + 0.5
     qx, qy = _source_rect(cell_pose, entity, px[:, :, None], py[:, :, None])  # (B, M, Q)
     shape = (B, px.shape[1], Q)
-    x0, x1 = (qx.lo - _RECT_PAD).expand(shape), (qx.hi + _RECT_PAD).expand(shape)
-    y0, y1 = (qy.lo - _RECT_PAD).expand(shape), (qy.hi + _RECT_PAD).expand(shape)
+    # the rectangles contain the renderer's float sprite points (outward interval arithmetic);
+    # `bilinear_range` widens them for grid_sample's own rounding
+    x0, x1 = qx.lo.expand(shape), qx.hi.expand(shape)
+    y0, y1 = qy.lo.expand(shape), qy.hi.expand(shape)
     sx0, sy0, sx1, sy1 = entity.support()
     if index is None:
-        meets = (x1 > sx0) & (x0 < sx1) & (y1 > sy0) & (y0 < sy1)  # (B, M, Q)
+        ex = coordinate_error(x0, x1, entity.width)
+        ey = coordinate_error(y0, y1, entity.height)
+        meets = (x1 + ex > sx0) & (x0 - ex < sx1) & (y1 + ey > sy0) & (y0 - ey < sy1)
         keep = meets.any(2) & (idx < NN)
         _, (idx, x0, x1, y0, y1) = _compact(keep, idx, x0, x1, y0, y1)
         idx = torch.where(idx >= NN, NN, idx)

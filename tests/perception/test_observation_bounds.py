@@ -3,7 +3,7 @@
 For each environment, image size and box (the benchmark boxes, a wide one and a degenerate
 one), at least 2000 sampled variables plus every corner of the box are rendered with the
 renderer the wrapper uses, and every pixel must lie within the bounds evaluated at the same
-variables (tol 1e-9). The same holds with perception nuisance switched on, for every mode, and
+variables (tolerance 0). The same holds with perception nuisance switched on, for every mode, and
 for the float32 observation the wrapper returns against the `deployed` bounds.
 """
 
@@ -13,7 +13,7 @@ import math
 
 import pytest
 import torch
-from helpers import TOL
+from helpers import TOL_EXACT as TOL
 
 from certgym.bounds import DTYPE, Box
 from certgym.envs import make_env
@@ -65,7 +65,7 @@ def _assert_sound(bounds, scene, z, deployed=False, chunk=400):
         )
         lo, hi = bounds.evaluate(zz)
         worst = max(worst, (lo[0] - img).max().item(), (img - hi[0]).max().item())
-    tol = 0.0 if deployed else TOL
+    tol = TOL
     assert worst <= tol, f"a pixel escapes its bounds by {worst:.3e}"
 
 

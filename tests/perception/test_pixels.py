@@ -1,10 +1,13 @@
-"""The exact range of a sprite's bilinear interpolant over rectangles (perception.pixels)."""
+"""The exact range of a sprite's bilinear interpolant over rectangles (perception.pixels).
+
+Containment runs at tolerance 0 against `bilinear` (grid_sample, the renderer's float64
+arithmetic); exactness allows the documented pad (coordinate error plus 36 EPS, ~1e-13)."""
 
 from __future__ import annotations
 
 import pytest
 import torch
-from helpers import TOL
+from helpers import TOL_EXACT as TOL
 
 from certgym.bounds import DTYPE
 from certgym.perception.pixels import _K_MAX, bilinear_range
@@ -84,5 +87,8 @@ def test_bilinear_range_is_exact_on_narrow_rectangles_and_global_on_wide_ones():
     assert torch.allclose(v.amax(-1).T[narrow], hi[narrow], atol=1e-12)
     # wide: the sprite's global range (with 0 for the transparent surroundings)
     glo = torch.minimum(e.sprite.amin((1, 2)), torch.zeros(4, dtype=DTYPE))
-    assert bool((~narrow).any()) and torch.equal(lo[~narrow], glo.expand(int((~narrow).sum()), 4))
-    assert torch.equal(hi[~narrow], e.sprite.amax((1, 2)).expand(int((~narrow).sum()), 4))
+    k = int((~narrow).sum())
+    assert bool((~narrow).any())
+    assert bool((lo[~narrow] <= glo).all()) and torch.allclose(lo[~narrow], glo.expand(k, 4))
+    ghi = e.sprite.amax((1, 2))
+    assert bool((hi[~narrow] >= ghi).all()) and torch.allclose(hi[~narrow], ghi.expand(k, 4))
