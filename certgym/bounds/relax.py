@@ -233,15 +233,17 @@ class PointSlope(Relaxation):
         best = None
         for k in ks:
             bl, bu = self._extremes(k, l, u)
-            vl = torch.nan_to_num(k * mid + bl, nan=-math.inf)
-            vu = torch.nan_to_num(k * mid + bu, nan=math.inf)
+            vl, vu = k * mid + bl, k * mid + bu
             if best is None:
+                # a NaN here would never be replaced (NaN > x is false); later NaNs are never
+                # taken for the same reason
+                vl, vu = torch.nan_to_num(vl, nan=-math.inf), torch.nan_to_num(vu, nan=math.inf)
                 kl, ku, bbl, bbu, best = k, k, bl, bu, (vl, vu)
                 continue
             take_l, take_u = vl > best[0], vu < best[1]
             kl, bbl = torch.where(take_l, k, kl), torch.where(take_l, bl, bbl)
             ku, bbu = torch.where(take_u, k, ku), torch.where(take_u, bu, bbu)
-            best = (torch.maximum(best[0], vl), torch.minimum(best[1], vu))
+            best = (torch.where(take_l, vl, best[0]), torch.where(take_u, vu, best[1]))
         return kl, bbl, ku, bbu
 
 
