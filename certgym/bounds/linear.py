@@ -84,11 +84,17 @@ class Box:
         # box is concretised with them), so a caller changing its tensors must not reach lo/hi
         self.lo, self.hi, self.names = lo.clone(), hi.clone(), names
         lo, hi = self.lo, self.hi
-        # 0.5 lo + 0.5 hi cannot overflow; both are exact halvings (up to underflow), so the
-        # centre and radius carry one rounding each, which `concrete`'s pad covers
+        # 0.5 lo + 0.5 hi cannot overflow; both are exact halvings unless subnormal, so the
+        # centre and radius carry one rounding each, which `concrete`'s pad covers. Where a
+        # halving can underflow (|lo| or |hi| below 2^-1020), the concretisation uses
+        # radius + 2^-1021 (a normal float: subnormal operands are slow), which covers it.
         self.centre = 0.5 * lo + 0.5 * hi
         self.radius = 0.5 * (hi - lo)
-        self._spread = torch.stack([self.radius, self.centre.abs()], -1)  # (B, d, 2)
+        spread = self.radius
+        tiny = ((lo != 0) & (lo.abs() < 2.0**-1020)) | ((hi != 0) & (hi.abs() < 2.0**-1020))
+        if bool(tiny.any()):
+            spread = spread + 2.0**-1021
+        self._spread = torch.stack([spread, self.centre.abs()], -1)  # (B, d, 2)
         # The absolute floor of every offset pad, per cell: a coefficient that underflows
         # (error up to 2^-1075) moves A z by up to 2^-1075 sum_j max|z_j|.
         self.floor = TINY * (1.0 + (self.centre.abs() + self.radius).sum(1))
@@ -157,17 +163,20 @@ def _dot(A: Tensor, v: Tensor) -> Tensor:
 _EPS = EPS  # kept for importers
 
 
-def _concrete(A: Tensor, b: Tensor, box: Box) -> tuple[Tensor, Tensor, Tensor]:
+def _concrete(A: Tensor, b: Tensor, box: Box, scratch: bool = False):
     """`concrete` and the magnitude `M = |A| @ (|centre| + radius) + |b|` (>= max |A z| + |b|
-    over the box, up to a relative (d + 3) UNIT)."""
-    c = _dot(A, box.centre) + b
+    over the box, up to a relative (d + 3) UNIT). With `scratch`, A is a temporary that may be
+    overwritten (by |A|)."""
+    c = _dot(A, box.centre).add_(b)
     B, d = box.centre.shape
     # |A| @ radius (the half-range) and |A| @ |centre| in one product
-    sm = torch.bmm(A.abs().reshape(B, -1, d), box._spread)
+    absA = A.abs_() if scratch else A.abs()
+    sm = torch.bmm(absA.reshape(B, -1, d), box._spread)
     s, m = sm[..., 0].view(c.shape), sm[..., 1].view(c.shape)
-    M = s + m + b.abs()
-    pad = (d + 4.0) * EPS * M + 1e-300
-    return c - s - pad, c + s + pad, M
+    M = (s + m).add_(b.abs())
+    pad = (M * ((d + 4.0) * EPS)).add_(1e-300)
+    # (in-place updates of fresh temporaries: this runs for every LinearBounds)
+    return (c - s).sub_(pad), (c + s).add_(pad), M
 
 
 def concrete(A: Tensor, b: Tensor, box: Box) -> tuple[Tensor, Tensor]:
@@ -224,7 +233,9 @@ class LinearBounds:
             )
         self.lA, self.lb, self.uA, self.ub, self.box = lA, lb, uA, ub, box
         # both sides in one product (one call instead of two on this hot path)
-        mins, maxs, M = _concrete(torch.stack([lA, uA], 1), torch.stack([lb, ub], 1), box)
+        mins, maxs, M = _concrete(
+            torch.stack([lA, uA], 1), torch.stack([lb, ub], 1), box, scratch=True
+        )
         cl, lmax, umin, cu = mins[:, 0], maxs[:, 0], mins[:, 1], maxs[:, 1]
         # mag bounds |A z| + |b| on both sides; a side replaced by its constant below keeps a
         # valid mag, since lo and hi lie within the concretised range of the linear sides
@@ -387,9 +398,9 @@ class LinearBounds:
         lA, lb = self._scaled(kl, lower=True)
         uA, ub = self._scaled(ku, lower=False)
         f = self._floor()
-        pl = torch.add(f, kl.abs() * self.mag + bl.abs(), alpha=2.0 * EPS)
-        pu = torch.add(f, ku.abs() * self.mag + bu.abs(), alpha=2.0 * EPS)
-        return LinearBounds(lA, (lb + bl) - pl, uA, (ub + bu) + pu, self.box, lo, hi)
+        pl = kl.abs().mul_(self.mag).add_(bl.abs()).mul_(2.0 * EPS).add_(f)
+        pu = ku.abs().mul_(self.mag).add_(bu.abs()).mul_(2.0 * EPS).add_(f)
+        return LinearBounds(lA, lb.add_(bl).sub_(pl), uA, ub.add_(bu).add_(pu), self.box, lo, hi)
 
     # ---------------------------------------------------------------- arithmetic
     def __neg__(self) -> LinearBounds:
@@ -402,19 +413,21 @@ class LinearBounds:
             self._check_box(other)
             shape = torch.broadcast_shapes(self.shape, other.shape)
             a, b = self._broadcast_to(shape), other._broadcast_to(shape)
-            p = torch.add(a._floor(), a.mag + b.mag, alpha=2.0 * EPS)
+            # The interval part: one rounded sum each, one ulp outward (as `Interval` does, so
+            # the interval part is never looser than plain interval arithmetic).
+            p = (a.mag + b.mag).mul_(2.0 * EPS).add_(a._floor())
             return LinearBounds(
                 a.lA + b.lA,
-                (a.lb + b.lb) - p,
+                (a.lb + b.lb).sub_(p),
                 a.uA + b.uA,
-                (a.ub + b.ub) + p,
+                (a.ub + b.ub).add_(p),
                 self.box,
                 down(a.lo + b.lo),
                 up(a.hi + b.hi),
             )
         if isinstance(other, Interval):
             return self + LinearBounds.from_interval(other.lo, other.hi, self.box)
-        # a constant: A is unchanged and each offset is one rounded sum
+        # a constant: A is unchanged and each offset (and interval end) is one rounded sum
         c = _const(other, self.lb)
         a = self._broadcast_to(self._shape_with(c))
         return LinearBounds(
@@ -449,14 +462,11 @@ class LinearBounds:
         k = k.expand(a.shape)
         lA, lb = a._scaled(k, lower=True)
         uA, ub = a._scaled(k, lower=False)
-        pad = torch.add(a._floor(), k.abs() * a.mag, alpha=factor * EPS)
-        if quotient:
-            p, q = a.lo / div, a.hi / div
-        else:
-            p, q = a.lo * k, a.hi * k
-        return LinearBounds(
-            lA, lb - pad, uA, ub + pad, self.box, down(torch.minimum(p, q)), up(torch.maximum(p, q))
-        )
+        pad = k.abs().mul_(a.mag).mul_(factor * EPS).add_(a._floor())
+        # the interval part: true products (or quotients), each one rounded operation
+        p, q = (a.lo / div, a.hi / div) if quotient else (a.lo * k, a.hi * k)
+        lo, hi = down(torch.minimum(p, q)), up(torch.maximum(p, q))
+        return LinearBounds(lA, lb.sub_(pad), uA, ub.add_(pad), self.box, lo, hi)
 
     def _mul_bounds(self, other: LinearBounds) -> LinearBounds:
         """McCormick envelopes of x*y; per element the plane with the better value at the
@@ -489,9 +499,9 @@ class LinearBounds:
         # function it is off by 3 UNIT (|a| mag_x + |b| mag_y + |c|) and the shift by one UNIT
         # more; |a|, |b| <= mag_y, mag_x (up to the concretisation's slack) and |c| <= mag_x
         # mag_y, so 12 UNIT mag_x mag_y covers it: the pad is 8 EPS mag_x mag_y (16 UNIT).
-        pad = torch.add(x._floor(), x.mag * y.mag, alpha=8.0 * EPS)
+        pad = (x.mag * y.mag).mul_(8.0 * EPS).add_(x._floor())
         iv = Interval(lx, ux) * Interval(ly, uy)  # rounded outward
-        return LinearBounds(lA, lb - pad, uA, ub + pad, box, iv.lo, iv.hi)
+        return LinearBounds(lA, lb.sub_(pad), uA, ub.add_(pad), box, iv.lo, iv.hi)
 
     def __truediv__(self, other) -> LinearBounds:
         if isinstance(other, (LinearBounds, Interval)):

@@ -134,7 +134,9 @@ class PointSlope(Relaxation):
         if self.domain is not None:
             self.domain(l, u)
 
-    def _extremes(self, k: Tensor, l: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+    def _extremes(
+        self, k: Tensor, l: Tensor, u: Tensor, vmax: Tensor | None = None, zero: bool = False
+    ) -> tuple[Tensor, Tensor]:
         """Sound min and max of h(v) = f(v) - k v over [l, u], for the exact real f and for
         torch's float64 f alike.
 
@@ -151,7 +153,8 @@ class PointSlope(Relaxation):
           conditioned (slopes within 1e-16 of ±1) delta is larger but |f''| = |sin v*| is
           small in proportion, and the term 8 EPS |k| max|v| covers it.
         So pad = 8 EPS (M_h + |k| max|v|) + 16 EPS^2 curvature (min(max|v|, crit_max)^2 + 1)
-        + TINY, which is 4 times the sum of the first two items."""
+        + TINY, which is 4 times the sum of the first two items. (`vmax` = max|v| may be
+        passed in; `zero` says that k is 0.)"""
         shape = torch.broadcast_shapes(k.shape, l.shape, u.shape)
         cands = [l, u] + [_clamp_into(p, l, u) for p in self.critical(k, l, u)]
         if len(cands) * math.prod(shape) <= _STACK_MAX:
@@ -164,12 +167,16 @@ class PointSlope(Relaxation):
                 h = self._f(p) - k * p
                 lo = h if lo is None else torch.minimum(lo, h)
                 hi = h if hi is None else torch.maximum(hi, h)
-        vmax = torch.maximum(l.abs(), u.abs())
-        pad = 8.0 * EPS * (torch.maximum(lo.abs(), hi.abs()) + k.abs() * vmax) + TINY
+        if vmax is None:
+            vmax = torch.maximum(l.abs(), u.abs())
+        pad = torch.maximum(hi, -lo)  # = max(|lo|, |hi|), as lo <= hi
+        if not zero:
+            pad = pad + k.abs() * vmax
+        pad = pad.mul_(8.0 * EPS).add_(TINY)
         if self.curvature > 0:
             w = vmax.clamp(max=self.crit_max)
-            pad = pad + (16.0 * EPS * EPS * self.curvature) * (w * w + 1.0)
-        return lo - pad, hi + pad
+            pad = pad.add_((w * w + 1.0).mul_(16.0 * EPS * EPS * self.curvature))
+        return lo - pad, hi.add_(pad)
 
     def _wide(self, l: Tensor, u: Tensor):
         """Where |v| exceeds `limit` (None when nowhere)."""
@@ -180,7 +187,7 @@ class PointSlope(Relaxation):
 
     def image(self, l: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
         self.check(l, u)
-        lo, hi = self._extremes(torch.zeros_like(l), l, u)
+        lo, hi = self._extremes(torch.zeros_like(l), l, u, zero=True)
         lo, hi = lo.clamp(min=self.fmin), hi.clamp(max=self.fmax)
         wide = self._wide(l, u)
         if wide is not None:
@@ -212,10 +219,11 @@ class PointSlope(Relaxation):
         )
 
     def _lines(self, l: Tensor, u: Tensor, slopes=None):
+        vmax = torch.maximum(l.abs(), u.abs())
         if slopes is not None:
             kl, ku = slopes
-            bl, _ = self._extremes(kl, l, u)
-            _, bu = self._extremes(ku, l, u)
+            bl, _ = self._extremes(kl, l, u, vmax)
+            _, bu = self._extremes(ku, l, u, vmax)
             return kl, bl, ku, bu
         # each side keeps the candidate slope whose line is best at the midpoint (the first of
         # equals); a NaN or infinite candidate (an overflowing tangent) is never kept
@@ -223,7 +231,7 @@ class PointSlope(Relaxation):
         mid = 0.5 * (l + u)
         if len(ks) * ks[0].numel() <= _STACK_MAX:  # every slope at once: (n_slopes, *shape)
             ks = torch.stack(ks)
-            bl, bu = self._extremes(ks, l, u)
+            bl, bu = self._extremes(ks, l, u, vmax)
             vl = torch.nan_to_num(ks * mid + bl, nan=-math.inf)
             vu = torch.nan_to_num(ks * mid + bu, nan=math.inf)
             il, iu = vl.argmax(0, keepdim=True), vu.argmin(0, keepdim=True)
@@ -232,7 +240,7 @@ class PointSlope(Relaxation):
             return kl, bbl, ku, bbu
         best = None
         for k in ks:
-            bl, bu = self._extremes(k, l, u)
+            bl, bu = self._extremes(k, l, u, vmax)
             vl, vu = k * mid + bl, k * mid + bu
             if best is None:
                 # a NaN here would never be replaced (NaN > x is false); later NaNs are never

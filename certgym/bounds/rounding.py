@@ -30,7 +30,10 @@ from torch import Tensor
 
 EPS = 2.0**-52  # float64 machine epsilon: the gap between 1 and the next float
 UNIT = 2.0**-53  # unit roundoff: |fl(x) - x| <= UNIT |x| in the normal range
-TINY = 2.0**-1060  # absolute floor of every pad: covers 2^14 underflowing products of 2^-1074
+# Absolute floor of every pad: covers 2^74 underflowing products (2^-1075 each). It is a
+# NORMAL float on purpose: arithmetic with subnormal operands takes a slow microcode path on
+# x86 (about 10 ns instead of 0.3 ns per element), so no pad may ever be subnormal.
+TINY = 2.0**-1000
 
 _INF: dict = {}
 
