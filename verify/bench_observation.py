@@ -2,6 +2,12 @@
 
     python verify/bench_observation.py     # writes results/observation_runtime.{json,md}
                                            # and results/observation_bounds_<env>_100px.png
+    python verify/bench_observation.py --base 55cca63   # the commit to compare with (default)
+
+Same run, before and after (100 px): the base commit's tree is exported with `git archive`
+into a temporary folder and a worker subprocess times the 100 px bounds of every mode on it
+and on this checkout in turn (`--rounds` times each, the order swapped every round; best per
+side), so both sides see the same machine load.
 
 Boxes (velocities fixed): Pendulum theta in [40, 45] deg; Acrobot theta1 in [45, 50] deg and
 theta2 in [10, 13] deg (the paper's example); CartPole x in [-0.1, 0.1] and theta in [-3, 3]
@@ -18,16 +24,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import subprocess
+import sys
+import tempfile
 from pathlib import Path
 
-import torch
-
-from certgym.bounds import Box
-from certgym.perception import OBSERVATION_MODES as MODES
-from certgym.perception import observation_bounds
-from certgym.plotting import observation_bounds_figure, save_figure
-from certgym.scene import make_scene, render
-from certgym.utils import machine_info, progress, timed
+ROOT = Path(__file__).resolve().parents[1]
 
 d2r = math.radians
 SIZES = (10, 25, 50, 100)
@@ -43,7 +46,59 @@ PAPER_SECONDS = {  # the paper's Table (i9 CPU with an RTX 4090), seconds per ob
 }
 
 
+def worker(repeat: int) -> None:
+    """Seconds of the 100 px bounds per env and mode with the certgym found on sys.path
+    (best of `repeat` after a warm-up), printed as JSON."""
+    from certgym.bounds import Box
+    from certgym.perception import OBSERVATION_MODES, observation_bounds
+    from certgym.scene import make_scene
+    from certgym.utils import timed
+
+    out = {}
+    for env, (name, lo, hi) in BOXES.items():
+        scene = make_scene(name, 100)
+        box = Box(lo, hi)
+        out[env] = {
+            m: timed(lambda m=m, s=scene, b=box: observation_bounds(s, b, mode=m), repeat=repeat)
+            for m in OBSERVATION_MODES
+        }
+    print(json.dumps(out))
+
+
+def compare(base: str, rounds: int, repeat: int) -> dict:
+    """{"base": {env: {mode: s}}, "now": ...}: best of `rounds` interleaved worker runs."""
+    best: dict = {"base": {}, "now": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        archive = subprocess.run(
+            ["git", "-C", str(ROOT), "archive", base], capture_output=True, check=True
+        ).stdout
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+        order = (("base", Path(tmp)), ("now", ROOT))
+        for r in range(rounds):
+            for side, root in order if r % 2 == 0 else order[::-1]:
+                with tempfile.TemporaryDirectory() as cwd:
+                    res = subprocess.run(
+                        [sys.executable, str(Path(__file__).resolve()), "--worker"]
+                        + ["--repeat", str(repeat)],
+                        cwd=cwd,
+                        env=dict(os.environ, PYTHONPATH=str(root)),
+                        capture_output=True,
+                        text=True,
+                        check=True,
+                    )
+                got = json.loads(res.stdout.strip().splitlines()[-1])
+                for env, modes in got.items():
+                    mine = best[side].setdefault(env, {})
+                    for m, sec in modes.items():
+                        mine[m] = min(sec, mine.get(m, math.inf))
+            print(f"comparison round {r + 1}/{rounds} done", file=sys.stderr)
+    return best
+
+
 def measure(scene, box, mode, z, repeat):
+    from certgym.perception import observation_bounds
+    from certgym.utils import timed
+
     seconds = timed(lambda: observation_bounds(scene, box, mode=mode), repeat=repeat)
     b = observation_bounds(scene, box, mode=mode)
     widths = []
@@ -58,7 +113,22 @@ def main(argv=None) -> None:
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--samples", type=int, default=1000)
     parser.add_argument("--out", default="results")
+    parser.add_argument("--base", default="55cca63", help="commit to compare with; 'none' skips")
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.worker:
+        worker(args.repeat)
+        return
+    import torch
+
+    from certgym.bounds import Box
+    from certgym.perception import OBSERVATION_MODES as MODES
+    from certgym.perception import observation_bounds
+    from certgym.plotting import observation_bounds_figure, save_figure
+    from certgym.scene import make_scene, render
+    from certgym.utils import machine_info, progress
+
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     table: dict = {}
@@ -88,6 +158,10 @@ def main(argv=None) -> None:
             + "  ".join(f"{m} {row[m]['mean_width']:.5f}" for m in MODES)
             + f"  sampled {sampled:.5f}"
         )
+    cmp = None
+    if args.base != "none":
+        cmp = compare(args.base, args.rounds, args.repeat)
+        table["base_comparison"] = {"base": args.base, "rounds": args.rounds, **cmp}
     (out / "observation_runtime.json").write_text(json.dumps(table, indent=2) + "\n")
 
     head = " | ".join(f"{s} px" for s in SIZES)
@@ -135,6 +209,31 @@ def main(argv=None) -> None:
             m = r["modes"]
             cells = " | ".join(f"{m[k]['seconds']:.4f} / {m[k]['mean_width']:.5f}" for k in MODES)
             lines.append(f"| {env} | {s} | {cells} | {r['sampled_range']:.5f} |")
+    if cmp is not None:
+        lines += [
+            "",
+            f"## 100 px: this checkout beside commit `{args.base}` (same run)",
+            "",
+            "Seconds per 100 px observation bound, best of "
+            f"{args.repeat} timings per worker run and of {args.rounds} worker runs per side,",
+            "the two sides alternating (see the script's docstring). Base: before directed",
+            "rounding (issue 10); now: with it.",
+            "",
+            "| env | mode | base (s) | now (s) | now / base |",
+            "|---|---|---|---|---|",
+        ]
+        worst = 0.0
+        for env in BOXES:
+            for m in MODES:
+                b, n = cmp["base"][env][m], cmp["now"][env][m]
+                if m == "state":
+                    worst = max(worst, n / b)
+                lines.append(f"| {env} | {m} | {b:.4f} | {n:.4f} | {n / b:.2f} |")
+        lines += [
+            "",
+            f"Default (`state`) mode at 100 px: worst now / base = {worst:.2f} (goal: at most "
+            f"1.10): {'met' if worst <= 1.10 else 'NOT met'} on this machine.",
+        ]
     (out / "observation_runtime.md").write_text("\n".join(lines) + "\n")
 
     for env in ("Acrobot", "CartPole"):
