@@ -28,9 +28,10 @@ class Interval:
 
     Example:
         >>> import torch
-        >>> x = Interval(torch.tensor([0.0]), torch.tensor([1.0]))
-        >>> (x * x - x).lo.item(), (x * x - x).hi.item()
-        (-1.0, 1.0)
+        >>> x = Interval(torch.zeros(1, dtype=torch.float64), torch.ones(1, dtype=torch.float64))
+        >>> y = x * x - x  # each end rounded one ulp outward
+        >>> y.lo.item(), y.hi.item()
+        (-1.0000000000000002, 1.0000000000000004)
     """
 
     __slots__ = ("lo", "hi")

@@ -176,7 +176,7 @@ class PointSlope(Relaxation):
         if self.curvature > 0:
             w = vmax.clamp(max=self.crit_max)
             pad = pad.add_((w * w + 1.0).mul_(16.0 * EPS * EPS * self.curvature))
-        return lo - pad, hi.add_(pad)
+        return lo - pad, hi + pad  # (not in place: alpha-CROWN differentiates through amax)
 
     def _wide(self, l: Tensor, u: Tensor):
         """Where |v| exceeds `limit` (None when nowhere)."""

@@ -47,14 +47,18 @@ def _inf(like: Tensor, sign: float) -> Tensor:
 
 
 def down(x: Tensor) -> Tensor:
-    """The next float below x: a lower bound of the exact result of the ONE correctly rounded
-    operation that produced x (or of any real within half an ulp of x)."""
-    return torch.nextafter(x, _inf(x, -1.0))
+    """A float below x by about one ulp: a lower bound of the exact result of the ONE correctly
+    rounded operation that produced x (or of any real within half an ulp of x).
+
+    It is `nextafter(fl(x - TINY))`, which is at most `nextafter(x)` (rounding is monotone) and
+    never subnormal: `nextafter(0)` alone would be 5e-324, and subnormal operands take x86's
+    slow path in every later operation. (TINY = 2^-1000 is absorbed unless |x| < 2^-947.)"""
+    return torch.nextafter(x - TINY, _inf(x, -1.0))
 
 
 def up(x: Tensor) -> Tensor:
-    """The next float above x (see `down`)."""
-    return torch.nextafter(x, _inf(x, 1.0))
+    """A float above x by about one ulp (see `down`)."""
+    return torch.nextafter(x + TINY, _inf(x, 1.0))
 
 
 def gamma(n: int) -> float:
