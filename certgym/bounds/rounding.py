@@ -24,6 +24,7 @@ on the coefficients (see `LinearBounds`).
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 
 import torch
 from torch import Tensor
@@ -46,6 +47,23 @@ def _inf(like: Tensor, sign: float) -> Tensor:
     return t
 
 
+_NEAREST = [False]
+
+
+@contextmanager
+def nearest():
+    """Within this block `down` and `up` return their argument: Interval arithmetic rounds to
+    nearest. Only for a computation whose whole rounding error is then covered by one proved
+    pad (the per-pixel inverse map of `certgym.perception.pixels._source_rect`): a pad there
+    costs two operations per end point, one ulp per operation costs two per operation."""
+    prev = _NEAREST[0]
+    _NEAREST[0] = True
+    try:
+        yield
+    finally:
+        _NEAREST[0] = prev
+
+
 def down(x: Tensor) -> Tensor:
     """A float below x by about one ulp: a lower bound of the exact result of the ONE correctly
     rounded operation that produced x (or of any real within half an ulp of x).
@@ -53,11 +71,15 @@ def down(x: Tensor) -> Tensor:
     It is `nextafter(fl(x - TINY))`, which is at most `nextafter(x)` (rounding is monotone) and
     never subnormal: `nextafter(0)` alone would be 5e-324, and subnormal operands take x86's
     slow path in every later operation. (TINY = 2^-1000 is absorbed unless |x| < 2^-947.)"""
+    if _NEAREST[0]:
+        return x
     return torch.nextafter(x - TINY, _inf(x, -1.0))
 
 
 def up(x: Tensor) -> Tensor:
     """A float above x by about one ulp (see `down`)."""
+    if _NEAREST[0]:
+        return x
     return torch.nextafter(x + TINY, _inf(x, 1.0))
 
 

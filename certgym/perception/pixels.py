@@ -45,7 +45,7 @@ import torch
 from torch import Tensor
 
 from certgym.bounds import DTYPE, Box, Interval, split_edges
-from certgym.bounds.rounding import EPS, up
+from certgym.bounds.rounding import EPS, TINY, UNIT, nearest, up, widen
 from certgym.scene.scene import Entity, Scene, bilinear
 from certgym.scene.transforms import Pose, apply, inverse_map
 
@@ -268,13 +268,50 @@ def _lattice_range(entity: Entity, x0, x1, y0, y1, fx0, fy0, under):
     return lo, hi, clo, chi
 
 
-def _source_rect(pose: Pose, e: Entity, px: Tensor, py: Tensor) -> tuple[Interval, Interval]:
+def _magnitude(v) -> Tensor | float:
+    """max |v| of a number, tensor or Interval field of a pose."""
+    if isinstance(v, Interval):
+        return torch.maximum(v.lo.abs(), v.hi.abs())
+    if isinstance(v, Tensor):
+        return v.abs()
+    return abs(float(v))
+
+
+def _source_rect(
+    pose: Pose, e: Entity, px: Tensor, py: Tensor, size: float
+) -> tuple[Interval, Interval]:
     """Interval rectangle of sprite points seen by pixel centres (px, py) under a pose whose
-    fields are Intervals or numbers."""
-    qx, qy = inverse_map(pose, e.pivot, (px, py))
+    fields are Intervals or numbers; `size`, the image side, bounds every real pixel centre.
+
+    The inverse map `q = pivot + R(-angle) (p - t) / scale` runs on (boxes, pixels, cells)
+    arrays, so it is computed in round-to-nearest Interval arithmetic and widened once by a
+    bound of everything rounding can have moved it by. With M = |px| + |py| + |tx| + |ty| and
+    I = |1 / scale| (their largest values), the differences p - t are off by at most u M, the
+    rotation's products and sum (|cos|, |sin| <= 1) by 6 u M in all, the scaling by 8 u I M,
+    the pivot's sum by u |q| more, |q| <= |pivot| + 2 I M: under 11 u (I M + |pivot|). The
+    renderer's own float64 q (the same operations) is off by as much again. The pad,
+    32 u (I M + |pivot|) + 2 u |q|, covers both with room; the pose fields themselves come
+    outward rounded from the pose map."""
+    with nearest():
+        qx, qy = inverse_map(pose, e.pivot, (px, py))
     qx = qx if isinstance(qx, Interval) else Interval.point(torch.as_tensor(qx, dtype=DTYPE))
     qy = qy if isinstance(qy, Interval) else Interval.point(torch.as_tensor(qy, dtype=DTYPE))
-    return qx, qy
+    # (pixel centres lie in [0, size]; padding slots beyond it are discarded later)
+    M = 2.0 * float(size) + _magnitude(pose.tx) + _magnitude(pose.ty)
+    inv = _inv_magnitude(pose.scale)
+    piv = abs(e.pivot[0]) + abs(e.pivot[1])
+    IM = inv * M
+    pad = 32.0 * UNIT * (IM + piv) + 2.0 * UNIT * (piv + 2.0 * IM) + TINY
+    return Interval(*widen(qx.lo, qx.hi, pad)), Interval(*widen(qy.lo, qy.hi, pad))
+
+
+def _inv_magnitude(scale) -> Tensor | float:
+    """max |1 / scale| over a scale field (a number, tensor or Interval away from 0)."""
+    if isinstance(scale, Interval):
+        return 1.0 / torch.minimum(scale.lo.abs(), scale.hi.abs()) * (1.0 + 4.0 * UNIT)
+    if isinstance(scale, Tensor):
+        return 1.0 / scale.abs() * (1.0 + 4.0 * UNIT)
+    return 1.0 / abs(float(scale)) * (1.0 + 4.0 * UNIT)
 
 
 def _window(pose: Pose, e: Entity, N: int, B: int, device) -> tuple[Tensor, Tensor, Tensor]:
@@ -284,7 +321,10 @@ def _window(pose: Pose, e: Entity, N: int, B: int, device) -> tuple[Tensor, Tens
     x0, y0, x1, y1 = e.support()
     cx = torch.tensor([x0, x1, x1, x0], dtype=DTYPE, device=device)[None]
     cy = torch.tensor([y0, y0, y1, y1], dtype=DTYPE, device=device)[None]
-    X, Y = apply(pose, e.pivot, (cx, cy))
+    # round to nearest: the margins below (16 ulps of the coordinates, and 1e-6 px) cover the
+    # few roundings of `apply` (the pose fields come outward rounded)
+    with nearest():
+        X, Y = apply(pose, e.pivot, (cx, cy))
     X = (
         X
         if isinstance(X, Interval)
@@ -382,7 +422,7 @@ def footprint(
         idx = index
         px = (idx % N).to(DTYPE) + 0.5
         py = torch.div(idx, N, rounding_mode="floor").to(DTYPE) + 0.5
-    qx, qy = _source_rect(cell_pose, entity, px[:, :, None], py[:, :, None])  # (B, M, Q)
+    qx, qy = _source_rect(cell_pose, entity, px[:, :, None], py[:, :, None], N)  # (B, M, Q)
     shape = (B, px.shape[1], Q)
     # the rectangles contain the renderer's float sprite points (outward interval arithmetic);
     # `bilinear_range` widens them for grid_sample's own rounding
