@@ -133,22 +133,36 @@ def main(argv=None) -> dict:
         device="cpu",
         policy_kwargs=policy_kwargs("tiny" if args.quick else "sb3", center=env),
     )
-    cert = CertCallback(env=env, system=SYSTEM, initial_box=box, horizon=horizon, every=every,
-                        config=light, properties=props)
+    cert = CertCallback(
+        env=env,
+        system=SYSTEM,
+        initial_box=box,
+        horizon=horizon,
+        every=every,
+        config=light,
+        properties=props,
+    )
     model.learn(total_timesteps=steps, callback=cert)
-    print(f"trained {steps} steps; verified during training at "
-          f"{[r['timesteps'] for r in cert.results]} with "
-          f"{[r['escapes'] for r in cert.results]} escapes")
+    print(
+        f"trained {steps} steps; verified during training at "
+        f"{[r['timesteps'] for r in cert.results]} with "
+        f"{[r['escapes'] for r in cert.results]} escapes"
+    )
 
     # VERIFICATION of the trained policy
     cfg = ReachConfig(max_cells=32, split_depth=4, n_samples=samples, progress=not args.quick)
-    result = reach(model, env.scene, horizon, box, config=cfg, properties=props,
-                   system=SYSTEM, env=env)
+    result = reach(
+        model, env.scene, horizon, box, config=cfg, properties=props, system=SYSTEM, env=env
+    )
     for t, b in enumerate(result.boxes):
-        print(f"step {t:2d}: position [{b[0, 0]:+.4f}, {b[0, 1]:+.4f}]  "
-              f"velocity [{b[1, 0]:+.5f}, {b[1, 1]:+.5f}]")
-    print(f"escapes: {result.escapes} of {result.n_samples}; properties: "
-          + ", ".join(f"{p['variable']} {p['status']}" for p in result.properties))
+        print(
+            f"step {t:2d}: position [{b[0, 0]:+.4f}, {b[0, 1]:+.4f}]  "
+            f"velocity [{b[1, 0]:+.5f}, {b[1, 1]:+.5f}]"
+        )
+    print(
+        f"escapes: {result.escapes} of {result.n_samples}; properties: "
+        + ", ".join(f"{p['variable']} {p['status']}" for p in result.properties)
+    )
     return {"result": result, "cert": cert.results}
 
 

@@ -17,7 +17,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _example():
-    spec = importlib.util.spec_from_file_location("mountain_car", ROOT / "examples" / "mountain_car.py")
+    spec = importlib.util.spec_from_file_location(
+        "mountain_car", ROOT / "examples" / "mountain_car.py"
+    )
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -43,8 +45,11 @@ def test_mountain_car_step_bounds_sound():
     """The step's bounds hold on samples (corners, the wall, both sides of every clip)."""
     mc = _example()
     g = torch.Generator().manual_seed(0)
-    for lo, hi in (([-1.25, -0.08], [-1.1, 0.02]), ([-0.6, -0.01], [-0.4, 0.01]),
-                   ([0.5, 0.0], [0.65, 0.08])):
+    for lo, hi in (
+        ([-1.25, -0.08], [-1.1, 0.02]),
+        ([-0.6, -0.01], [-0.4, 0.01]),
+        ([0.5, 0.0], [0.65, 0.08]),
+    ):
         box = Box(lo, hi)
         z = box.sample(600, generator=g)
         for u in (-1.0, 0.0, 1.0):

@@ -1,7 +1,7 @@
 """Reach sets as unions of cells: the cells, and how they are cut, wrapped, clipped and merged.
 
 Holds `Cells` (a batch of cells of one step), `partition_box` (an exact number of equal cells
-of a box), `edges` (the cut points of an interval, from one monotone formula), `bisect`,
+of a box, cut by `certgym.bounds.split_edges`: exact, shared end points), `bisect`,
 `wrap_angles` (periodic angles as arcs), `clip` (intersection with limits or an enveloping
 box), `merge` (down to a cell budget), and the arc helpers `arc_hull` and `arc_frame` that
 reports and checks use.
@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from certgym.bounds import DTYPE, Box, concrete
+from certgym.bounds import DTYPE, Box, concrete, split_edges
 
 TWO_PI = 2.0 * math.pi
 PI_UP = math.nextafter(math.pi, math.inf)  # above the real pi (math.pi lies below it)
@@ -115,15 +115,6 @@ class Cells:
 # ------------------------------------------------------------------------------ cutting
 
 
-def edges(lo: float, hi: float, n: int) -> np.ndarray:
-    """n + 1 cut points of [lo, hi]: exactly lo first and hi last, `lo + (hi - lo) k / n`
-    between (monotone in k, so neighbouring cells share their end points and cover [lo, hi])."""
-    k = np.arange(n + 1, dtype=np.float64)
-    e = lo + (hi - lo) * (k / n)
-    e[0], e[-1] = lo, hi
-    return np.minimum(np.maximum.accumulate(e), hi)
-
-
 def _factor_counts(widths: np.ndarray, k: int) -> list[int]:
     """Cells per variable with product exactly k: k's prime factors, largest first, each to the
     live variable whose cells are then widest."""
@@ -153,7 +144,10 @@ def partition_box(lo: np.ndarray, hi: np.ndarray, k: int) -> tuple[np.ndarray, n
             f"partition_box: cannot cut a box of zero width in every variable into {k} cells"
         )
     counts = _factor_counts(widths, int(k)) if k > 1 else [1] * len(lo)
-    axes = [edges(lo[j], hi[j], counts[j]) for j in range(len(lo))]
+    axes = [
+        split_edges(torch.tensor(lo[j], dtype=DTYPE), torch.tensor(hi[j], dtype=DTYPE), c).numpy()
+        for j, c in enumerate(counts)
+    ]
     grids = np.meshgrid(*[np.arange(c) for c in counts], indexing="ij")
     idx = np.stack([g.reshape(-1) for g in grids], 1)
     clo = np.stack([axes[j][idx[:, j]] for j in range(len(lo))], 1)
