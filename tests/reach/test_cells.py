@@ -15,7 +15,6 @@ from certgym.reach.cells import (
     arc_hull,
     bisect,
     clip,
-    edges,
     merge,
     partition_box,
     wrap_angles,
@@ -41,9 +40,14 @@ def _cells(lo, hi, leaf=None):
         (3000001.3604874373, 3000001.361656179, 6),
     ],
 )
-def test_edges_exact_and_monotone(lo, hi, n):
-    e = edges(lo, hi, n)
-    assert e[0] == lo and e[-1] == hi and (np.diff(e) >= 0).all() and len(e) == n + 1
+def test_partition_cuts_are_exact_and_shared(lo, hi, n):
+    """The cells of a partition start exactly at the box's lower end, end exactly at its upper
+    end, and neighbours share their end points (no gap, even at 1e11)."""
+    clo, chi = partition_box(np.array([lo]), np.array([hi]), n)
+    order = np.argsort(clo[:, 0])
+    clo, chi = clo[order, 0], chi[order, 0]
+    assert clo[0] == lo and chi[-1] == hi and (clo[1:] == chi[:-1]).all()
+    assert (chi >= clo).all()
 
 
 @pytest.mark.parametrize("k", [1, 2, 3, 7, 8, 12, 64])
