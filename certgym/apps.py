@@ -818,16 +818,13 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         raise AppError(str(err)) from err
     callbacks = [ProgressCallback(total, every=max(total // 20, 1))]
     if cert_every:
-
         # a built-in env by name; a user's as its (scene, system, env)
         where = (
             dict(env=spec.name, image_size=size)
             if spec.builtin
             else dict(env=first.env, scene=first.scene, system=first.system)
         )
-        cert_cfg = reach_config(
-            cert, "train.cert", n_samples=cert_samples, progress=False
-        )
+        cert_cfg = reach_config(cert, "train.cert", n_samples=cert_samples, progress=False)
         try:
             callbacks.append(
                 CertCallback(

@@ -32,7 +32,6 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-
 @pytest.fixture(autouse=True)
 def _no_children_of_other_tests():
     """Processes other tests left (joblib's reusable loky workers live on for minutes) are not
@@ -44,6 +43,7 @@ def _no_children_of_other_tests():
     else:
         get_reusable_executor().shutdown(wait=True)
     yield
+
 
 def gone(pid: int) -> bool:
     """The process has exited (and been reaped, or is a zombie)."""

@@ -69,7 +69,13 @@ def test_folded_specification_never_looser_and_sound(c):
     C = torch.tensor([[1.0, -1.0, 0.0], [0.0, 1.0, -1.0], [-1.0, 0.0, 1.0]], dtype=DTYPE)
     folded = crown(net, x, C=C)
     plain = crown(net, x, C=C, config=CrownConfig(fold=False))
-    assert (folded.lower() >= plain.lower()).all() and (folded.upper() <= plain.upper()).all()
+    # "Never looser" is a claim about the exact bounds. Both are computed in float64 and
+    # rounded outward by their own error terms, so on a degenerate box, where the two are
+    # equal in exact arithmetic, either may come out wider by a few ulps. Soundness (below)
+    # stays at tolerance 0.
+    slack = 1e-12 * (1.0 + plain.lower().abs().maximum(plain.upper().abs()))
+    assert (folded.lower() >= plain.lower() - slack).all()
+    assert (folded.upper() <= plain.upper() + slack).all()
     z = sample_box(box, 300, g)
     _assert_sound(folded, z, _values(net, x, z, g) @ C.T, "folded")
 
