@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import textwrap
+import re
 import warnings
 from pathlib import Path
 
@@ -263,19 +263,12 @@ def test_reset_options_narrow_the_initial_states():
 
 
 def readme_python_blocks(section: str) -> list[str]:
-    """The indented code blocks of a README section that are Python (start with an import)."""
+    """The fenced ```python blocks of a README section, up to its first subsection."""
     text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     start = text.index(section)
     end = text.find("\n## ", start + len(section))
-    blocks, current = [], []
-    for line in text[start : end if end > 0 else None].splitlines() + ["end"]:
-        if line.startswith("    ") or (current and not line.strip()):
-            current.append(line)
-            continue
-        if current:
-            blocks.append(textwrap.dedent("\n".join(current)))
-        current = []
-    return [b for b in blocks if b.lstrip().startswith(("import ", "from "))]
+    part = text[start : end if end > 0 else None].split("\n### ")[0]  # its lead, to a subsection
+    return re.findall(r"^```python\n(.*?)^```", part, flags=re.S | re.M)
 
 
 def test_readme_pixel_environment_snippets_run(tmp_path, monkeypatch):
@@ -283,7 +276,7 @@ def test_readme_pixel_environment_snippets_run(tmp_path, monkeypatch):
     namespace (the video one only where moviepy is installed)."""
     monkeypatch.chdir(tmp_path)
     blocks = readme_python_blocks("## Pixel-observation environments")
-    assert len(blocks) == 4
+    assert len(blocks) == 3
     namespace: dict = {}
     for block in blocks:
         if "RecordVideo" in block:
@@ -292,6 +285,7 @@ def test_readme_pixel_environment_snippets_run(tmp_path, monkeypatch):
             except ImportError:
                 continue
         exec(compile(block, "README.md", "exec"), namespace)
-    assert namespace["obs"].shape == (3 * 48 * 48 + 1,)
-    assert namespace["env"].observation_space.contains(namespace["obs"])
-    assert namespace["venv"].num_envs == 8
+    venv = namespace["venv"]
+    assert venv.num_envs == 8
+    assert namespace["obs"].shape == (8, 3 * 25 * 25 + 2)  # CartPole: image, x_dot, theta_dot
+    assert all(venv.observation_space.contains(o) for o in namespace["obs"])

@@ -47,10 +47,10 @@ ENVS = ("cartpole", "pendulum", "acrobot")
 SETTINGS = {
     "single": dict(mode="tight", max_cells=1, split_depth=0),
     "partition64": dict(mode="tight", partitions=64, max_cells=64, split_depth=0),
-    "split K=64": dict(mode="tight", max_cells=64),
-    "split K=256": dict(mode="tight", max_cells=256),
-    "split K=1024": dict(mode="tight", max_cells=1024),
-    "symbolic K=256": dict(mode="symbolic", max_cells=256),
+    "split K=64": dict(mode="tight", max_cells=64, split_depth=8),
+    "split K=256": dict(mode="tight", max_cells=256, split_depth=8),
+    "split K=1024": dict(mode="tight", max_cells=1024, split_depth=8),
+    "symbolic K=256": dict(mode="symbolic", max_cells=256, split_depth=8),
 }
 GOALS = """\
 Goals (issue 11), from the paper's boxes on this 2-core CPU:

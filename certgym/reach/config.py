@@ -56,8 +56,8 @@ class ReachConfig:
     """
 
     mode: str = "symbolic"
-    max_cells: int = 256
-    split_depth: int = 8
+    max_cells: int = 64
+    split_depth: int = 6
     action_tol: float = 1e-3
     partitions: int = 1
     partition: str = "uniform"
