@@ -13,7 +13,8 @@ import argparse
 import math
 import sys
 
-from certgym.apps import BUILTIN_STATE_NAMES, AppError, _builtin_name
+from certgym.apps import BUILTIN_STATE_NAMES, AppError
+from certgym.apps.config import _builtin_name
 
 # A representative state per environment (Gymnasium's state vector order).
 EXAMPLE_STATE = {

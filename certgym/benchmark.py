@@ -26,9 +26,6 @@ from omegaconf import DictConfig
 
 from certgym.apps import (
     AppError,
-    _box_from,
-    _int,
-    _plain,
     check_verify,
     env_parts,
     env_spec,
@@ -37,6 +34,7 @@ from certgym.apps import (
     verify,
     write_job_record,
 )
+from certgym.apps.config import _box_from, _int, _plain
 
 KINDS = ("observation", "reach")
 # The paper's Table (i9 CPU + RTX 4090): seconds per observation bound, by env and image size.
@@ -110,7 +108,7 @@ def run_job(cfg: DictConfig, run_dir: Path) -> dict:
 
 
 def _observation_job(cfg, run_dir: Path, bench: dict) -> dict:
-    from certgym.apps import _threads
+    from certgym.apps.config import _threads
 
     spec = env_spec(cfg)
     rcfg = reach_config(cfg.verify, "verify")
@@ -183,7 +181,7 @@ def _stand_in(cfg, parts, path: Path) -> None:
 
 
 def _reach_job(cfg, run_dir: Path, bench: dict) -> dict:
-    from certgym.apps import _threads
+    from certgym.apps.config import _threads
 
     job = check_verify(cfg, need_policy=not bench["untrained_fallback"])
     _threads(cfg)
@@ -245,7 +243,7 @@ def collect(sweep_dir, out=None, records=None) -> list[Path]:
     sweep_dir = Path(sweep_dir)
     out = Path(out) if out else sweep_dir
     if not out.is_absolute():
-        from certgym.apps import _abs
+        from certgym.apps.config import _abs
 
         out = _abs(str(out))
     records = read_records(sweep_dir) if records is None else records
@@ -559,160 +557,3 @@ def read_collect_dir(path) -> Path:
     if not p.is_dir():
         raise AppError(f"collect: no such sweep directory {p}")
     return p
-
-
-# ------------------------------------------------------------------------- launcher timing
-
-SPEED_LAUNCHERS = ("serial", "joblib", "ray", "submitit_local")
-
-
-def _parse_launcher(entry) -> tuple[str, int | None]:
-    """'joblib' or 'serial:1' (a launcher, and the torch threads per job it is timed with)."""
-    name, _, threads = str(entry).partition(":")
-    if name not in SPEED_LAUNCHERS:
-        raise AppError(f"sweep_speed: unknown launcher {name!r}; choose from {SPEED_LAUNCHERS}")
-    if threads and not threads.isdigit():
-        raise AppError(f"sweep_speed: threads after ':' must be an integer, got {entry!r}")
-    return name, int(threads) if threads else None
-
-
-def concurrency(records: list[dict]) -> int:
-    """The most jobs whose [started, finished] intervals overlap at one moment."""
-    events = []
-    for r in records:
-        if isinstance(r.get("started"), (int, float)) and isinstance(
-            r.get("finished"), (int, float)
-        ):
-            events += [(r["started"], 1), (r["finished"], -1)]
-    best = cur = 0
-    for _, d in sorted(events, key=lambda e: (e[0], e[1])):
-        cur += d
-        best = max(best, cur)
-    return best
-
-
-def sweep_speed(cfg) -> dict:
-    """Time `python verify/benchmark.py -m experiment=sweep` under each launcher of
-    `cfg.sweep_speed`, one after another in this run, and write sweep_speed.md/.json to `out`
-    (default results/)."""
-    import os
-    import subprocess
-    import sys
-
-    from hydra.core.hydra_config import HydraConfig
-
-    from certgym.apps import _abs
-    from certgym.sweep import read_records
-
-    launchers = [_parse_launcher(e) for e in _plain(cfg.sweep_speed)]
-    extra = [str(a) for a in (_plain(cfg.sweep_args) or [])]
-    out = _abs(str(cfg.out or "results"))
-    script = Path(sys.argv[0]).resolve()
-    cwd = HydraConfig.get().runtime.cwd if HydraConfig.initialized() else os.getcwd()
-    work = Path(HydraConfig.get().runtime.output_dir) if HydraConfig.initialized() else out
-    rows = []
-    for name, threads in launchers:
-        tag = name + (f"_{threads}t" if threads else "")
-        d = work / "sweeps" / tag
-        cmd = [
-            sys.executable,
-            str(script),
-            "-m",
-            "experiment=sweep",
-            f"hydra/launcher={name}",
-            f"hydra.sweep.dir={d}",
-            f"out={d}",
-            *extra,
-        ]
-        if threads:
-            cmd.append(f"threads={threads}")
-        print(f"timing {tag}: {' '.join(cmd[1:])}", file=sys.stderr)
-        load0 = os.getloadavg()[0]
-        t0 = time.perf_counter()
-        with open(work / f"{tag}.log", "w") as logf:
-            proc = subprocess.run(cmd, cwd=cwd, stdout=logf, stderr=subprocess.STDOUT)
-        wall = time.perf_counter() - t0
-        load1 = os.getloadavg()[0]
-        recs = [r for r in read_records(d) if r.get("app") == "benchmark"]
-        ok = [r for r in recs if r.get("status") == "ok"]
-        rows.append(
-            {
-                "launcher": name,
-                "threads": sorted({r.get("threads") for r in ok}),
-                "returncode": proc.returncode,
-                "jobs": len(ok),
-                "wall_s": wall,
-                "job_s_sum": sum(r["finished"] - r["started"] for r in ok),
-                "max_parallel": concurrency(ok),
-                "pids": len({r.get("pid") for r in ok}),
-                "load": [round(load0, 1), round(load1, 1)],
-                "command": " ".join(["python", "verify/benchmark.py", *cmd[2:]]),
-            }
-        )
-    base = next((r["wall_s"] for r in rows if r["launcher"] == "serial"), None)
-    base1 = next(
-        (r["wall_s"] for r in rows if r["launcher"] == "serial" and r["threads"] == [1]), None
-    )
-    for r in rows:
-        ok = r["returncode"] == 0
-        r["speedup"] = base / r["wall_s"] if base and ok else None
-        r["speedup_1t"] = base1 / r["wall_s"] if base1 and ok else None
-    from certgym.utils import machine_info
-
-    lines = [
-        "# Sweep speed: the three-env, three-size benchmark sweep under each launcher",
-        "",
-        "`python verify/benchmark.py -m experiment=sweep` (conf/experiment/sweep.yaml: 9 reach",
-        "jobs, CartPole, Pendulum and Acrobot at 25, 50 and 100 px, the quick verifier setting),",
-        "timed end to end (process start to exit: imports, worker or cluster start-up, the jobs,",
-        "the summary) under each launcher, one after another in one run of",
-        f"`python verify/benchmark.py sweep_speed=[{','.join(map(str, _plain(cfg.sweep_speed)))}]"
-        + (f" sweep_args=[{','.join(extra)}]" if extra else "")
-        + "`.",
-        "`max parallel` is the most jobs running at one moment, from the jobs' own records",
-        "(start and end times); `threads` the torch threads each job ran with.",
-        "",
-        f"Machine: {machine_info()}. It was shared with other work while this ran, so the",
-        "figures are indicative; the goal (each parallel launcher >= 1.5x faster than serial",
-        "on 2 cores) is judged on them as they are.",
-        "",
-        "`load` is the machine's 1-minute load average before and after each run (2 cores:",
-        "above 2, other work was competing for them).",
-        "",
-        "| launcher | jobs | threads per job | wall s | sum of job s | max parallel | "
-        "processes | load | speed-up vs serial | vs serial, 1 thread |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
-
-    def x(v):
-        return f"{v:.2f}x" if v else ""
-
-    for r in rows:
-        sp = x(r["speedup"]) if r["returncode"] == 0 else "failed"
-        lines.append(
-            f"| {r['launcher']} | {r['jobs']} | {r['threads']} | {r['wall_s']:.1f} | "
-            f"{r['job_s_sum']:.1f} | {r['max_parallel']} | {r['pids']} | "
-            f"{r['load'][0]} / {r['load'][1]} | {sp} | {x(r['speedup_1t'])} |"
-        )
-    goal = [r for r in rows if r["launcher"] in ("joblib", "ray")]
-    if base and goal:
-        met = [
-            f"{r['launcher']} {'met' if (r['speedup'] or 0) >= 1.5 else 'NOT met'}" for r in goal
-        ]
-        lines += ["", f"Goal (>= 1.5x faster than serial): {', '.join(met)}."]
-    lines += [
-        "",
-        "How to read it: `serial` runs with torch's default threads (one per core), the way a",
-        "plain multirun does; a parallel launcher runs one thread per job. When the cores are",
-        "busy with other work (load above the core count), extra threads make torch's small",
-        "matrix products much slower, so the default serial run is slow and much of the",
-        "parallel launchers' gain over it is that of one thread per job (compare the serial",
-        "run with 1 thread). Two jobs at once can only beat a 1-thread serial run by the idle",
-        "core they find: at most 2x on 2 free cores, nothing on saturated ones.",
-    ]
-    lines += ["", "Commands:", ""] + [f"    {r['command']}" for r in rows]
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "sweep_speed.md").write_text("\n".join(lines) + "\n")
-    (out / "sweep_speed.json").write_text(json.dumps(rows, indent=2) + "\n")
-    print(f"wrote {out / 'sweep_speed.md'}", file=sys.stderr)
-    return {"rows": rows}

@@ -9,16 +9,22 @@ summary, lets the benchmark app join the records into its tables and figures
 (`collect=true`), and exits with status 2 naming the failed jobs, if any.
 
 Every app writes its job's record through `certgym.apps.write_job_record`; a failed job
-records its one-line error instead of stopping the sweep. Torch-free.
+records its one-line error instead of stopping the sweep. `sweep_speed` times the benchmark
+app's `sweep` experiment under each launcher, one after another, and writes
+results/sweep_speed.md (`python verify/benchmark.py sweep_speed=[serial,joblib,ray]`).
+Torch-free.
 """
 
 from __future__ import annotations
 
 import json
 import sys
+import time
 from pathlib import Path
 
 from hydra.experimental.callback import Callback
+
+from certgym.apps.config import AppError, _plain
 
 # bookkeeping keys of a job record that are not table columns
 _META = ("app", "status", "error", "started", "finished", "pid", "job", "overrides", "host")
@@ -144,3 +150,174 @@ class SweepSummary(Callback):
             names = "; ".join(f"job {r.get('job', r['dir'])}: {r.get('error', '')}" for r in failed)
             print(f"error: {len(failed)} of {len(records)} jobs failed ({names})", file=sys.stderr)
             sys.exit(2)
+
+
+# ------------------------------------------------------------------------- launcher timing
+
+SPEED_LAUNCHERS = ("serial", "joblib", "ray", "submitit_local")
+
+
+def _parse_launcher(entry) -> tuple[str, int | None]:
+    """'joblib' or 'serial:1' (a launcher, and the torch threads per job it is timed with)."""
+    name, _, threads = str(entry).partition(":")
+    if name not in SPEED_LAUNCHERS:
+        raise AppError(f"sweep_speed: unknown launcher {name!r}; choose from {SPEED_LAUNCHERS}")
+    if threads and not threads.isdigit():
+        raise AppError(f"sweep_speed: threads after ':' must be an integer, got {entry!r}")
+    return name, int(threads) if threads else None
+
+
+def concurrency(records: list[dict]) -> int:
+    """The most jobs whose [started, finished] intervals overlap at one moment."""
+    events = []
+    for r in records:
+        if isinstance(r.get("started"), (int, float)) and isinstance(
+            r.get("finished"), (int, float)
+        ):
+            events += [(r["started"], 1), (r["finished"], -1)]
+    best = cur = 0
+    for _, d in sorted(events, key=lambda e: (e[0], e[1])):
+        cur += d
+        best = max(best, cur)
+    return best
+
+
+def sweep_speed(cfg) -> dict:
+    """Time `python verify/benchmark.py -m experiment=sweep` under each launcher of
+    `cfg.sweep_speed`, one after another in this run, and write sweep_speed.md/.json to `out`
+    (default results/)."""
+    import os
+    import subprocess
+    import sys
+
+    from hydra.core.hydra_config import HydraConfig
+
+    from certgym.apps.config import _abs
+    from certgym.sweep import read_records
+
+    launchers = [_parse_launcher(e) for e in _plain(cfg.sweep_speed)]
+    extra = [str(a) for a in (_plain(cfg.sweep_args) or [])]
+    out = _abs(str(cfg.out or "results"))
+    script = Path(sys.argv[0]).resolve()
+    cwd = HydraConfig.get().runtime.cwd if HydraConfig.initialized() else os.getcwd()
+    work = Path(HydraConfig.get().runtime.output_dir) if HydraConfig.initialized() else out
+    rows = []
+    for name, threads in launchers:
+        tag = name + (f"_{threads}t" if threads else "")
+        d = work / "sweeps" / tag
+        cmd = [
+            sys.executable,
+            str(script),
+            "-m",
+            "experiment=sweep",
+            f"hydra/launcher={name}",
+            f"hydra.sweep.dir={d}",
+            f"out={d}",
+            *extra,
+        ]
+        if threads:
+            cmd.append(f"threads={threads}")
+        print(f"timing {tag}: {' '.join(cmd[1:])}", file=sys.stderr)
+        load0 = os.getloadavg()[0]
+        t0 = time.perf_counter()
+        with open(work / f"{tag}.log", "w") as logf:
+            proc = subprocess.run(cmd, cwd=cwd, stdout=logf, stderr=subprocess.STDOUT)
+        wall = time.perf_counter() - t0
+        load1 = os.getloadavg()[0]
+        recs = [r for r in read_records(d) if r.get("app") == "benchmark"]
+        ok = [r for r in recs if r.get("status") == "ok"]
+        rows.append(
+            {
+                "launcher": name,
+                "threads": sorted({r.get("threads") for r in ok}),
+                "returncode": proc.returncode,
+                "jobs": len(ok),
+                "wall_s": wall,
+                "job_s_sum": sum(r["finished"] - r["started"] for r in ok),
+                "max_parallel": concurrency(ok),
+                "pids": len({r.get("pid") for r in ok}),
+                "load": [round(load0, 1), round(load1, 1)],
+                "command": " ".join(["python", "verify/benchmark.py", *cmd[2:]]),
+            }
+        )
+    base = next((r["wall_s"] for r in rows if r["launcher"] == "serial"), None)
+    base1 = next(
+        (r["wall_s"] for r in rows if r["launcher"] == "serial" and r["threads"] == [1]), None
+    )
+    for r in rows:
+        ok = r["returncode"] == 0
+        r["speedup"] = base / r["wall_s"] if base and ok else None
+        r["speedup_1t"] = base1 / r["wall_s"] if base1 and ok else None
+    from certgym.utils import machine_info
+
+    lines = [
+        "# Sweep speed: the three-env, three-size benchmark sweep under each launcher",
+        "",
+        "`python verify/benchmark.py -m experiment=sweep` (conf/experiment/sweep.yaml: 9 reach",
+        "jobs, CartPole, Pendulum and Acrobot at 25, 50 and 100 px, "
+        + (f"with {' '.join(extra)}" if extra else "the quick verifier setting, T = 4")
+        + "),",
+        "timed end to end (process start to exit: imports, worker or cluster start-up, the jobs,",
+        "the summary) under each launcher, one after another in one run of",
+        f"`python verify/benchmark.py sweep_speed=[{','.join(map(str, _plain(cfg.sweep_speed)))}]"
+        + (" 'sweep_args=[" + ",".join(f'"{a}"' for a in extra) + "]'" if extra else "")
+        + "`.",
+        "`max parallel` is the most jobs running at one moment, from the jobs' own records",
+        "(start and end times); `threads` the torch threads each job ran with.",
+        "",
+        f"Machine: {machine_info()}."
+        + (
+            " It was shared with other work while this ran (load above the core count), so"
+            " the figures are indicative; the goal is judged on them as they are."
+            if max(max(r["load"]) for r in rows) > (os.cpu_count() or 1)
+            else " Its load average stayed below the core count (a quiet machine)."
+        ),
+        "",
+        "`load` is the machine's 1-minute load average before and after each run (2 cores:",
+        "above 2, other work was competing for them).",
+        "",
+        "| launcher | jobs | threads per job | wall s | sum of job s | max parallel | "
+        "processes | load | speed-up vs serial | vs serial, 1 thread |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+
+    def x(v):
+        return f"{v:.2f}x" if v else ""
+
+    for r in rows:
+        sp = x(r["speedup"]) if r["returncode"] == 0 else "failed"
+        lines.append(
+            f"| {r['launcher']} | {r['jobs']} | {r['threads']} | {r['wall_s']:.1f} | "
+            f"{r['job_s_sum']:.1f} | {r['max_parallel']} | {r['pids']} | "
+            f"{r['load'][0]} / {r['load'][1]} | {sp} | {x(r['speedup_1t'])} |"
+        )
+    goal = [r for r in rows if r["launcher"] in ("joblib", "ray")]
+    if base and goal:
+        met = [
+            f"{r['launcher']} {'met' if (r['speedup'] or 0) >= 1.5 else 'NOT met'}" for r in goal
+        ]
+        lines += ["", f"Goal (>= 1.5x faster than serial): {', '.join(met)}."]
+    lines += [
+        "",
+        "How to read it: `serial` runs each job with torch's default threads (one per core),",
+        "the way a plain multirun does; a parallel launcher runs one job per core, each with",
+        "one thread. On free cores the serial run already uses both cores inside each job",
+        "(torch's intra-op threads), so two jobs at once gain only what those threads lose:",
+        "two 1-thread jobs can at best halve the 1-thread serial time, a speed-up over serial",
+        "of at most 2 x (serial wall s) / (1-thread serial wall s). On busy cores (load above",
+        "the core count) extra threads slow torch's small matrix products down instead, and",
+        "much of a launcher's gain is that of one thread per job. Each launcher also pays a",
+        "fixed start-up (joblib's worker processes and their imports, a local Ray cluster),",
+        "which only jobs of some seconds each amortise: compare `wall s` with `sum of job s`.",
+    ]
+    if base and base1:
+        lines += [
+            "",
+            f"Here that ceiling is 2 x {base:.1f} / {base1:.1f} = {2 * base / base1:.2f}x.",
+        ]
+    lines += ["", "Commands:", ""] + [f"    {r['command']}" for r in rows]
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "sweep_speed.md").write_text("\n".join(lines) + "\n")
+    (out / "sweep_speed.json").write_text(json.dumps(rows, indent=2) + "\n")
+    print(f"wrote {out / 'sweep_speed.md'}", file=sys.stderr)
+    return {"rows": rows}

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from certgym.benchmark import PAPER_OBS_SECONDS, _parse_launcher, collect, concurrency
-from certgym.sweep import read_records, summary_table, write_summary
+from certgym.benchmark import PAPER_OBS_SECONDS, collect
+from certgym.sweep import _parse_launcher, concurrency, read_records, summary_table, write_summary
 
 ROOT = Path(__file__).resolve().parents[1]
 

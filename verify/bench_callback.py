@@ -3,7 +3,7 @@ callback, with the blocking `CertCallback` and with `CertCallback(background=Tru
 
     python verify/bench_callback.py            # writes results/callback_overhead.md
 
-The run is the train app's CartPole at 25 px (`certgym/apps.py: train`): the paper's six-layer
+The run is the train app's CartPole at 25 px (`certgym.apps.train`): the paper's six-layer
 actor (`policy_kwargs("paper6", ...)` behind the centring extractor), conf/env/cartpole.yaml's
 PPO hyper-parameters (8 environments), a TensorBoard logger, torch with one thread. The
 callback verifies every 10% of the run (the last run is due at the final step), from the env's

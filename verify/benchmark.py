@@ -32,7 +32,7 @@ def job(cfg: DictConfig, run_dir):
             print(f"wrote {path}")
         return None
     if cfg.sweep_speed:
-        from certgym.benchmark import sweep_speed
+        from certgym.sweep import sweep_speed
 
         return sweep_speed(cfg)
     from certgym.benchmark import run_job

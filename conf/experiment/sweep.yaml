@@ -13,5 +13,7 @@ hydra:
     dir: multirun/${bench.experiment}/${now:%Y-%m-%d_%H-%M-%S}
   sweeper:
     params:
-      env: pendulum,cartpole,acrobot
-      image_size: 25,50,100
+      # the longest jobs first (Acrobot, 100 px), so that a parallel launcher's last job is
+      # a short one (longest-processing-time order); a serial run is unaffected
+      env: acrobot,cartpole,pendulum
+      image_size: 100,50,25
