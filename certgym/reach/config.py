@@ -49,7 +49,9 @@ class ReachConfig:
         seed: of the samples and nuisance draws.
         budget_s: stop at the first step boundary after this many seconds (None: no budget);
             the result then holds the steps completed (`horizon_done`).
-        batch_cells: cells evaluated per batched tensor computation (memory).
+        batch_cells: at most this many cells per batched tensor computation (memory); fewer
+            at large images, so that a batch covers at most 160 000 image pixels (16 cells
+            at 100 px), since one wide cell's pixel bounds can take 0.4 GB there.
         workers, n_workers: "none" (this process), "joblib" (local processes) or "ray" (Ray
             tasks) for the cells of a step, in batches of `batch_cells`.
         progress: progress bars on stderr.

@@ -278,6 +278,9 @@ class Bounder:
         return out, time.perf_counter() - t0
 
 
+PIXELS_PER_BATCH = 160_000
+
+
 class Stepper:
     """Verified steps of the closed loop for batches of cells: the decisions (with splitting
     handled by the loop) and the successors, in batches of `batch_cells`, in this process or
@@ -308,7 +311,11 @@ class Stepper:
         return self.pool.map(fn, jobs)
 
     def _chunks(self, n: int):
-        k = self.cfg.batch_cells
+        # A cell's pixel bounds take memory in proportion to the image and to how much of it
+        # the cell's box sweeps: up to about 0.4 GB for a box over every angle at 100 px. So a
+        # batch holds at most PIXELS_PER_BATCH image pixels (16 cells at 100 px, 64 at 50 px,
+        # 256 at 25 px), a few GB at worst.
+        k = min(self.cfg.batch_cells, max(1, PIXELS_PER_BATCH // self.scene.size**2))
         return [slice(s, min(n, s + k)) for s in range(0, n, k)]
 
     # ------------------------------------------------------------------ the policy
