@@ -1,6 +1,6 @@
 """Your own environment, end to end: Gymnasium's MountainCar-v0, which certgym does not build in.
 
-    python examples/mountain_car.py            # a few minutes on 2 cores
+    python examples/mountain_car.py            # about a minute on 2 cores
     python examples/mountain_car.py --quick    # seconds: tiny images, few steps (the test's run)
 
 1. THE SCENE: the hill, a static layer drawn once, and the car, a sprite moved along the track

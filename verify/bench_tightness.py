@@ -218,10 +218,16 @@ def main(argv=None) -> None:
     parser.add_argument("--budget", type=float, default=300.0, help="seconds per run")
     parser.add_argument("--policies", default="results/policies")
     parser.add_argument("--out", default="results")
+    parser.add_argument(
+        "--resume", action="store_true", help="keep the runs already in OUT/tightness.json"
+    )
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows, names = [], {}
+    if args.resume and (out / "tightness.json").exists():
+        rows = json.loads((out / "tightness.json").read_text())
+    done = {(r["env"], r["size"], r["horizon"], r["setting"]) for r in rows}
     tmp = tempfile.TemporaryDirectory()
     for name in args.envs:
         box, props = env_config(name)
@@ -236,6 +242,9 @@ def main(argv=None) -> None:
             model = PPO.load(path, device="cpu")
             env = make_env(name, image_size=size)
             for horizon in (10, 20) if name == "cartpole" else (10,):
+                todo = [st for st in args.settings if (name, size, horizon, st) not in done]
+                if not todo:
+                    continue
                 ib = np.array([box[n] for n in system.state_names], dtype=np.float64)
                 rng = np.random.default_rng(0)
                 x0 = initial_samples(ib[:, 0], ib[:, 1], args.samples, rng)
@@ -245,7 +254,7 @@ def main(argv=None) -> None:
                 spread = [
                     (samples[t].max(0) - samples[t].min(0)).tolist() for t in range(horizon + 1)
                 ]
-                for setting in args.settings:
+                for setting in todo:
                     rec = one_run(
                         model,
                         env.scene,
