@@ -135,7 +135,7 @@ def figure(rows, names, out: Path):
                     ms=3,
                     label=r["setting"],
                 )
-            sr = rs[0]["sampled_range"][k]
+            sr = np.asarray(rs[0]["sampled_range"])[:, k]  # (T + 1, n_x): per step
             ax.semilogy(range(len(sr)), np.maximum(sr, 1e-9), "k--", label="sampled range")
             ax.set_title(names[env][k])
             ax.set_xlabel("step")
@@ -181,12 +181,15 @@ def goals(rows) -> list[str]:
             and r["seconds"] <= 60
         ]
         tight = [r for r in ok if ratio(r, 0) <= 3 and ratio(r, 2) <= 3]
-        best = min(rs, key=lambda r: ratio(r, 2))
+        full = [r for r in rs if r["horizon_done"] == 10] or rs
+        best = min(full, key=lambda r: ratio(r, 2))
         out.append(
             f"- CartPole {size} px: both properties verified in <= 60 s: {_met(ok)}; with width "
-            f"ratio <= 3 for x and theta: {_met(tight)}. Best theta ratio "
-            f"{ratio(best, 2):.3g} ({best['setting']}: theta {status(best, 'theta')}, "
-            f"{best['seconds']:.0f} s)."
+            f"ratio <= 3 for x and theta: {_met(tight)}. Best theta ratio at step "
+            f"{best['horizon_done']}: {ratio(best, 2):.3g} ({best['setting']}: theta "
+            f"{status(best, 'theta')}, {best['seconds']:.0f} s); "
+            f"{sum(r['horizon_done'] < 10 for r in rs)} of {len(rs)} settings stopped at the "
+            "budget before step 10."
         )
     rs = pick("acrobot", 25)
     if rs:
@@ -215,7 +218,7 @@ def main(argv=None) -> None:
     parser.add_argument("--sizes", nargs="*", type=int, default=list(SIZES))
     parser.add_argument("--settings", nargs="*", default=list(SETTINGS))
     parser.add_argument("--samples", type=int, default=10_000)
-    parser.add_argument("--budget", type=float, default=300.0, help="seconds per run")
+    parser.add_argument("--budget", type=float, default=60.0, help="seconds per run")
     parser.add_argument("--policies", default="results/policies")
     parser.add_argument("--out", default="results")
     parser.add_argument(
@@ -326,8 +329,8 @@ def main(argv=None) -> None:
     lines += [
         "Figures: `tightness_<env>.png` (box width per step and setting, at the smallest size).",
         "",
-        "Reproduce: `python verify/bench_tightness.py` (about "
-        f"{len(args.envs) * len(args.sizes) * len(args.settings)} runs; `--budget` caps each).",
+        f"Reproduce: `python verify/bench_tightness.py --budget {args.budget:g}` ({len(rows)} "
+        "runs; `--resume` keeps the runs already in tightness.json and rebuilds this file).",
     ]
     (out / "tightness.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {out / 'tightness.md'}")
