@@ -39,7 +39,8 @@ paper:
 
 # the three-env, three-size sweep timed under each launcher (results/sweep_speed.md)
 sweep-speed:
-	python verify/benchmark.py "sweep_speed=[serial,joblib,ray]"
+	python verify/benchmark.py 'sweep_speed=[serial,serial:1,joblib,ray]' 'sweep_args=["verify=split","horizon=6"]'
+	python verify/benchmark.py 'sweep_speed=[serial,serial:1,joblib,ray]' out=results/sweep_quick
 
 # retrain the shipped controllers (hours on 2 CPU cores; see results/policies/*.json)
 policies:

@@ -271,13 +271,27 @@ def _machine() -> str:
 
 
 def _header(title: str, exp: str, rs: list, extra: list[str]) -> list[str]:
+    import os
+
     threads = sorted({r.get("threads") for r in rs if r.get("threads")})
+    loads = [r["load"] for r in rs if isinstance(r.get("load"), (int, float))]
+    cores = os.cpu_count() or 1
+    load = (
+        f" The 1-minute load average when the jobs ended was at most {max(loads):.1f} on "
+        f"{cores} cores"
+        + (
+            " (above the core count: other work competed, so timings are indicative)."
+            if max(loads) > cores
+            else "."
+        )
+        if loads
+        else ""
+    )
     return [
         f"# {title}",
         "",
         f"Made by `python verify/benchmark.py -m experiment={exp}` ({len(rs)} jobs; conf/"
-        f"experiment/{exp}.yaml). Machine: {_machine()}; torch threads per job: {threads}.",
-        "The machine was shared with other work while this ran; timings are indicative.",
+        f"experiment/{exp}.yaml). Machine: {_machine()}; torch threads per job: {threads}." + load,
         "",
         *extra,
     ]

@@ -11,7 +11,7 @@ summary, lets the benchmark app join the records into its tables and figures
 Every app writes its job's record through `certgym.apps.write_job_record`; a failed job
 records its one-line error instead of stopping the sweep. `sweep_speed` times the benchmark
 app's `sweep` experiment under each launcher, one after another, and writes
-results/sweep_speed.md (`python verify/benchmark.py sweep_speed=[serial,joblib,ray]`).
+results/sweep_speed.md (`python verify/benchmark.py 'sweep_speed=[serial,serial:1,joblib,ray]'`).
 Torch-free.
 """
 
@@ -27,7 +27,7 @@ from hydra.experimental.callback import Callback
 from certgym.apps.config import AppError, _plain
 
 # bookkeeping keys of a job record that are not table columns
-_META = ("app", "status", "error", "started", "finished", "pid", "job", "overrides", "host")
+_META = ("app", "status", "error", "started", "finished", "pid", "job", "overrides", "host", "load")
 
 
 def read_records(sweep_dir) -> list[dict]:

@@ -157,6 +157,7 @@ def write_job_record(run_dir: Path, record: dict) -> Path:
         rec.setdefault("job", hc.job.get("num"))
         rec.setdefault("overrides", list(hc.overrides.task))
     rec.setdefault("pid", os.getpid())
+    rec.setdefault("load", round(os.getloadavg()[0], 2))  # 1-minute load when the job ended
     run_dir.mkdir(parents=True, exist_ok=True)
     path = run_dir / "job.json"
     _write_atomic(path, lambda p: p.write_text(json.dumps(rec, indent=2, default=str) + "\n"))
