@@ -18,6 +18,7 @@ import gymnasium as gym
 import numpy as np
 
 import certgym  # noqa: F401  (registers the envs)
+from certgym.policy.sb3 import episode_returns
 from certgym.utils import machine_info, progress
 
 GOALS = {"cartpole": 500.0, "acrobot": -100.0, "pendulum": -400.0}
@@ -33,17 +34,7 @@ def evaluate(path: Path, env_id: str, size: int, episodes: int) -> list[float]:
 
     model = PPO.load(path, device="cpu")
     env = gym.make(env_id, image_size=size)
-    returns = []
-    for k in range(episodes):
-        obs, _ = env.reset(seed=10_000 + k)
-        done, total = False, 0.0
-        while not done:
-            action, _ = model.predict(obs, deterministic=True)
-            obs, reward, terminated, truncated, _ = env.step(action)
-            total += float(reward)
-            done = terminated or truncated
-        returns.append(total)
-    return returns
+    return episode_returns(model, env, [10_000 + k for k in range(episodes)])
 
 
 def main(argv=None) -> None:

@@ -215,7 +215,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
 
     from certgym.callbacks import CertCallback, ProgressCallback
     from certgym.policy import policy_kwargs, ship_model
-    from certgym.policy.sb3 import centering
+    from certgym.policy.sb3 import centering, episode_returns
     from certgym.vec_env import BatchedVecEnv, make_vec_env
     from certgym.wrappers import ResetOptions
 
@@ -317,16 +317,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     env = limited(with_options(env_parts(spec).env))
     if not isinstance(env, gym.Env):  # pragma: no cover (the factory's env is checked above)
         raise AppError("env.factory: the env is not a gymnasium.Env")
-    returns = []
-    for k in range(int(cfg.train.eval_episodes)):
-        obs, _ = env.reset(seed=int(cfg.seed) + 1000 + k)
-        done, ret = False, 0.0
-        while not done:
-            action, _ = model.predict(obs, deterministic=True)
-            obs, r, term, trunc, _ = env.step(action)
-            ret += float(r)
-            done = term or trunc
-        returns.append(ret)
+    seeds = [int(cfg.seed) + 1000 + k for k in range(int(cfg.train.eval_episodes))]
+    returns = episode_returns(model, env, seeds)
     report = {
         "env": spec.name,
         "image_size": size,

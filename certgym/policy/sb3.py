@@ -12,7 +12,8 @@ Holds
 - `extract_actor` (the module that computes exactly what `model.predict(obs,
   deterministic=True)` computes, built from `certgym.policy.layers`' `Affine` and `Clamp` so
   CROWN takes it as is) and `action_kind` ("box" or "discrete");
-- `ship_model`: save a model with the critic and optimizer state zeroed, compressed.
+- `ship_model`: save a model with the critic and optimizer state zeroed, compressed;
+- `episode_returns`: one episode's return per seed, with the deterministic actions.
 
 What `predict(deterministic=True)` does for an `ActorCriticPolicy` (SB3 >= 2): preprocess the
 observation (`obs.float()`, divided by 255 for uint8 image spaces when `normalize_images`),
@@ -182,6 +183,22 @@ def extract_actor(model) -> nn.Sequential:
     for p in actor.parameters():
         p.requires_grad_(False)
     return actor
+
+
+def episode_returns(model, env, seeds) -> list[float]:
+    """The return of one episode of `env` per seed, with the actions the verifier bounds
+    (`model.predict(obs, deterministic=True)`), stepped by the env's own `step`."""
+    returns = []
+    for seed in seeds:
+        obs, _ = env.reset(seed=int(seed))
+        done, total = False, 0.0
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    return returns
 
 
 def ship_model(model, path) -> None:
