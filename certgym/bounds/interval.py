@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 
 from certgym.bounds.relax import Relaxation, get_relaxation
-from certgym.bounds.rounding import down, up
+from certgym.bounds.rounding import down_, up_
 
 _CONSTANTS = (Tensor, numbers.Real, np.ndarray, np.generic)
 
@@ -74,11 +74,11 @@ class Interval:
 
     def __add__(self, other) -> Interval:
         if isinstance(other, Interval):
-            return Interval(down(self.lo + other.lo), up(self.hi + other.hi))
+            return Interval(down_(self.lo + other.lo), up_(self.hi + other.hi))
         if not isinstance(other, _CONSTANTS):
             return NotImplemented
         c = _tensor(other, self.lo)
-        return Interval(down(self.lo + c), up(self.hi + c))
+        return Interval(down_(self.lo + c), up_(self.hi + c))
 
     __radd__ = __add__
 
@@ -98,12 +98,12 @@ class Interval:
             c, d = self.hi * other.lo, self.hi * other.hi
             lo = torch.minimum(torch.minimum(a, b), torch.minimum(c, d))
             hi = torch.maximum(torch.maximum(a, b), torch.maximum(c, d))
-            return Interval(down(lo), up(hi))
+            return Interval(down_(lo), up_(hi))
         if not isinstance(other, _CONSTANTS):
             return NotImplemented
         c = _tensor(other, self.lo)
         a, b = self.lo * c, self.hi * c
-        return Interval(down(torch.minimum(a, b)), up(torch.maximum(a, b)))
+        return Interval(down_(torch.minimum(a, b)), up_(torch.maximum(a, b)))
 
     __rmul__ = __mul__
 
@@ -116,7 +116,7 @@ class Interval:
         if bool((c == 0).any()):
             raise ValueError("Interval: division by the constant 0")
         a, b = self.lo / c, self.hi / c  # true quotients (not products with fl(1 / c))
-        return Interval(down(torch.minimum(a, b)), up(torch.maximum(a, b)))
+        return Interval(down_(torch.minimum(a, b)), up_(torch.maximum(a, b)))
 
     def __rtruediv__(self, other) -> Interval:
         if not isinstance(other, _CONSTANTS):

@@ -34,7 +34,7 @@ from torch import Tensor
 
 from certgym.bounds.interval import Interval
 from certgym.bounds.relax import Relaxation, get_relaxation, mccormick
-from certgym.bounds.rounding import EPS, TINY, down, gamma, up
+from certgym.bounds.rounding import EPS, TINY, down_, gamma, up_
 
 DTYPE = torch.float64
 
@@ -173,10 +173,13 @@ def _concrete(A: Tensor, b: Tensor, box: Box, scratch: bool = False):
     absA = A.abs_() if scratch else A.abs()
     sm = torch.bmm(absA.reshape(B, -1, d), box._spread)
     s, m = sm[..., 0].view(c.shape), sm[..., 1].view(c.shape)
-    M = (s + m).add_(b.abs())
-    pad = (M * ((d + 4.0) * EPS)).add_(1e-300)
-    # (in-place updates of fresh temporaries: this runs for every LinearBounds)
-    return (c - s).sub_(pad), (c + s).add_(pad), M
+    # M + 1e-300 / k (still an upper bound of the magnitude), so that k M covers the 1e-300
+    M = (s + m).add_(b.abs_() if scratch else b.abs()).add_(1e-300 / ((d + 4.0) * EPS))
+    # s + pad in one operation: its rounding (UNIT (s + pad)) is within the pad's slack
+    s.add_(M, alpha=(d + 4.0) * EPS)
+    # (in-place updates of fresh temporaries: on 10^6 elements a fresh tensor costs about as
+    # much as the arithmetic, in page faults, and this runs for every LinearBounds)
+    return c - s, c.add_(s), M
 
 
 def concrete(A: Tensor, b: Tensor, box: Box) -> tuple[Tensor, Tensor]:
@@ -185,8 +188,10 @@ def concrete(A: Tensor, b: Tensor, box: Box) -> tuple[Tensor, Tensor]:
     The pad `(d + 4) EPS M + 1e-300` with `M = |A| @ (|centre| + radius) + |b|` covers, in
     units of UNIT = EPS / 2: the (d + 1)-term dot product `A @ centre + b` and the d-term
     `|A| @ radius` (gamma_{d+1} M, gamma_d M), the rounding of the box's centre and radius
-    (one UNIT of m and s each), and the two final subtractions (2 UNIT M); together
-    (2d + 5) UNIT M, below the pad's (2d + 8) UNIT M. 1e-300 covers underflowing products.
+    (one UNIT of m and s each), the sum `s + pad` (UNIT (s + pad)) and the final
+    subtraction or addition (UNIT (M + pad)); together (2d + 5) UNIT M plus 2 UNIT pad, below
+    the pad's (2d + 8) UNIT M. 1e-300 (added to M as 1e-300 / ((d + 4) EPS), so M stays an
+    upper bound) covers underflowing products.
     """
     lo, hi, _ = _concrete(A, b, box)
     return lo, hi
@@ -422,8 +427,8 @@ class LinearBounds:
                 a.uA + b.uA,
                 (a.ub + b.ub).add_(p),
                 self.box,
-                down(a.lo + b.lo),
-                up(a.hi + b.hi),
+                down_(a.lo + b.lo),
+                up_(a.hi + b.hi),
             )
         if isinstance(other, Interval):
             return self + LinearBounds.from_interval(other.lo, other.hi, self.box)
@@ -431,7 +436,7 @@ class LinearBounds:
         c = _const(other, self.lb)
         a = self._broadcast_to(self._shape_with(c))
         return LinearBounds(
-            a.lA, down(a.lb + c), a.uA, up(a.ub + c), self.box, down(a.lo + c), up(a.hi + c)
+            a.lA, down_(a.lb + c), a.uA, up_(a.ub + c), self.box, down_(a.lo + c), up_(a.hi + c)
         )
 
     __radd__ = __add__
@@ -465,7 +470,7 @@ class LinearBounds:
         pad = k.abs().mul_(a.mag).mul_(factor * EPS).add_(a._floor())
         # the interval part: true products (or quotients), each one rounded operation
         p, q = (a.lo / div, a.hi / div) if quotient else (a.lo * k, a.hi * k)
-        lo, hi = down(torch.minimum(p, q)), up(torch.maximum(p, q))
+        lo, hi = down_(torch.minimum(p, q)), up_(torch.maximum(p, q))
         return LinearBounds(lA, lb.sub_(pad), uA, ub.add_(pad), self.box, lo, hi)
 
     def _mul_bounds(self, other: LinearBounds) -> LinearBounds:

@@ -73,14 +73,31 @@ def down(x: Tensor) -> Tensor:
     slow path in every later operation. (TINY = 2^-1000 is absorbed unless |x| < 2^-947.)"""
     if _NEAREST[0]:
         return x
-    return torch.nextafter(x - TINY, _inf(x, -1.0))
+    t = x - TINY
+    return torch.nextafter(t, _inf(x, -1.0), out=t)  # in place: one temporary, not two
 
 
 def up(x: Tensor) -> Tensor:
     """A float above x by about one ulp (see `down`)."""
     if _NEAREST[0]:
         return x
-    return torch.nextafter(x + TINY, _inf(x, 1.0))
+    t = x + TINY
+    return torch.nextafter(t, _inf(x, 1.0), out=t)
+
+
+def down_(x: Tensor) -> Tensor:
+    """`down`, computed in place in x: for a fresh temporary that nothing else holds (on 10^6
+    elements a fresh tensor costs about as much as the arithmetic itself, in page faults)."""
+    if _NEAREST[0]:
+        return x
+    return torch.nextafter(x.sub_(TINY), _inf(x, -1.0), out=x)
+
+
+def up_(x: Tensor) -> Tensor:
+    """`up`, computed in place in x (see `down_`)."""
+    if _NEAREST[0]:
+        return x
+    return torch.nextafter(x.add_(TINY), _inf(x, 1.0), out=x)
 
 
 def gamma(n: int) -> float:

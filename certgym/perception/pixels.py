@@ -46,7 +46,7 @@ from torch import Tensor
 
 from certgym.bounds import DTYPE, Box, Interval, split_edges
 from certgym.bounds.rounding import EPS, TINY, UNIT, nearest, up, widen
-from certgym.scene.scene import Entity, Scene, bilinear
+from certgym.scene.scene import Entity, Scene, normalised, sample_normalised
 from certgym.scene.transforms import Pose, apply, inverse_map
 
 _K_MAX = 8  # lattice points per axis; wider rectangles fall back to the sprite's range
@@ -254,9 +254,11 @@ def _lattice_range(entity: Entity, x0, x1, y0, y1, fx0, fy0, under):
     ay = torch.arange(max(Ky, 1), dtype=DTYPE, device=x0.device)
     xs = torch.minimum(torch.maximum(fx0[..., None] + ax, x0[..., None]), x1[..., None])  # (S, Kx)
     ys = torch.minimum(torch.maximum(fy0[..., None] + ay, y0[..., None]), y1[..., None])  # (S, Ky)
-    X = xs[..., :, None].expand(xs.shape + (ys.shape[-1],))
-    Y = ys[..., None, :].expand(ys.shape[:-1] + (xs.shape[-1], ys.shape[-1]))
-    v = bilinear(entity, X, Y)  # (4, S, Kx, Ky)
+    # `bilinear` at the lattice (S, Kx, Ky); the normalisation is elementwise, so it is taken
+    # on xs and ys before they are broadcast (the same floats, Kx + Ky instead of Kx Ky work)
+    gx = normalised(xs, entity.width)[..., :, None]
+    gy = normalised(ys, entity.height)[..., None, :]
+    v = sample_normalised(entity, gx, gy)  # (4, S, Kx, Ky)
     lo = v.amin((-2, -1)).movedim(0, -1)
     hi = v.amax((-2, -1)).movedim(0, -1)
     if under is None:

@@ -116,19 +116,27 @@ def bilinear(entity: Entity, qx: Tensor, qy: Tensor) -> Tensor:
     This is torch's `grid_sample` (align_corners=False, zero padding), whose pixel coordinate
     of a normalised g is ((g + 1) W - 1) / 2, so g = (2 q + 1) / W - 1.
     """
-    H, W = entity.height, entity.width
-    shape = qx.shape
-    g = torch.stack(
-        [(2.0 * qx.reshape(-1) + 1.0) / W - 1.0, (2.0 * qy.reshape(-1) + 1.0) / H - 1.0], -1
-    )
+    gx, gy = normalised(qx, entity.width), normalised(qy, entity.height)
+    return sample_normalised(entity, gx, gy)
+
+
+def normalised(q: Tensor, n: int) -> Tensor:
+    """grid_sample's normalised coordinate g = (2 q + 1) / n - 1 of sprite coordinates q along
+    an axis of n texels (elementwise, so it may be taken before broadcasting)."""
+    return (2.0 * q + 1.0) / n - 1.0
+
+
+def sample_normalised(entity: Entity, gx: Tensor, gy: Tensor) -> Tensor:
+    """`bilinear` at normalised coordinates gx, gy (broadcast together): shape (4, *shape)."""
+    g = torch.stack(torch.broadcast_tensors(gx, gy), -1)
     out = F.grid_sample(
-        entity.sprite[None].to(device=qx.device, dtype=qx.dtype),
+        entity.sprite[None].to(device=gx.device, dtype=gx.dtype),
         g.view(1, 1, -1, 2),
         mode="bilinear",
         padding_mode="zeros",
         align_corners=False,
     )
-    return out.view((4,) + tuple(shape))
+    return out.view((4,) + g.shape[:-1])
 
 
 def check_size(size, where: str = "Scene") -> int:
