@@ -7,7 +7,8 @@
 Same run, before and after (100 px): the base commit's tree is exported with `git archive`
 into a temporary folder and a worker subprocess times the 100 px bounds of every mode on it
 and on this checkout in turn (`--rounds` times each, the order swapped every round; best per
-side), so both sides see the same machine load.
+side), so both sides see the same machine load. Each worker computes every bound once before
+it times any.
 
 Boxes (velocities fixed): Pendulum theta in [40, 45] deg; Acrobot theta1 in [45, 50] deg and
 theta2 in [10, 13] deg (the paper's example); CartPole x in [-0.1, 0.1] and theta in [-3, 3]
@@ -54,10 +55,15 @@ def worker(repeat: int) -> None:
     from certgym.scene import make_scene
     from certgym.utils import timed
 
+    jobs = {env: (make_scene(name, 100), Box(lo, hi)) for env, (name, lo, hi) in BOXES.items()}
+    # One pass over every bound before any timing: the first large allocations of a fresh
+    # process (page faults, malloc's thresholds settling) would otherwise land on whichever
+    # env is timed first.
+    for scene, box in jobs.values():
+        for m in OBSERVATION_MODES:
+            observation_bounds(scene, box, mode=m)
     out = {}
-    for env, (name, lo, hi) in BOXES.items():
-        scene = make_scene(name, 100)
-        box = Box(lo, hi)
+    for env, (scene, box) in jobs.items():
         out[env] = {
             m: timed(lambda m=m, s=scene, b=box: observation_bounds(s, b, mode=m), repeat=repeat)
             for m in OBSERVATION_MODES
@@ -65,8 +71,20 @@ def worker(repeat: int) -> None:
     print(json.dumps(out))
 
 
-def compare(base: str, rounds: int, repeat: int) -> dict:
-    """{"base": {env: {mode: s}}, "now": ...}: best of `rounds` interleaved worker runs."""
+# glibc malloc pinned: no mmap per large block and no trimming, so freed memory is reused
+# instead of being page-faulted in again. With the default settings a 100 px bound spends a
+# varying share of its time in page faults (malloc's mmap threshold adapts to the history of
+# the process), which spreads one process's timings by 20-40%.
+PINNED_MALLOC = {
+    "MALLOC_MMAP_THRESHOLD_": str(2**30),
+    "MALLOC_TRIM_THRESHOLD_": str(2**40),
+    "MALLOC_TOP_PAD_": str(2**28),
+}
+
+
+def compare(base: str, rounds: int, repeat: int, extra_env: dict | None = None) -> dict:
+    """{"base": {env: {mode: s}}, "now": ...}: best of `rounds` interleaved worker runs, with
+    `extra_env` in the workers' environment."""
     best: dict = {"base": {}, "now": {}}
     with tempfile.TemporaryDirectory() as tmp:
         archive = subprocess.run(
@@ -81,7 +99,7 @@ def compare(base: str, rounds: int, repeat: int) -> dict:
                         [sys.executable, str(Path(__file__).resolve()), "--worker"]
                         + ["--repeat", str(repeat)],
                         cwd=cwd,
-                        env=dict(os.environ, PYTHONPATH=str(root)),
+                        env=dict(os.environ, PYTHONPATH=str(root), **(extra_env or {})),
                         capture_output=True,
                         text=True,
                         check=True,
@@ -158,10 +176,16 @@ def main(argv=None) -> None:
             + "  ".join(f"{m} {row[m]['mean_width']:.5f}" for m in MODES)
             + f"  sampled {sampled:.5f}"
         )
-    cmp = None
+    cmps = {}
     if args.base != "none":
-        cmp = compare(args.base, args.rounds, args.repeat)
-        table["base_comparison"] = {"base": args.base, "rounds": args.rounds, **cmp}
+        for alloc, extra in (("default", None), ("pinned", PINNED_MALLOC)):
+            cmps[alloc] = compare(args.base, args.rounds, args.repeat, extra)
+        table["base_comparison"] = {
+            "base": args.base,
+            "rounds": args.rounds,
+            "pinned_malloc": PINNED_MALLOC,
+            **cmps,
+        }
     (out / "observation_runtime.json").write_text(json.dumps(table, indent=2) + "\n")
 
     head = " | ".join(f"{s} px" for s in SIZES)
@@ -209,7 +233,8 @@ def main(argv=None) -> None:
             m = r["modes"]
             cells = " | ".join(f"{m[k]['seconds']:.4f} / {m[k]['mean_width']:.5f}" for k in MODES)
             lines.append(f"| {env} | {s} | {cells} | {r['sampled_range']:.5f} |")
-    if cmp is not None:
+    if cmps:
+        pinned = ", ".join(f"{k}={v}" for k, v in PINNED_MALLOC.items())
         lines += [
             "",
             f"## 100 px: this checkout beside commit `{args.base}` (same run)",
@@ -217,22 +242,33 @@ def main(argv=None) -> None:
             "Seconds per 100 px observation bound, best of "
             f"{args.repeat} timings per worker run and of {args.rounds} worker runs per side,",
             "the two sides alternating (see the script's docstring). Base: before directed",
-            "rounding (issue 10); now: with it.",
+            "rounding (issue 10); now: with it. Each comparison runs twice: with glibc malloc's",
+            "default settings (as a user runs it), and with it pinned",
+            f"(`{pinned}`), which stops",
+            "the page faults of re-allocated large blocks. Those page faults make a process's",
+            "timings spread by 20-40% with the default settings, so the pinned columns show",
+            "what the arithmetic itself costs.",
             "",
-            "| env | mode | base (s) | now (s) | now / base |",
-            "|---|---|---|---|---|",
+            "| env | mode | base (s) | now (s) | now / base | pinned: base (s) | pinned: now (s) "
+            "| pinned: now / base |",
+            "|---|---|---|---|---|---|---|---|",
         ]
-        worst = 0.0
+        worst = {alloc: 0.0 for alloc in cmps}
         for env in BOXES:
             for m in MODES:
-                b, n = cmp["base"][env][m], cmp["now"][env][m]
-                if m == "state":
-                    worst = max(worst, n / b)
-                lines.append(f"| {env} | {m} | {b:.4f} | {n:.4f} | {n / b:.2f} |")
+                cells = []
+                for alloc, cmp in cmps.items():
+                    b, n = cmp["base"][env][m], cmp["now"][env][m]
+                    if m == "state":
+                        worst[alloc] = max(worst[alloc], n / b)
+                    cells.append(f"{b:.4f} | {n:.4f} | {n / b:.2f}")
+                lines.append(f"| {env} | {m} | " + " | ".join(cells) + " |")
+        verdict = {k: "met" if v <= 1.10 else "NOT met" for k, v in worst.items()}
         lines += [
             "",
-            f"Default (`state`) mode at 100 px: worst now / base = {worst:.2f} (goal: at most "
-            f"1.10): {'met' if worst <= 1.10 else 'NOT met'} on this machine.",
+            "Default (`state`) mode at 100 px, worst now / base (goal: at most 1.10): "
+            f"{worst['default']:.2f} with the default malloc ({verdict['default']}), "
+            f"{worst['pinned']:.2f} with it pinned ({verdict['pinned']}), on this machine.",
         ]
     (out / "observation_runtime.md").write_text("\n".join(lines) + "\n")
 

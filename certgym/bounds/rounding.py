@@ -111,7 +111,7 @@ def widen(lo: Tensor, hi: Tensor, err) -> tuple[Tensor, Tensor]:
     """`down(lo - err), up(hi + err)`: at most `lo - err` and at least `hi + err` in exact
     arithmetic, for any float (or float tensor) `err >= 0` that bounds an error from above
     (the subtraction is one correctly rounded operation, so one ulp covers it)."""
-    return down(lo - err), up(hi + err)
+    return down_(lo - err), up_(hi + err)  # (fresh differences: rounded in place)
 
 
 def split_edges(lo: Tensor, hi: Tensor, n: int) -> Tensor:

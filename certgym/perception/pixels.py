@@ -264,7 +264,7 @@ def _lattice_range(entity: Entity, x0, x1, y0, y1, fx0, fy0, under):
     if under is None:
         return lo, hi
     u = under.movedim(-1, 0)[..., None, None]  # (3, S, 1, 1)
-    comp = u * (1.0 - v[3:4]) + v[:3]  # (3, S, Kx, Ky)
+    comp = (u * (1.0 - v[3:4])).add_(v[:3])  # (3, S, Kx, Ky); in place: the same floats
     clo = comp.amin((-2, -1)).movedim(0, -1)
     chi = comp.amax((-2, -1)).movedim(0, -1)
     return lo, hi, clo, chi
