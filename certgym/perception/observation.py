@@ -67,6 +67,10 @@ _F32 = 2.0**-24
 # The renderer's fl(fl(Y fl(1 - a)) + C) with Y, a, C in [0, 1]: three roundings of at most
 # UNIT each; the pad is 4 UNIT.
 _COMPOSITE_PAD = 2.0 * EPS
+# Below this width the colour beneath a layer counts as known in mode `state` (the composite
+# is then bounded from the layer's own cells over that colour's interval, which keeps the
+# correlation of alpha and colour; any width is sound there, this only picks the tighter way)
+_KNOWN_WIDTH = 1e-9
 
 
 class Layer:
@@ -456,7 +460,8 @@ def _in_unit(Y: LinearBounds, top: float = 1.0) -> LinearBounds:
 
 def _composite_state(scene, box, base, first, cells):
     """Mode `state`: each entity on its own grid. Where the image beneath an entity is still
-    exact (a known colour u), the composited pixel u (1 - alpha) + C is bounded directly from
+    known (a colour u, up to the pads of the layers below), the composited pixel
+    u (1 - alpha) + C is bounded directly from
     the same cells, which keeps the correlation between alpha and colour; elsewhere the
     entity's channel bounds are blended with McCormick products."""
     B, _, NN = base.shape
@@ -472,15 +477,18 @@ def _composite_state(scene, box, base, first, cells):
         e = scene.entities[i]
         where = pos.gather(1, fp.index)  # (B, P_e); P for padding
         under = _take(Y, where)
-        exact = ((under.hi - under.lo) == 0).all(-1)
-        lo, hi, clo, chi = cell_ranges(e, fp, under.lo)
+        # "known" beneath: exact, or within the few ulps that the pads of the layers already
+        # composited there leave (their composite range over a pixel they never cover is
+        # [u - pad, u + pad]); the composite is bounded over the colour's interval
+        known = ((under.hi - under.lo) <= _KNOWN_WIDTH).all(-1)
+        lo, hi, clo, chi = cell_ranges(e, fp, (under.lo, under.hi))
         layer = Layer(fp.index, cells=CellIntervals(fp.index, lo, hi, fp.grid), box=box)
         entities[e.name] = layer
         new = _lines(CellIntervals(fp.index, clo, chi, fp.grid), box)
-        if not bool(exact.all()):
+        if not bool(known.all()):
             lb = layer.bounds
             blend = _widen(under * (1.0 - lb[:, :, 3:4]) + lb[:, :, 0:3], _COMPOSITE_PAD)
-            new = _select(exact, new, blend)
+            new = _select(known, new, blend)
         Y = _put(Y, where, _in_unit(new, top))
     return index, Y, entities
 

@@ -184,9 +184,7 @@ def share_cells(disp: list[float], target: int) -> tuple[int, ...]:
     return tuple(counts)
 
 
-def bilinear_range(
-    entity: Entity, x0: Tensor, x1: Tensor, y0: Tensor, y1: Tensor, under: Tensor | None = None
-):
+def bilinear_range(entity: Entity, x0: Tensor, x1: Tensor, y0: Tensor, y1: Tensor, under=None):
     """Exact [min, max] of the entity's bilinear interpolant over sprite rectangles
     [x0, x1] x [y0, y1]; returns two tensors of shape (*x0.shape, 4).
 
@@ -196,7 +194,10 @@ def bilinear_range(
 
     With `under` (*x0.shape, 3), the exact range of the layer composited over that constant
     colour, `under (1 - alpha) + C`, is returned too (a linear combination of the channels, so
-    also bilinear per texel square): then four tensors.
+    also bilinear per texel square): then four tensors. `under` may also be a pair (lower,
+    upper) of colours bounding the colour beneath: the composite rises with it (1 - alpha >= 0),
+    so its lower end is taken over the lower colour and its upper end over the upper one
+    (widened by 4 EPS of their gap, for a float alpha that exceeds 1 by its rounding).
 
     The ranges hold for what the float64 renderer computes at any float point of the
     rectangle: the rectangle is widened by `coordinate_error` (grid_sample's texel coordinate
@@ -204,14 +205,21 @@ def bilinear_range(
     one sprite value per texel of coordinate) plus `_VALUE_PAD` for the rounded weighted sums.
     """
     W, H = entity.width, entity.height
+    gap = None
+    if under is not None:
+        under = under if isinstance(under, tuple) else (under, under)
+        if under[0] is not under[1]:
+            gap = (4.0 * EPS) * (under[1] - under[0])
     ex, ey = coordinate_error(x0, x1, W), coordinate_error(y0, y1, H)
     x0, x1, y0, y1 = x0 - ex, x1 + ex, y0 - ey, y1 + ey
     pad = ex + ey + _VALUE_PAD
     got = _bilinear_range(entity, x0, x1, y0, y1, under)
     out = []
     p = pad[..., None]
+    pc = p if gap is None else p + gap  # the composite's pad (one rounded sum, within slack)
     for k, t in enumerate(got):
-        out.append(t - p if k % 2 == 0 else t + p)
+        q = p if k < 2 else pc
+        out.append(t - q if k % 2 == 0 else t + q)
     return tuple(out)
 
 
@@ -230,13 +238,14 @@ def _bilinear_range(entity: Entity, x0, x1, y0, y1, under):
     hi = ghi.expand(x0.shape + (4,)).clone()
     if under is not None:
         a = Interval(lo[..., 3:4], hi[..., 3:4])
-        c = Interval(under, under) * (1.0 - a) + Interval(lo[..., :3], hi[..., :3])
+        c = Interval(*under) * (1.0 - a) + Interval(lo[..., :3], hi[..., :3])
         # a layer over [0, 1] stays there (also in float64, see `unit_top`)
         clo, chi = c.lo.clamp(min=0.0), c.hi.clamp(max=unit_top([entity]))
     keep = ~wide
     if bool(keep.any()):
         part = [t[keep] for t in (x0, x1, y0, y1, fx0, fy0)]
-        got = _lattice_range(entity, *part, None if under is None else under[keep])
+        sub = None if under is None else (under[0][keep], under[1][keep])
+        got = _lattice_range(entity, *part, sub)
         lo[keep], hi[keep] = got[0], got[1]
         if under is not None:
             clo[keep], chi[keep] = got[2], got[3]
@@ -263,9 +272,12 @@ def _lattice_range(entity: Entity, x0, x1, y0, y1, fx0, fy0, under):
     hi = v.amax((-2, -1)).movedim(0, -1)
     if under is None:
         return lo, hi
-    u = under.movedim(-1, 0)[..., None, None]  # (3, S, 1, 1)
-    comp = (u * (1.0 - v[3:4])).add_(v[:3])  # (3, S, Kx, Ky); in place: the same floats
+    ulo, uhi = (u.movedim(-1, 0)[..., None, None] for u in under)  # (3, S, 1, 1)
+    t = 1.0 - v[3:4]
+    comp = (ulo * t).add_(v[:3])  # (3, S, Kx, Ky); in place: the same floats
     clo = comp.amin((-2, -1)).movedim(0, -1)
+    if uhi is not ulo and not torch.equal(ulo, uhi):
+        comp = (uhi * t).add_(v[:3])
     chi = comp.amax((-2, -1)).movedim(0, -1)
     return lo, hi, clo, chi
 
@@ -445,12 +457,15 @@ def footprint(
     return Footprint(idx, (x0, x1, y0, y1), grid)
 
 
-def cell_ranges(entity: Entity, fp: Footprint, under: Tensor | None = None):
+def cell_ranges(entity: Entity, fp: Footprint, under=None):
     """Exact channel ranges of the layer on every (pixel, cell) of a footprint: (B, P, Q, 4)
-    lower and upper; with `under` (B, P, 3) also those of the layer over that colour."""
+    lower and upper; with `under` (B, P, 3), or a (lower, upper) pair of them, also those of
+    the layer over that colour (see `bilinear_range`)."""
     B, P, Q = fp.rect[0].shape
     if under is not None:
-        under = under[:, :, None].expand(B, P, Q, 3)
+        pair = under if isinstance(under, tuple) else (under, under)
+        lo = pair[0][:, :, None].expand(B, P, Q, 3)
+        under = (lo, lo) if pair[1] is pair[0] else (lo, pair[1][:, :, None].expand(B, P, Q, 3))
     return bilinear_range(entity, *fp.rect, under=under)
 
 

@@ -9,9 +9,11 @@ CROWN.
 - "full" (auto_LiRPA's optimised CROWN): also one pair per *pre-activation bound* and neuron of
   every earlier layer, so the intermediate bounds that set each relaxation tighten too. Each
   iterate recomputes the input bounds of every neuron CROWN left unstable with its own slopes
-  (met with CROWN's; the other neurons' relaxations are exact whatever their bounds), then
-  the final pass on them; the gradient of the summed final bound reaches every slope through
-  those intermediate bounds (straight through the intersection).
+  (met with the tightest found so far, CROWN's at first; the other neurons' relaxations are
+  exact whatever their bounds), then the final pass on them; the gradient of the summed final
+  bound reaches every slope through those intermediate bounds (straight through the
+  intersection). A (leaky) ReLU's upper line is the chord of the iterate's own bounds, not a
+  free slope: the activation is convex, so the chord lies below every other valid upper line.
 
 Slopes are kept within the range of the relaxation's derivatives on the initial input bounds
 (for ReLU: [0, 1]), Adam runs at most `alpha_steps` iterations and stops early once the bound
@@ -50,21 +52,23 @@ def _params(p, acts: list[int], R: int):
     for j in acts:
         kl, _, ku, _ = p.lines_of(j)
         lo, hi = _slope_range(p, j)
-        out[j] = (
-            (
-                kl[:, None].expand(-1, R, -1).clone().requires_grad_(True),
-                ku[:, None].expand(-1, R, -1).clone().requires_grad_(True),
-            ),
-            (lo[:, None], hi[:, None]),
-        )
+        # A (leaky) ReLU with negative slope <= 1 is convex: every upper line valid on [l, u]
+        # lies above the chord at l and u, so on all of [l, u]. Its upper line is therefore
+        # the chord of the iterate's own bounds (None: `lines_with` takes it), not a slope.
+        a = getattr(p.net.ops[j], "neg_slope", None)
+        convex = a is not None and a <= 1.0
+        kl = kl[:, None].expand(-1, R, -1).clone().requires_grad_(True)
+        ku = None if convex else ku[:, None].expand(-1, R, -1).clone().requires_grad_(True)
+        out[j] = ((kl, ku), (lo[:, None], hi[:, None]))
     return out
 
 
 def _clamp_(params: dict) -> None:
     with torch.no_grad():
-        for (kl, ku), (lo, hi) in params.values():
-            kl.copy_(torch.minimum(torch.maximum(kl, lo), hi))
-            ku.copy_(torch.minimum(torch.maximum(ku, lo), hi))
+        for pair, (lo, hi) in params.values():
+            for k in pair:
+                if k is not None:
+                    k.copy_(torch.minimum(torch.maximum(k, lo), hi))
 
 
 def optimise(p, last: int, rows: Tensor, A0: Tensor, b0: Tensor, config):
@@ -100,15 +104,22 @@ def optimise(p, last: int, rows: Tensor, A0: Tensor, b0: Tensor, config):
             shape = ops[s - 1].out_shape if s >= 1 else p.net.input_shape
             rows_of[s] = (torch.cat([onehot, -onehot], 1).reshape((B, 2 * R) + shape), order)
             inter[s] = _params(p, before, 2 * R)
-    tensors = [t for par in [final, *inter.values()] for pair, _ in par.values() for t in pair]
+    tensors = [
+        t
+        for par in [final, *inter.values()]
+        for pair, _ in par.values()
+        for t in pair
+        if t is not None
+    ]
     opt = torch.optim.Adam(tensors, lr=config.alpha_lr)
     best_A, best_b = A0.clone(), b0.clone()
     best_v = _lower(A0, b0, box)
-    # Each iterate's intermediate bounds are met with CROWN's (sound for every iterate); a plain
-    # intersection would cut the gradient wherever CROWN's is the tighter and let the slopes
-    # drift, so the gradient passes straight through to the iterate's own bounds.
+    # Each iterate's intermediate bounds are met with the tightest so far (sound for every
+    # iterate); a plain intersection would cut the gradient wherever those are the tighter and
+    # let the slopes drift, so the gradient passes straight through to the iterate's own.
     init_pre = {j: (p.pre[j][0].clone(), p.pre[j][1].clone()) for j in acts}
     ref, stale = float(best_v.sum()), 0
+    best_pre = dict(init_pre)
     for _ in range(config.alpha_steps):
         opt.zero_grad()
         pre = dict(init_pre)
@@ -117,13 +128,15 @@ def optimise(p, last: int, rows: Tensor, A0: Tensor, b0: Tensor, config):
             R = order.shape[1]
             A, b = p.backward(s - 1, rows_s, {j: par[j][0] for j in par}, pre)
             low = _lower(A, b, box)
-            l0, u0 = init_pre[s]
+            l0, u0 = best_pre[s]
             l, u = low[:, :R], -low[:, R:]
-            # met with CROWN's bounds for their value, with the gradient of the iterate's own
-            # (straight through), so the slopes keep being pulled toward tighter bounds
+            # met with the tightest bounds so far (CROWN's, then every iterate's: each is
+            # sound) for their value, with the gradient of the iterate's own (straight
+            # through), so the slopes keep being pulled toward tighter bounds
             l = l + (torch.maximum(l, l0.gather(1, order)) - l).detach()
             u = u + (torch.minimum(u, u0.gather(1, order)) - u).detach()
             pre[s] = (l0.scatter(1, order, l), u0.scatter(1, order, u))
+            best_pre[s] = (l0.scatter(1, order, l.detach()), u0.scatter(1, order, u.detach()))
         A, b = p.backward(last, rows, {j: final[j][0] for j in acts}, pre)
         v = _lower(A, b, box)
         if not bool(torch.isfinite(v).all()):
@@ -134,6 +147,7 @@ def optimise(p, last: int, rows: Tensor, A0: Tensor, b0: Tensor, config):
         best_v = torch.maximum(best_v, v.detach())
         (-v.sum()).backward()
         opt.step()
+
         _clamp_(final)
         for par in inter.values():
             _clamp_(par)

@@ -271,7 +271,8 @@ class ActOp(Op):
         return self.relaxation.image(lo, hi)  # sound and rounded outward by the relaxation
 
     def lines_with(self, l: Tensor, u: Tensor, slopes):
-        """Lines with the given slopes (kl, ku) and exact offsets on [l, u] (alpha-CROWN).
+        """Lines with the given slopes (kl, ku) and exact offsets on [l, u] (alpha-CROWN); ku
+        None (a ReLU or leaky ReLU only) takes the chord of [l, u].
         A ReLU or leaky ReLU (`neg_slope` set) has them in closed form: h(v) = f(v) - k v is
         piecewise linear with its kink at 0, so its extremes on [l, u] are at l, u and 0
         clamped into [l, u]; each is padded for its rounding (two products and a difference,
@@ -280,6 +281,13 @@ class ActOp(Op):
         if a is None:
             return self.relaxation.lines(l, u, slopes)
         kl, ku = slopes
+        if ku is None:  # the chord of [l, u] (the slope of a stable neuron where l = u)
+            w = u - l
+            flat = w > 0
+            side = torch.where(l >= 0, 1.0, a)
+            f_u = torch.where(u >= 0, u, a * u)
+            f_l = torch.where(l >= 0, l, a * l)
+            ku = torch.where(flat, (f_u - f_l) / torch.where(flat, w, 1.0), side)
         z = torch.clamp(torch.zeros_like(l), l, u)
 
         def h(v, k):

@@ -171,6 +171,25 @@ def test_never_looser_than_ibp_on_any_pixel(env, mode):
             assert (bhi - blo).mean() < 0.9 * (ihi - ilo).mean()
 
 
+def test_state_mode_keeps_the_colour_beneath_a_layer_known(monkeypatch):
+    """Where the layers below only pad a pixel (their footprint covers it, their sprite never
+    does), the colour beneath the next layer is known up to those pads, and the composite is
+    bounded from that layer's own cells over the colour's interval. Counting only exactly
+    known colours (as before) blends them with McCormick products instead: 40 to 70% wider on
+    CartPole (the pads of issue 10 made almost every such pixel inexact)."""
+    import certgym.perception.observation as obs
+
+    scene, box = make_scene("cartpole", 10), Box(*BOXES["cartpole"]["paper"])
+
+    def width():
+        l, h = observation_bounds(scene, box).interval()
+        return float((h - l).mean())
+
+    known = width()
+    monkeypatch.setattr(obs, "_KNOWN_WIDTH", 0.0)
+    assert known < 0.8 * width()
+
+
 def test_entity_layers_are_sound():
     scene = make_scene("acrobot", 30)
     box = Box(*BOXES["acrobot"]["paper"])

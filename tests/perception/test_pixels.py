@@ -65,6 +65,35 @@ def test_bilinear_range_contains_every_sampled_value(seed, with_under):
         assert bool((comp >= clo - TOL).all()) and bool((comp <= chi + TOL).all())
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("gap", [0.0, 1e-15, 1e-9, 0.5])
+def test_composite_over_an_interval_colour_contains_every_sampled_value(seed, gap):
+    """`under` as a (lower, upper) pair: the composite over any colour between them, at any
+    point of the rectangle, lies within the range (it rises with the colour since 1 - alpha
+    >= 0); with equal colours it is the single-colour range."""
+    e = _entity(seed)
+    x0, x1, y0, y1 = _rectangles(64, seed)
+    g = torch.Generator().manual_seed(seed + 20)
+    ulo = torch.rand(64, 3, generator=g, dtype=DTYPE) * (1.0 - gap)
+    uhi = ulo + gap
+    got = bilinear_range(e, x0, x1, y0, y1, (ulo, uhi))
+    if gap == 0.0:
+        single = bilinear_range(e, x0, x1, y0, y1, ulo)
+        assert all(torch.equal(a, b) for a, b in zip(got, single, strict=True))
+    t = torch.rand(3, 64, 300, generator=g, dtype=DTYPE)
+    t[:, :, :4] = torch.tensor([[0.0, 1.0, 0.0, 1.0], [0.0, 0.0, 1.0, 1.0], [0.0, 1.0, 1.0, 0.0]])[
+        :, None
+    ]
+    X = x0[:, None] + t[0] * (x1 - x0)[:, None]
+    Y = y0[:, None] + t[1] * (y1 - y0)[:, None]
+    v = bilinear(e, X, Y)  # (4, 64, 300)
+    u = ulo.T[..., None] + t[2][None] * gap  # colours between the two, the ends included
+    u = torch.minimum(torch.maximum(u, ulo.T[..., None]), uhi.T[..., None])
+    comp = u * (1.0 - v[3:4]) + v[:3]
+    clo, chi = got[2].movedim(-1, 0)[..., None], got[3].movedim(-1, 0)[..., None]
+    assert bool((comp >= clo - TOL).all()) and bool((comp <= chi + TOL).all())
+
+
 def test_bilinear_range_is_exact_on_narrow_rectangles_and_global_on_wide_ones():
     e = _entity(3)
     x0, x1, y0, y1 = _rectangles(64, 3)

@@ -163,3 +163,36 @@ def test_rounding_bound_is_tiny(act):
     out = crown(net, x)
     lo, hi = out.lower(), out.upper()
     assert torch.isfinite(lo).all() and torch.isfinite(hi).all() and (hi >= lo).all()
+
+
+@pytest.mark.parametrize("neg", [0.0, 0.01, 0.5])
+def test_relu_chord_lines_hold_exactly(neg):
+    """alpha-CROWN's (leaky) ReLU upper line with no slope given is the chord of [l, u] (with
+    its offset padded for rounding), and the lower line for a given slope holds too: checked
+    on the corners, the kink and random points, in exact rationals, over degenerate, tiny,
+    stable, straddling and huge intervals."""
+    from fractions import Fraction
+
+    from certgym.policy.layers import _relu
+
+    op = _relu(torch.nn.ReLU(), (1,))
+    op.neg_slope = neg
+    g = torch.Generator().manual_seed(0)
+    l = torch.tensor([-1.0, 0.0, 2.0, -3.0, -1e-12, -1e6, -0.3, 5.0], dtype=DTYPE)
+    u = torch.tensor([1.0, 0.0, 3.0, -1.0, 1e-12, 1e7, 1e-300, 5.0], dtype=DTYPE)
+    kl = torch.rand(8, generator=g, dtype=DTYPE)
+    kl, bl, ku, bu = op.lines_with(l, u, (kl, None))
+    exact_chord = torch.where(l >= 0, 1.0, torch.where(u <= 0, neg, (u - neg * l) / (u - l)))
+    straddle = (l < 0) & (u > 0)
+    assert torch.allclose(ku[straddle], exact_chord[straddle], rtol=1e-12, atol=0)
+
+    def f(v):
+        return v if v >= 0 else Fraction(neg) * v
+
+    for i in range(8):
+        pts = [l[i], u[i], torch.clamp(torch.zeros(()), l[i], u[i])]
+        pts += list(l[i] + torch.rand(50, generator=g, dtype=DTYPE) * (u[i] - l[i]))
+        for v in pts:
+            v = Fraction(float(min(max(v, l[i]), u[i])))
+            assert Fraction(float(kl[i])) * v + Fraction(float(bl[i])) <= f(v)
+            assert f(v) <= Fraction(float(ku[i])) * v + Fraction(float(bu[i]))
