@@ -15,6 +15,12 @@ Also, in the same run: full alpha-CROWN (the slopes behind every layer's bounds 
 as auto_LiRPA's optimised CROWN does; `FULL` below gives its iterations and step size), and for
 the discrete actors the logit differences' widths with the specification C folded into the
 last layer and without (C applied to the logits' intervals, as before issue 17).
+
+And the goal of issue 11 against auto_LiRPA: its optimised CROWN reached a mean logit width of
+230 (`AUTO_LIRPA_WIDTH`) on the shipped CartPole 25 px actor over the observation bounds of
+commit 55cca63 (`REFERENCE_COMMIT`; CROWN gave 624 there). That commit's tree is exported with
+`git archive`, a subprocess computes those observation bounds with it, and this checkout's
+CROWN and full alpha-CROWN bound the actor over them: the same network and input bounds.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import tempfile
 from pathlib import Path
 
@@ -45,6 +52,52 @@ BOXES = {  # the paper's boxes, velocities at rest
 
 
 FULL = CrownConfig(alpha="full", alpha_steps=60, alpha_lr=0.05, patience=10)
+REFERENCE_COMMIT = "55cca63"  # the observation bounds auto_LiRPA was run on (issue 11)
+AUTO_LIRPA_WIDTH = 230.0  # its optimised CROWN's mean logit width there (issue 11)
+GOAL_SECONDS = 3.0
+
+_DUMP = """
+import math, sys, torch
+from certgym.bounds import Box
+from certgym.envs import make_env
+from certgym.perception import flat_observation, observation_bounds
+d = math.radians
+env = make_env("cartpole", image_size=25)
+box = Box([-0.1, 0.0, d(-3), 0.0], [0.1, 0.0, d(3), 0.0], names=env.scene.variables)
+o = flat_observation(observation_bounds(env.scene, box, deployed=True), env.velocities)
+b = o.bounds
+torch.save({k: getattr(b, k) for k in ("lA", "lb", "uA", "ub", "lo", "hi")}
+           | {"base": o.base, "index": o.index, "box_lo": box.lo, "box_hi": box.hi}, sys.argv[1])
+"""
+
+
+def reference_bounds(commit: str):
+    """The CartPole 25 px observation bounds (ObservationBounds) that commit computes."""
+    import subprocess
+    import sys
+
+    from certgym.bounds import ObservationBounds
+
+    root = Path(__file__).resolve().parents[1]
+    with tempfile.TemporaryDirectory() as tmp:
+        archive = subprocess.run(
+            ["git", "-C", str(root), "archive", commit], capture_output=True, check=True
+        ).stdout
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+        out = Path(tmp) / "bounds.pt"
+        subprocess.run(
+            [sys.executable, "-c", _DUMP, str(out)],
+            cwd=tmp,
+            env={**os.environ, "PYTHONPATH": tmp},
+            check=True,
+            capture_output=True,
+        )
+        d = torch.load(out)
+    box = Box(d["box_lo"], d["box_hi"], names=("x", "x_dot", "theta", "theta_dot"))
+    lb = LinearBounds(d["lA"], d["lb"], d["uA"], d["ub"], box, d["lo"], d["hi"])
+    return ObservationBounds(d["base"], d["index"], lb)
+
+
 N_ACTIONS = {"cartpole": 2, "acrobot": 3}
 
 
@@ -78,6 +131,9 @@ def main(argv=None) -> None:
     parser.add_argument("--policies", default="results/policies")
     parser.add_argument("--out", default="results")
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument(
+        "--reference", default=REFERENCE_COMMIT, help="commit of auto_LiRPA's input bounds, or none"
+    )
     args = parser.parse_args(argv)
     rows = []
     tmp = tempfile.TemporaryDirectory()
@@ -126,9 +182,24 @@ def main(argv=None) -> None:
             f"{r['alpha_width']:.4g}  IBP {r['ibp_width']:.4g}  Linf(eps={eps:.3f}) "
             f"{r['linf_width']:.4g}"
         )
+    ref = None
+    if args.reference != "none":
+        model = PPO.load(Path(args.policies) / "cartpole_25px.zip", device="cpu")
+        env = make_env("cartpole", image_size=25)
+        net = Network(extract_actor(model), env.observation_space.shape)
+        obs = reference_bounds(args.reference)
+        ref = {"commit": args.reference, "auto_lirpa_width": AUTO_LIRPA_WIDTH}
+        ref["crown_s"], ref["crown_width"] = measure(net, obs, None, args.repeat)
+        ref["full_s"], ref["full_width"] = measure(net, obs, FULL, 1)
+        print(
+            f"reference bounds of {args.reference}: CROWN {ref['crown_width']:.4g}, full alpha "
+            f"{ref['full_width']:.4g} in {ref['full_s']:.2f} s (auto_LiRPA {AUTO_LIRPA_WIDTH})"
+        )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "policy_bounds.json").write_text(json.dumps(rows, indent=2) + "\n")
+    (out / "policy_bounds.json").write_text(
+        json.dumps({"rows": rows, "auto_lirpa_reference": ref}, indent=2) + "\n"
+    )
     lines = [
         "# Policy bounds from linear observation bounds",
         "",
@@ -188,6 +259,29 @@ def main(argv=None) -> None:
             f"{r['diff_unfolded']:.4g} | {r['diff_folded']:.4g} | "
             f"{r['diff_unfolded'] - r['diff_folded']:.4g} |"
         )
+    if ref is not None:
+        met = ref["full_width"] <= AUTO_LIRPA_WIDTH and ref["full_s"] <= GOAL_SECONDS
+        here = next(r for r in rows if r["env"] == "cartpole" and r["size"] == 25)
+        lines += [
+            "",
+            "## Full alpha-CROWN against auto_LiRPA (issue 11)",
+            "",
+            "auto_LiRPA's optimised CROWN reached a mean logit width of "
+            f"{AUTO_LIRPA_WIDTH:g} on the shipped CartPole",
+            f"25 px actor over the observation bounds of commit `{ref['commit']}`. The same "
+            "bounds, recomputed by that",
+            "commit's code in this run, through this checkout's CROWN and full alpha-CROWN:",
+            "",
+            "| input bounds | CROWN width | full alpha width | full alpha s | auto_LiRPA |",
+            "|---|---|---|---|---|",
+            f"| `{ref['commit']}`'s | {ref['crown_width']:.4g} | {ref['full_width']:.4g} | "
+            f"{ref['full_s']:.2f} | {AUTO_LIRPA_WIDTH:g} |",
+            f"| this checkout's (table above) | {here['crown_width']:.4g} | "
+            f"{here['full_width']:.4g} | {here['full_s']:.2f} | not run |",
+            "",
+            f"Goal (at most {AUTO_LIRPA_WIDTH:g} in at most {GOAL_SECONDS:g} s, on the same "
+            f"input bounds): {'met' if met else 'NOT met'} on this machine.",
+        ]
     lines += [
         "",
         "Reproduce: `python verify/bench_policy.py` (uses the shipped results/policies/; where",
