@@ -195,9 +195,10 @@ def bilinear_range(entity: Entity, x0: Tensor, x1: Tensor, y0: Tensor, y1: Tenso
     With `under` (*x0.shape, 3), the exact range of the layer composited over that constant
     colour, `under (1 - alpha) + C`, is returned too (a linear combination of the channels, so
     also bilinear per texel square): then four tensors. `under` may also be a pair (lower,
-    upper) of colours bounding the colour beneath: the composite rises with it (1 - alpha >= 0),
-    so its lower end is taken over the lower colour and its upper end over the upper one
-    (widened by 4 EPS of their gap, for a float alpha that exceeds 1 by its rounding).
+    upper) of colours bounding the colour beneath, w apart: the range is taken over the lower
+    colour, and widened by w (1 + 4 EPS) above and 4 EPS w below, since the composite rises by
+    (u - lower) (1 - alpha) with the colour u, 0 <= 1 - alpha <= 1 (in float64 too, up to a few
+    ulps of alpha). Sound for any w; tight for the tiny ones the layers' pads leave.
 
     The ranges hold for what the float64 renderer computes at any float point of the
     rectangle: the rectangle is widened by `coordinate_error` (grid_sample's texel coordinate
@@ -206,19 +207,20 @@ def bilinear_range(entity: Entity, x0: Tensor, x1: Tensor, y0: Tensor, y1: Tenso
     """
     W, H = entity.width, entity.height
     gap = None
-    if under is not None:
-        under = under if isinstance(under, tuple) else (under, under)
-        if under[0] is not under[1]:
-            gap = (4.0 * EPS) * (under[1] - under[0])
+    if isinstance(under, tuple):
+        under, upper = under
+        if upper is not under:
+            gap = upper - under  # >= 0
     ex, ey = coordinate_error(x0, x1, W), coordinate_error(y0, y1, H)
     x0, x1, y0, y1 = x0 - ex, x1 + ex, y0 - ey, y1 + ey
     pad = ex + ey + _VALUE_PAD
     got = _bilinear_range(entity, x0, x1, y0, y1, under)
     out = []
     p = pad[..., None]
-    pc = p if gap is None else p + gap  # the composite's pad (one rounded sum, within slack)
+    # the composite's pads (each one rounded sum or product, within the slack of _VALUE_PAD)
+    pads = (p, p) if gap is None else (p + 4.0 * EPS * gap, p + gap * (1.0 + 4.0 * EPS))
     for k, t in enumerate(got):
-        q = p if k < 2 else pc
+        q = p if k < 2 else pads[k - 2]
         out.append(t - q if k % 2 == 0 else t + q)
     return tuple(out)
 
@@ -238,14 +240,13 @@ def _bilinear_range(entity: Entity, x0, x1, y0, y1, under):
     hi = ghi.expand(x0.shape + (4,)).clone()
     if under is not None:
         a = Interval(lo[..., 3:4], hi[..., 3:4])
-        c = Interval(*under) * (1.0 - a) + Interval(lo[..., :3], hi[..., :3])
+        c = Interval(under, under) * (1.0 - a) + Interval(lo[..., :3], hi[..., :3])
         # a layer over [0, 1] stays there (also in float64, see `unit_top`)
         clo, chi = c.lo.clamp(min=0.0), c.hi.clamp(max=unit_top([entity]))
     keep = ~wide
     if bool(keep.any()):
         part = [t[keep] for t in (x0, x1, y0, y1, fx0, fy0)]
-        sub = None if under is None else (under[0][keep], under[1][keep])
-        got = _lattice_range(entity, *part, sub)
+        got = _lattice_range(entity, *part, None if under is None else under[keep])
         lo[keep], hi[keep] = got[0], got[1]
         if under is not None:
             clo[keep], chi[keep] = got[2], got[3]
@@ -272,12 +273,9 @@ def _lattice_range(entity: Entity, x0, x1, y0, y1, fx0, fy0, under):
     hi = v.amax((-2, -1)).movedim(0, -1)
     if under is None:
         return lo, hi
-    ulo, uhi = (u.movedim(-1, 0)[..., None, None] for u in under)  # (3, S, 1, 1)
-    t = 1.0 - v[3:4]
-    comp = (ulo * t).add_(v[:3])  # (3, S, Kx, Ky); in place: the same floats
+    u = under.movedim(-1, 0)[..., None, None]  # (3, S, 1, 1)
+    comp = (u * (1.0 - v[3:4])).add_(v[:3])  # (3, S, Kx, Ky); in place: the same floats
     clo = comp.amin((-2, -1)).movedim(0, -1)
-    if uhi is not ulo and not torch.equal(ulo, uhi):
-        comp = (uhi * t).add_(v[:3])
     chi = comp.amax((-2, -1)).movedim(0, -1)
     return lo, hi, clo, chi
 
