@@ -6,8 +6,9 @@ these pieces; see DESIGN §2 for the representation and `relax.py` for the relax
 """
 
 from certgym.bounds import ops
+from certgym.bounds.box import DTYPE, Box, concrete
 from certgym.bounds.interval import Interval
-from certgym.bounds.linear import DTYPE, Box, LinearBounds, concrete
+from certgym.bounds.linear import LinearBounds
 from certgym.bounds.relax import (
     RELAXATIONS,
     PointSlope,

@@ -177,7 +177,7 @@ def test_state_mode_keeps_the_colour_beneath_a_layer_known(monkeypatch):
     bounded from that layer's own cells over the colour's interval. Counting only exactly
     known colours (as before) blends them with McCormick products instead: 40 to 70% wider on
     CartPole (the pads of issue 10 made almost every such pixel inexact)."""
-    import certgym.perception.observation as obs
+    import certgym.perception.composite as obs
 
     scene, box = make_scene("cartpole", 10), Box(*BOXES["cartpole"]["paper"])
 
