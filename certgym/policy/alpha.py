@@ -147,7 +147,6 @@ def optimise(p, last: int, rows: Tensor, A0: Tensor, b0: Tensor, config):
         best_v = torch.maximum(best_v, v.detach())
         (-v.sum()).backward()
         opt.step()
-
         _clamp_(final)
         for par in inter.values():
             _clamp_(par)
