@@ -10,7 +10,8 @@ verifier settings run on the same policy:
 - `single`: today's single-box `tight` reach (one box per step, the union over actions);
 - `partition64`: the initial box cut into 64 cells (each propagated as a box, no splitting);
 - `split K=64/256/1024`: boxes, with per-step splitting of undecided cells and a cell budget K;
-- `symbolic K=256`: the same splitting, cells linear in their initial states.
+- `symbolic K=256`: splitting up to 12 cuts deep, cells linear in their initial states (the
+  verifier's default, conf/verify/default.yaml).
 
 Each run's verification time is capped by `--budget` seconds (the run then reports the steps it
 completed). For each: the final step's width ratio per variable (box width over the sampled
@@ -50,7 +51,7 @@ SETTINGS = {
     "split K=64": dict(mode="tight", max_cells=64, split_depth=8),
     "split K=256": dict(mode="tight", max_cells=256, split_depth=8),
     "split K=1024": dict(mode="tight", max_cells=1024, split_depth=8),
-    "symbolic K=256": dict(mode="symbolic", max_cells=256, split_depth=8),
+    "symbolic K=256": dict(mode="symbolic", max_cells=256, split_depth=12),  # the default
 }
 GOALS = """\
 Goals (issue 11), from the paper's boxes on this 2-core CPU:

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from certgym.bounds import DTYPE, Box, concrete, split_edges
+from certgym.bounds import DTYPE, Box, concrete, rounding, split_edges
 
 TWO_PI = 2.0 * math.pi
 PI_UP = math.nextafter(math.pi, math.inf)  # above the real pi (math.pi lies below it)
@@ -317,45 +317,61 @@ def _hull_pair(alo, ahi, blo, bhi, wrapped):
     return lo, hi
 
 
+def _lin_join(A1, b1, box1: Box, A2, b2, box2: Box, lower: bool):
+    """One linear function below (lower) or above both `A1 z + b1` over box1 and `A2 z + b2`
+    over box2: the mean slope A, and as offset the worst of each function's gap to `A z` over
+    its own box (exact concretisation, rounded outward). The gap's coefficients `Ax - A` are
+    rounded, by at most EPS |Ax - A| each: over a box within |z| <= mz that moves the gap by at
+    most EPS sum |Ax - A| mz, padded twice over."""
+    A = 0.5 * A1 + 0.5 * A2
+    ends = []
+    for Ax, bx, box in ((A1, b1, box1), (A2, b2, box2)):
+        C = Ax - A
+        mz = torch.maximum(box.lo.abs(), box.hi.abs())[:, None]
+        err = 2 * _EPS * (C.abs() * mz).sum(-1) + 1e-300
+        c_lo, c_hi = concrete(C, bx, box)
+        ends.append(rounding.down(c_lo - err) if lower else rounding.up(c_hi + err))
+    return A, (torch.minimum(*ends) if lower else torch.maximum(*ends))
+
+
 def _join(a: Cells, b: Cells, wrapped) -> Cells:
-    """One cell holding both cells of each pair. Pairs over the same root (the successors of
-    one part under two actions, say) stay symbolic: with D the largest gap between the two
-    lower functions over the root, (L1 + L2) / 2 - D / 2 lies below both (min(L1, L2) is
-    (L1 + L2) / 2 - |L1 - L2| / 2), and likewise above. Other pairs become box cells over the
-    hull of their boxes."""
+    """One cell holding both cells of each pair: over the hull of their roots, linear functions
+    below both lower ones (and above both upper ones) on each one's own root (`_lin_join`), and
+    the hull of their boxes. Sound for any pair: a state of either cell has a root point z in
+    its own root box, which lies in the hull, where the joined functions enclose it. Pairs
+    whose wrapped angles sit in frames a turn apart (their box hull shifts one by 2 pi) become
+    box cells over the hull instead."""
     h_lo, h_hi = _hull_pair(a.lo, a.hi, b.lo, b.hi, wrapped)
     w_lo, w_hi = torch.minimum(a.w_lo, b.w_lo), torch.maximum(a.w_hi, b.w_hi)
     out = Cells.boxes(h_lo, h_hi, w_lo, w_hi, a.leaf)
-    same = (a.root_lo == b.root_lo).all(1) & (a.root_hi == b.root_hi).all(1)
-    for k in wrapped:  # offsets of one angle may differ by a turn: leave those to the hull
-        same &= (a.lo[:, k] - b.lo[:, k]).abs() < math.pi
+    same = torch.ones(a.batch, dtype=torch.bool)
+    for k in wrapped:  # the hull took no turn: it is the plain one, up to its rounding pads
+        same &= ((h_lo[:, k] - torch.minimum(a.lo[:, k], b.lo[:, k])).abs() < 1.0) & (
+            (h_hi[:, k] - torch.maximum(a.hi[:, k], b.hi[:, k])).abs() < 1.0
+        )
     idx = same.nonzero()[:, 0]
     if not len(idx):
         return out
     a, b = a[idx], b[idx]
-    box = Box(a.root_lo, a.root_hi)
-    mz = torch.maximum(a.root_lo.abs(), a.root_hi.abs())[:, None]  # (P, 1, n)
-
-    def side(A1, b1, A2, b2, lower):
-        d_lo, d_hi = concrete(A1 - A2, b1 - b2, box)
-        D = torch.maximum(d_hi, -d_lo)
-        A = 0.5 * A1 + 0.5 * A2
-        c = 0.5 * b1 + 0.5 * b2
-        pad = 4 * _EPS * ((A.abs() * mz).sum(-1) + c.abs() + D) + 1e-300
-        return A, (c - 0.5 * D - pad) if lower else (c + 0.5 * D + pad)
-
-    lA, lb = side(a.lA, a.lb, b.lA, b.lb, True)
-    uA, ub = side(a.uA, a.ub, b.uA, b.ub, False)
-    out.root_lo[idx], out.root_hi[idx] = a.root_lo, a.root_hi
+    box_a, box_b = Box(a.root_lo, a.root_hi), Box(b.root_lo, b.root_hi)
+    lA, lb = _lin_join(a.lA, a.lb, box_a, b.lA, b.lb, box_b, True)
+    uA, ub = _lin_join(a.uA, a.ub, box_a, b.uA, b.ub, box_b, False)
+    out.root_lo[idx] = torch.minimum(a.root_lo, b.root_lo)
+    out.root_hi[idx] = torch.maximum(a.root_hi, b.root_hi)
     out.lA[idx], out.lb[idx], out.uA[idx], out.ub[idx] = lA, lb, uA, ub
     return out
 
 
+# candidate partners per cell: its nearest by box growth
+CANDIDATES = 8
+
+
 def merge(cells: Cells, budget: int, wrapped: tuple[int, ...] = ()) -> tuple[Cells, int]:
-    """Merge cells until at most `budget` remain: in rounds, the pairs (of one initial leaf)
-    whose hull grows least, each merged pair becoming a box cell over the hull. Growth is the
-    hull's size minus the larger part's, size being the sum of widths scaled by the step's
-    spread per variable. Returns the cells and the number of merges."""
+    """Merge cells until at most `budget` remain: in rounds, the disjoint pairs (of one initial
+    leaf) whose hull grows least, greedily, each pair joined by `_join`. Growth is the hull's
+    size minus the larger part's, size being the sum of widths scaled by the step's spread per
+    variable; each cell's candidates are its CANDIDATES nearest. Returns the cells and the
+    number of merges."""
     merges = 0
     while cells.batch > budget:
         B = cells.batch
@@ -365,7 +381,7 @@ def merge(cells: Cells, budget: int, wrapped: tuple[int, ...] = ()) -> tuple[Cel
         for k in wrapped:
             scale[k] = min(float(scale[k]), TWO_PI)
         size = ((hi - lo) / scale).sum(1)
-        # pairwise growth (B, B), chunked over rows to bound memory
+        # pairwise box growth (B, B), chunked over rows to bound memory
         cost = torch.empty(B, B, dtype=DTYPE)
         for s in range(0, B, 512):
             e = min(B, s + 512)
@@ -380,28 +396,31 @@ def merge(cells: Cells, budget: int, wrapped: tuple[int, ...] = ()) -> tuple[Cel
             )
             hs = ((h_hi - h_lo) / scale).sum(1).view(e - s, B)
             cost[s:e] = hs - torch.maximum(size[s:e, None], size[None])
-        other_leaf = cells.leaf[:, None] != cells.leaf[None]
-        cost.masked_fill_(other_leaf, math.inf)
+        cost.masked_fill_(cells.leaf[:, None] != cells.leaf[None], math.inf)
         cost.fill_diagonal_(math.inf)
-        best = cost.argmin(1)
-        best_cost = cost.gather(1, best[:, None])[:, 0]
-        i = torch.arange(B)
-        mutual = (best[best] == i) & (i < best) & torch.isfinite(best_cost)
-        pairs = i[mutual]
-        if not len(pairs):
-            flat = int(cost.argmin())
-            if not math.isfinite(float(cost.view(-1)[flat])):
-                break  # every remaining cell is alone in its leaf
-            pairs = torch.tensor([min(flat // B, flat % B)])
-            partner = torch.tensor([max(flat // B, flat % B)])
-        else:
-            order = torch.argsort(best_cost[pairs])[:need]
-            pairs = pairs[order]
-            partner = best[pairs]
-        merged = _join(cells[pairs], cells[partner], wrapped)
-        keep = torch.ones(B, dtype=torch.bool)
-        keep[pairs] = False
-        keep[partner] = False
-        cells = Cells.cat([cells[keep], merged])
-        merges += len(pairs)
+        k = min(CANDIDATES, B - 1)
+        near_cost, near = cost.topk(k, dim=1, largest=False)
+        i = torch.arange(B).repeat_interleave(k)
+        j = near.reshape(-1)
+        ok = torch.isfinite(near_cost.reshape(-1))
+        i, j = torch.minimum(i[ok], j[ok]), torch.maximum(i[ok], j[ok])
+        if not len(i):
+            break  # every remaining cell is alone in its leaf
+        key = torch.unique(i * B + j)
+        i, j = key // B, key % B
+        order = torch.argsort(cost[i, j]).tolist()
+        used = [False] * B
+        pick = []
+        ii, jj = i.tolist(), j.tolist()
+        for p in order:
+            if used[ii[p]] or used[jj[p]]:
+                continue
+            used[ii[p]] = used[jj[p]] = True
+            pick.append(p)
+            if len(pick) == need:
+                break
+        pick = torch.tensor(pick, dtype=torch.long)
+        joined = _join(cells[i[pick]], cells[j[pick]], wrapped)
+        cells = Cells.cat([cells[~torch.tensor(used)], joined])
+        merges += len(pick)
     return cells, merges

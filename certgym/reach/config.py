@@ -23,11 +23,14 @@ class ReachConfig:
             the dynamics) or "paper" (a box per cell, actions concretised to an interval first,
             as in the paper).
         max_cells: the cell budget K: at most this many cells per step. Above it, the pairs of
-            cells whose hull grows least are merged (into box cells).
+            cells whose hull grows least are merged (`certgym.reach.cells.merge`; in the
+            symbolic mode a merged cell stays linear in its initial states).
         split_depth: how many times a step may bisect a cell whose action is undecided (more
             than one discrete action possible, or a continuous action's bound wider than
             `action_tol`) before it is propagated with every possible action; 0 turns splitting
             off.
+        split_evals: the splitting's budget per step: at most split_evals * max_cells cell
+            bounds (the cells whose undecided quantity varies most are cut first).
         action_tol: continuous actions: bound width below which a cell is not split.
         partitions, partition: cut the initial box into `partitions` cells, "uniform"ly (exactly
             that many: the count is factored over the box's non-degenerate variables) or by
@@ -58,8 +61,9 @@ class ReachConfig:
     """
 
     mode: str = "symbolic"
-    max_cells: int = 64
-    split_depth: int = 6
+    max_cells: int = 256
+    split_depth: int = 12
+    split_evals: int = 4
     action_tol: float = 1e-3
     partitions: int = 1
     partition: str = "uniform"
@@ -107,6 +111,7 @@ class ReachConfig:
         integer("split_depth", 0)
         integer("partitions", 1)
         integer("cells", 1)
+        integer("split_evals", 1)
         integer("alpha_steps", 1)
         integer("n_samples", 1)
         integer("seed", 0)

@@ -94,7 +94,8 @@ def run(
         cells = trace.cells[-1]
         t_step = time.perf_counter()
         # DECIDE, splitting undecided cells (within the depth and the evaluation cap)
-        parts, dec, splits, evals = _decide(stepper, cells, split_depth, 4 * max_cells)
+        cap = cfg.split_evals * max_cells
+        parts, dec, splits, evals = _decide(stepper, cells, split_depth, cap)
         if dec.possible is not None:
             trace.possible.append(float(dec.possible.sum(1).double().mean()))
         # SUCCESSORS, wrapped, clipped, re-rooted, merged

@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import math
+from fractions import Fraction
 
 import numpy as np
 import pytest
 import torch
 
-from certgym.bounds import DTYPE
+from certgym.bounds import DTYPE, Box
 from certgym.reach.cells import (
     PI_UP,
     Cells,
+    _join,
+    _lin_join,
     arc_hull,
     bisect,
     clip,
@@ -122,3 +125,112 @@ def test_merge_reaches_the_budget_with_hulls_within_leaves():
     # cells of different leaves never merge
     out, n = merge(_cells([[0.0], [1.0]], [[0.5], [1.5]], leaf=[0, 1]), 1)
     assert out.batch == 2 and n == 0
+
+
+def _exact(A, b, z) -> Fraction:
+    """A z + b in exact rationals (A, z: sequences of floats, b a float)."""
+    return sum(
+        (Fraction(float(a)) * Fraction(float(v)) for a, v in zip(A, z, strict=True)),
+        Fraction(float(b)),
+    )
+
+
+def _box_points(lo, hi, rng, n):
+    """Every corner of the box [lo, hi], then n uniform points inside it."""
+    d = len(lo)
+    corners = [[(lo, hi)[(m >> k) & 1][k] for k in range(d)] for m in range(2**d)]
+    inner = (lo + (hi - lo) * rng.random((n, d))).tolist()
+    return corners + inner
+
+
+@pytest.mark.parametrize("scale", [1e-12, 1.0, 1e3, 1e12])
+@pytest.mark.parametrize("lower", [True, False])
+def test_lin_join_lies_beyond_both_functions_on_their_own_boxes(scale, lower):
+    """The joined linear function is below both lower functions (above both upper ones), each
+    on its own box, at tolerance 0 in exact rationals: over random functions and boxes (wide,
+    tiny, degenerate in a variable, overlapping or apart, at magnitudes 1e-12 to 1e12)."""
+    rng = np.random.default_rng(int(scale * 7) % 1000 + lower)
+    P, n = 24, 3
+    A1 = torch.tensor(rng.normal(size=(P, 1, n)) * scale, dtype=DTYPE)
+    A2 = A1 + torch.tensor(
+        rng.normal(size=(P, 1, n)) * scale * 10.0 ** rng.integers(-6, 1), dtype=DTYPE
+    )
+    b1 = torch.tensor(rng.normal(size=(P, 1)) * scale, dtype=DTYPE)
+    b2 = torch.tensor(rng.normal(size=(P, 1)) * scale, dtype=DTYPE)
+    lo1 = rng.normal(size=(P, n)) * scale
+    lo2 = lo1 + rng.normal(size=(P, n)) * scale * rng.choice([0.0, 1e-9, 1.0, 100.0], size=(P, 1))
+    hi1 = lo1 + np.abs(rng.normal(size=(P, n))) * scale * rng.choice(
+        [0.0, 1e-12, 1.0, 1e3], size=(P, n)
+    )
+    hi2 = lo2 + np.abs(rng.normal(size=(P, n))) * scale
+    box1 = Box(torch.tensor(lo1, dtype=DTYPE), torch.tensor(hi1, dtype=DTYPE))
+    box2 = Box(torch.tensor(lo2, dtype=DTYPE), torch.tensor(hi2, dtype=DTYPE))
+    A, b = _lin_join(A1, b1, box1, A2, b2, box2, lower)
+    for p in range(P):
+        for Ax, bx, lo, hi in ((A1, b1, lo1, hi1), (A2, b2, lo2, hi2)):
+            for z in _box_points(lo[p], hi[p], rng, 20):
+                joined = _exact(A[p, 0].tolist(), b[p, 0], z)
+                own = _exact(Ax[p, 0].tolist(), bx[p, 0], z)
+                assert (joined <= own) if lower else (joined >= own)
+
+
+def _symbolic(root_lo, root_hi, lA, lb, uA, ub):
+    t = lambda v: torch.tensor(v, dtype=DTYPE)  # noqa: E731
+    root_lo, root_hi, lA, lb, uA, ub = map(t, (root_lo, root_hi, lA, lb, uA, ub))
+    from certgym.bounds import concrete
+
+    lo, _ = concrete(lA, lb, Box(root_lo, root_hi))
+    _, hi = concrete(uA, ub, Box(root_lo, root_hi))
+    B = lo.shape[0]
+    z = torch.zeros(B, 0, dtype=DTYPE)
+    return Cells(root_lo, root_hi, lA, lb, uA, ub, lo, hi, z, z, torch.zeros(B, dtype=torch.long))
+
+
+def test_join_of_symbolic_cells_over_different_roots_holds_both():
+    """Two symbolic cells (states between linear functions of their own roots) joined: every
+    state of either, with its root point, lies between the joined functions (exact rationals)
+    and in the joined box; the joined root is the hull of theirs."""
+    rng = np.random.default_rng(3)
+    n_x = 2
+    a = _symbolic(
+        [[0.0, -1.0]],
+        [[0.5, 1.0]],
+        [[[1.0, 0.3], [-0.2, 2.0]]],
+        [[0.1, -0.4]],
+        [[[1.0, 0.3], [-0.2, 2.0]]],
+        [[0.2, -0.3]],
+    )
+    b = _symbolic(
+        [[0.5, -1.0]],
+        [[1.0, 1.0]],
+        [[[0.9, 0.35], [-0.1, 2.1]]],
+        [[0.15, -0.5]],
+        [[[0.9, 0.35], [-0.1, 2.1]]],
+        [[0.3, -0.45]],
+    )
+    j = _join(a, b, ())
+    assert j.root_lo.tolist() == [[0.0, -1.0]] and j.root_hi.tolist() == [[1.0, 1.0]]
+    for c in (a, b):
+        for z in _box_points(c.root_lo[0].numpy(), c.root_hi[0].numpy(), rng, 50):
+            for i in range(n_x):
+                lo_f = _exact(c.lA[0, i].tolist(), c.lb[0, i], z)
+                hi_f = _exact(c.uA[0, i].tolist(), c.ub[0, i], z)
+                for x in (lo_f, hi_f, (lo_f + hi_f) / 2):
+                    assert _exact(j.lA[0, i].tolist(), j.lb[0, i], z) <= x
+                    assert x <= _exact(j.uA[0, i].tolist(), j.ub[0, i], z)
+                    if Fraction(float(c.lo[0, i])) <= x <= Fraction(float(c.hi[0, i])):
+                        assert Fraction(float(j.lo[0, i])) <= x <= Fraction(float(j.hi[0, i]))
+
+
+def test_join_keeps_wrapped_angles_symbolic_within_one_frame_only():
+    """Two cells whose angle arcs sit in one frame stay linear in their roots; arcs a turn
+    apart (across the seam at +-pi) become a box cell over their arc hull."""
+    near = _symbolic([[0.0]], [[1.0]], [[[0.1]]], [[0.2]], [[[0.1]]], [[0.3]])
+    other = _symbolic([[1.0]], [[2.0]], [[[0.1]]], [[0.25]], [[[0.1]]], [[0.35]])
+    j = _join(near, other, (0,))
+    assert j.root_hi.tolist() == [[2.0]] and float(j.lA[0, 0, 0]) == pytest.approx(0.1)
+    seam_a = _symbolic([[0.0]], [[1.0]], [[[0.01]]], [[3.10]], [[[0.01]]], [[3.11]])
+    seam_b = _symbolic([[0.0]], [[1.0]], [[[0.01]]], [[-3.13]], [[[0.01]]], [[-3.12]])
+    j = _join(seam_a, seam_b, (0,))
+    assert float(j.lA[0, 0, 0]) == 1.0  # a box cell (the identity map) over the arc hull
+    assert float(j.lo[0, 0]) < 3.10 and float(j.hi[0, 0]) > math.pi
