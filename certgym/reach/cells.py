@@ -339,8 +339,9 @@ def _join(a: Cells, b: Cells, wrapped) -> Cells:
     below both lower ones (and above both upper ones) on each one's own root (`_lin_join`), and
     the hull of their boxes. Sound for any pair: a state of either cell has a root point z in
     its own root box, which lies in the hull, where the joined functions enclose it. Pairs
-    whose wrapped angles sit in frames a turn apart (their box hull shifts one by 2 pi) become
-    box cells over the hull instead."""
+    whose wrapped angles sit in frames a turn apart (their box hull shifts one by 2 pi), and
+    pairs whose joined functions would be about as thick as their box, become box cells over
+    the hull instead."""
     h_lo, h_hi = _hull_pair(a.lo, a.hi, b.lo, b.hi, wrapped)
     w_lo, w_hi = torch.minimum(a.w_lo, b.w_lo), torch.maximum(a.w_hi, b.w_hi)
     out = Cells.boxes(h_lo, h_hi, w_lo, w_hi, a.leaf)
@@ -356,10 +357,23 @@ def _join(a: Cells, b: Cells, wrapped) -> Cells:
     box_a, box_b = Box(a.root_lo, a.root_hi), Box(b.root_lo, b.root_hi)
     lA, lb = _lin_join(a.lA, a.lb, box_a, b.lA, b.lb, box_b, True)
     uA, ub = _lin_join(a.uA, a.ub, box_a, b.uA, b.ub, box_b, False)
-    out.root_lo[idx] = torch.minimum(a.root_lo, b.root_lo)
-    out.root_hi[idx] = torch.maximum(a.root_hi, b.root_hi)
-    out.lA[idx], out.lb[idx], out.uA[idx], out.ub[idx] = lA, lb, uA, ub
+    r_lo, r_hi = torch.minimum(a.root_lo, b.root_lo), torch.maximum(a.root_hi, b.root_hi)
+    # keep the joined functions only where their gap is below THIN of the box's width, on
+    # average over the variables: a sheet as thick as its box holds nothing the box does not,
+    # and the dynamics widen it further (Acrobot's split runs lost theta1 without this rule)
+    _, gap = concrete(uA - lA, ub - lb, Box(r_lo, r_hi))
+    width = out.hi[idx] - out.lo[idx]
+    live = width > 0
+    thin = torch.where(live, (gap / torch.where(live, width, 1.0)).clamp(max=1.0), 0.0)
+    keep = thin.sum(1) < THIN * live.sum(1).clamp(min=1)
+    idx, r_lo, r_hi = idx[keep], r_lo[keep], r_hi[keep]
+    out.root_lo[idx], out.root_hi[idx] = r_lo, r_hi
+    out.lA[idx], out.lb[idx] = lA[keep], lb[keep]
+    out.uA[idx], out.ub[idx] = uA[keep], ub[keep]
     return out
+
+
+THIN = 0.5
 
 
 # candidate partners per cell: its nearest by box growth
