@@ -65,8 +65,7 @@ def explain_property(p: dict, result, angle: bool) -> str:
         f"{head}: unknown: the reachable box left it at step {t}{where}, and none of the "
         f"{result.n_samples} sampled trajectories did; the bound may be loose (try more "
         "verify.max_cells, verify.split_depth, verify.split_evals or verify.partitions) or the "
-        "property may fail "
-        "from states the samples missed"
+        "property may fail from states the samples missed"
     )
 
 

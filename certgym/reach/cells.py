@@ -317,6 +317,13 @@ def _hull_pair(alo, ahi, blo, bhi, wrapped):
     return lo, hi
 
 
+# a joined cell stays linear in its roots while its functions' gap averages below this share
+# of its box's width (`_join`)
+THIN = 0.5
+# candidate partners per cell in `merge`: its nearest by box growth
+CANDIDATES = 8
+
+
 def _lin_join(A1, b1, box1: Box, A2, b2, box2: Box, lower: bool):
     """One linear function below (lower) or above both `A1 z + b1` over box1 and `A2 z + b2`
     over box2: the mean slope A, and as offset the worst of each function's gap to `A z` over
@@ -371,13 +378,6 @@ def _join(a: Cells, b: Cells, wrapped) -> Cells:
     out.lA[idx], out.lb[idx] = lA[keep], lb[keep]
     out.uA[idx], out.ub[idx] = uA[keep], ub[keep]
     return out
-
-
-THIN = 0.5
-
-
-# candidate partners per cell: its nearest by box growth
-CANDIDATES = 8
 
 
 def merge(cells: Cells, budget: int, wrapped: tuple[int, ...] = ()) -> tuple[Cells, int]:
