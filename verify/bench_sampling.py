@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -69,7 +70,14 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--base", default="55cca63")
     parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--threads",
+        type=int,
+        nargs="+",
+        default=sorted({1, os.cpu_count() or 1}),
+        help="torch thread counts to time at (default: 1 and the cores, which is what the "
+        "main command uses: threads=auto)",
+    )
     parser.add_argument("--out", default="results")
     args = parser.parse_args(argv)
     import numpy as np
@@ -84,37 +92,47 @@ def main(argv=None) -> None:
             ["git", "archive", args.base], cwd=ROOT, capture_output=True, check=True
         ).stdout
         subprocess.run(["tar", "-x", "-C", str(base)], input=archive, check=True)
-        times = {"base": [], "this": []}
-        finals = {}
-        for _ in range(args.repeat):
-            for side, tree in (("base", base), ("this", ROOT)):
-                r = run(tree, policy, args.threads)
-                times[side].append(r["seconds"])
-                finals[side] = np.asarray(r["final"])
-    same = float(np.abs(finals["base"] - finals["this"]).max())
-    tb, tt = min(times["base"]), min(times["this"])
+        rows, same = [], 0.0
+        for threads in args.threads:
+            times = {"base": [], "this": []}
+            finals = {}
+            for _ in range(args.repeat):
+                for side, tree in (("base", base), ("this", ROOT)):
+                    r = run(tree, policy, threads)
+                    times[side].append(r["seconds"])
+                    finals[side] = np.asarray(r["final"])
+            same = max(same, float(np.abs(finals["base"] - finals["this"]).max()))
+            rows.append((threads, times))
     lines = [
         "# The sampled soundness check: seconds",
         "",
         "The main command's sampled check (CartPole 25 px, the shipped policy, 2000 trajectories,",
         "T = 10: the wrapper's renderer, SB3's predict, Gymnasium's step), timed with the base",
-        f"commit's code and this checkout's, alternating in one run, best of {args.repeat}, "
-        f"{args.threads} torch thread(s).",
+        f"commit's code and this checkout's, alternating in one run, best of {args.repeat}, at "
+        "each torch thread count (the main command uses `threads=auto`: here, every core).",
         "",
         f"Machine: {machine_info()}",
         "",
-        "| code | seconds (best) | all runs |",
-        "|---|---|---|",
-        f"| base commit {args.base} | {tb:.3f} | {', '.join(f'{t:.3f}' for t in times['base'])} |",
-        f"| this checkout | {tt:.3f} | {', '.join(f'{t:.3f}' for t in times['this'])} |",
+        "| torch threads | base commit " + args.base + " (best) | this checkout (best) | "
+        "speed-up | all runs, base | all runs, this |",
+        "|---|---|---|---|---|---|",
+    ]
+    for threads, times in rows:
+        tb, tt = min(times["base"]), min(times["this"])
+        lines.append(
+            f"| {threads} | {tb:.3f} | {tt:.3f} | {tb / tt:.1f}x | "
+            f"{', '.join(f'{t:.3f}' for t in times['base'])} | "
+            f"{', '.join(f'{t:.3f}' for t in times['this'])} |"
+        )
+    lines += [
         "",
-        f"Speed-up: {tb / tt:.1f}x (goal: at least 5x). The final states of both agree to "
-        f"{same:.1e}.",
+        f"Goal: at least 5x. The final states of both agree to {same:.1e}.",
         "",
         "Where the time went: the base rendered each batch with `certgym.scene.render` and "
-        "stepped Gymnasium one state at a time; this checkout renders with the compiled "
-        "`Renderer` and steps CartPole through Gymnasium's own vectorised `CartPoleVectorEnv` "
-        "(`System.step_batch`).",
+        "stepped Gymnasium one state at a time. This checkout renders with the compiled "
+        "`Renderer`, steps CartPole through Gymnasium's own vectorised `CartPoleVectorEnv` "
+        "(`System.step_batch`), and renders and runs the policy in chunks of "
+        "`certgym.reach.check.SIM_CHUNK` states, one chunk per torch thread.",
         "",
         f"Reproduce: `python verify/bench_sampling.py --base {args.base}`.",
     ]

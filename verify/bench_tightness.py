@@ -45,13 +45,15 @@ from certgym.utils import machine_info
 CONF = Path(__file__).resolve().parents[1] / "conf"
 SIZES = (25, 50, 100)
 ENVS = ("cartpole", "pendulum", "acrobot")
+# `cells`: the pixel-bound grid per entity (the default, 32), pinned so that a change of the
+# default does not silently change what a row measures
 SETTINGS = {
-    "single": dict(mode="tight", max_cells=1, split_depth=0),
-    "partition64": dict(mode="tight", partitions=64, max_cells=64, split_depth=0),
-    "split K=64": dict(mode="tight", max_cells=64, split_depth=8),
-    "split K=256": dict(mode="tight", max_cells=256, split_depth=8),
-    "split K=1024": dict(mode="tight", max_cells=1024, split_depth=8),
-    "symbolic K=256": dict(mode="symbolic", max_cells=256, split_depth=12),  # the default
+    "single": dict(mode="tight", max_cells=1, split_depth=0, cells=32),
+    "partition64": dict(mode="tight", partitions=64, max_cells=64, split_depth=0, cells=32),
+    "split K=64": dict(mode="tight", max_cells=64, split_depth=8, cells=32),
+    "split K=256": dict(mode="tight", max_cells=256, split_depth=8, cells=32),
+    "split K=1024": dict(mode="tight", max_cells=1024, split_depth=8, cells=32),
+    "symbolic K=256": dict(mode="symbolic", max_cells=256, split_depth=12, cells=32),  # default
 }
 GOALS = """\
 Goals (issue 11), from the paper's boxes on this 2-core CPU:
@@ -60,6 +62,23 @@ Goals (issue 11), from the paper's boxes on this 2-core CPU:
 - Acrobot 25 px: no box vacuous for T = 10 (theta1 and theta2 widths below pi), and
   |theta1| <= 90 deg verified for T = 10;
 - Pendulum 25 px: width ratio at T = 10 at most 1.5 for both variables."""
+
+
+def _code_version() -> str:
+    """This checkout's commit, with `+changes` when the tree differs from it."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    head = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True
+    ).stdout.strip()
+    dirty = subprocess.run(
+        ["git", "status", "--porcelain", "--untracked-files=no"],
+        cwd=root,
+        capture_output=True,
+        text=True,
+    ).stdout.strip()
+    return (head or "unknown") + ("+changes" if dirty else "")
 
 
 def env_config(name: str):
@@ -232,6 +251,7 @@ def main(argv=None) -> None:
     if args.resume and (out / "tightness.json").exists():
         rows = json.loads((out / "tightness.json").read_text())
     done = {(r["env"], r["size"], r["horizon"], r["setting"]) for r in rows}
+    code = _code_version()
     tmp = tempfile.TemporaryDirectory()
     for name in args.envs:
         box, props = env_config(name)
@@ -275,6 +295,7 @@ def main(argv=None) -> None:
                     rec.update(
                         env=name,
                         size=size,
+                        code=code,
                         policy="shipped" if trained else "untrained",
                         sampling_s=t_samples,
                         sampled_range=spread,
@@ -304,13 +325,14 @@ def main(argv=None) -> None:
         "(`@k`); `s` is verification time (sampling excluded), capped at "
         f"{args.budget:.0f} s per run (then `steps` < T); escapes count the {args.samples}",
         "sampled trajectories of the real closed loop that leave every cell of some step. The",
-        "slackness per step is in tightness.json.",
+        "slackness per step is in tightness.json. `code`: the commit each run was measured on",
+        "(`+changes`: with uncommitted changes on top).",
         "",
         f"Machine: {machine_info()}",
         "",
-        "| env | px | policy | T | setting | s | steps | escapes | width ratio (final step) | "
-        "properties | cells (final) | merges |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| env | px | policy | T | setting | code | s | steps | escapes | "
+        "width ratio (final step) | properties | cells (final) | merges |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         ratio = ", ".join(
@@ -323,7 +345,8 @@ def main(argv=None) -> None:
         )
         lines.append(
             f"| {r['env']} | {r['size']} | {r['policy']} | {r['horizon']} | {r['setting']} | "
-            f"{r['seconds']:.1f} | {r['horizon_done']} | {r['escapes']} / {r['n_samples']} | "
+            f"{r.get('code', 'up to 88d892b')} | {r['seconds']:.1f} | {r['horizon_done']} | "
+            f"{r['escapes']} / {r['n_samples']} | "
             f"{ratio} | {verdict} | {r['cells_per_step'][-1]} | {sum(r['merges'])} |"
         )
     lines += ["", GOALS, "", "This run:", *goals(rows), ""]

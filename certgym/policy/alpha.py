@@ -102,7 +102,8 @@ def optimise(p, last: int, rows: Tensor, A0: Tensor, b0: Tensor, config):
             onehot = torch.zeros(B, R, n, dtype=DTYPE, device=box.device)
             onehot.scatter_(2, order[..., None], 1.0)
             shape = ops[s - 1].out_shape if s >= 1 else p.net.input_shape
-            rows_of[s] = (torch.cat([onehot, -onehot], 1).reshape((B, 2 * R) + shape), order)
+            start = torch.cat([onehot, -onehot], 1).reshape((B, 2 * R) + shape)
+            rows_of[s] = (start, order, torch.gather(need, 1, order))
             inter[s] = _params(p, before, 2 * R)
     tensors = [
         t
@@ -124,7 +125,7 @@ def optimise(p, last: int, rows: Tensor, A0: Tensor, b0: Tensor, config):
         opt.zero_grad()
         pre = dict(init_pre)
         for s, par in inter.items():  # the starts in network order
-            rows_s, order = rows_of[s]
+            rows_s, order, mine = rows_of[s]
             R = order.shape[1]
             A, b = p.backward(s - 1, rows_s, {j: par[j][0] for j in par}, pre)
             low = _lower(A, b, box)
@@ -135,6 +136,10 @@ def optimise(p, last: int, rows: Tensor, A0: Tensor, b0: Tensor, config):
             # through), so the slopes keep being pulled toward tighter bounds
             l = l + (torch.maximum(l, l0.gather(1, order)) - l).detach()
             u = u + (torch.minimum(u, u0.gather(1, order)) - u).detach()
+            # rows that only pad a cell up to the neediest cell's count keep their bounds, so
+            # that a cell's bounds do not depend on its batch-mates
+            l = torch.where(mine, l, l0.gather(1, order))
+            u = torch.where(mine, u, u0.gather(1, order))
             pre[s] = (l0.scatter(1, order, l), u0.scatter(1, order, u))
             best_pre[s] = (l0.scatter(1, order, l.detach()), u0.scatter(1, order, u.detach()))
         A, b = p.backward(last, rows, {j: final[j][0] for j in acts}, pre)

@@ -444,7 +444,7 @@ def _crown_layer(p: _Pass, k: int, chunk: int, shallow=False, need=None):
     neurons (times two: lower and upper) per backward pass. With `need` (B, n), only those
     neurons of each cell are bounded (their rows gathered per cell, as many per cell as the
     neediest cell has); the others get (-inf, inf), which the caller's interval intersection
-    leaves to IBP."""
+    leaves to IBP, so that a cell's bounds are the same in any batch."""
     box = p.inp.box
     B = box.batch
     shape = p.net.ops[k].out_shape if k >= 0 else p.net.input_shape
@@ -457,7 +457,7 @@ def _crown_layer(p: _Pass, k: int, chunk: int, shallow=False, need=None):
         if R == 0:
             return lo.reshape((B,) + shape), hi.reshape((B,) + shape)
         # each cell's needed neurons first; the rest of its R rows are other (distinct)
-        # neurons, whose bounds are just as sound
+        # neurons, computed and dropped
         order = torch.argsort((~need).to(torch.int8), dim=1, stable=True)[:, :R]
         for s in range(0, R, chunk):
             e = min(R, s + chunk)
@@ -467,8 +467,12 @@ def _crown_layer(p: _Pass, k: int, chunk: int, shallow=False, need=None):
             rows = torch.cat([rows, -rows], 1).reshape((B, 2 * (e - s)) + shape)
             A, b = p.backward(k, rows, shallow=shallow)
             low = _concrete_lower(A, b, box)
-            lo.scatter_(1, idx, low[:, : e - s])
-            hi.scatter_(1, idx, -low[:, e - s :])
+            # only the cell's own needed neurons: the others' rows (padding up to the
+            # neediest cell's count) would tighten a cell by what its batch-mates need, and
+            # make its bounds depend on the batch it was cut into
+            mine = torch.gather(need, 1, idx)
+            lo.scatter_(1, idx, torch.where(mine, low[:, : e - s], -_INF))
+            hi.scatter_(1, idx, torch.where(mine, -low[:, e - s :], _INF))
         return lo.reshape((B,) + shape), hi.reshape((B,) + shape)
     los, his = [], []
     for s in range(0, n, chunk):

@@ -15,6 +15,8 @@ Reach boxes of wrapped angles are arcs; to compare, a sampled angle is shifted i
 from __future__ import annotations
 
 import copy
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import nullcontext
 
 import numpy as np
 import torch
@@ -66,32 +68,60 @@ def simulate(
     nuisance draws at every step), the policy (`Deployed.act`, SB3's predict), and the
     environment's own `step`, set to each state with `system.set_state` and read with
     `system.get_state` (or all states at once with `system.step_batch` where the system has
-    one). Returns the states (T + 1, N, n_x) in the environment's coordinates."""
+    one). Returns the states (T + 1, N, n_x) in the environment's coordinates.
+
+    A step's images are drawn in chunks of at most `SIM_CHUNK` states, on as many threads as
+    torch has (the renderer's NumPy and `grid_sample` release the GIL), and the policy runs on
+    one chunk at a time (SB3's `predict` keeps its distribution on the model, so it must not
+    run on two threads at once; a chunk's arrays stay in the caches). Every state's image,
+    action and next state are what one call on the whole batch gives, since each is a
+    function of that state alone (the nuisance is drawn for all steps first, in the order the
+    steps would draw it)."""
     env = _live_env(wrapper)
     scene = wrapper.scene
     N = x0.shape[0]
-    nuis_lo = np.array([scene.nuisance[k][0] for k in scene.nuisance_names])
-    nuis_hi = np.array([scene.nuisance[k][1] for k in scene.nuisance_names])
+    nuis = None
+    if scene.nuisance_names:
+        nuis_lo = np.array([scene.nuisance[k][0] for k in scene.nuisance_names])
+        nuis_hi = np.array([scene.nuisance[k][1] for k in scene.nuisance_names])
+        nuis = nuis_lo + rng.random((horizon, N, nuis_lo.size)) * (nuis_hi - nuis_lo)
     xs = [x0.astype(np.float64)]
     discrete = system.action == "discrete"
+    n_chunks = max(1, -(-N // SIM_CHUNK))
+    edges = np.linspace(0, N, n_chunks + 1).round().astype(int)
+    chunks = [slice(a, b) for a, b in zip(edges[:-1], edges[1:], strict=True)]
+    obs = np.empty((N, *wrapper.observation_space.shape), dtype=np.float32)
+    threads = min(torch.get_num_threads(), n_chunks)
     from certgym.utils import progress
 
-    for _ in progress(range(horizon), desc=f"sampled check ({N} trajectories)", enabled=show):
-        x = xs[-1]
-        nuis = None
-        if scene.nuisance_names:
-            nuis = nuis_lo + rng.random((N, nuis_lo.size)) * (nuis_hi - nuis_lo)
-        actions = pol.act(wrapper.observe(x, nuis))
-        if system.step_batch is not None:
-            xs.append(np.asarray(system.step_batch(x, actions), dtype=np.float64))
-            continue
-        nxt = np.empty_like(x)
-        for i in range(N):
-            system.set_state(env, x[i])
-            env.step(int(actions[i]) if discrete else actions[i])
-            nxt[i] = system.get_state(env)
-        xs.append(nxt)
+    with ThreadPoolExecutor(threads) if threads > 1 else nullcontext() as pool:
+        for t in progress(range(horizon), desc=f"sampled check ({N} trajectories)", enabled=show):
+            x = xs[-1]
+
+            def draw(s, x=x, t=t):
+                wrapper.observe(x[s], None if nuis is None else nuis[t, s], out=obs[s])
+
+            if pool is None:
+                for s in chunks:
+                    draw(s)
+            else:
+                list(pool.map(draw, chunks))
+            actions = np.concatenate([pol.act(obs[s]) for s in chunks])
+            if system.step_batch is not None:
+                xs.append(np.asarray(system.step_batch(x, actions), dtype=np.float64))
+                continue
+            nxt = np.empty_like(x)
+            for i in range(N):
+                system.set_state(env, x[i])
+                env.step(int(actions[i]) if discrete else actions[i])
+                nxt[i] = system.get_state(env)
+            xs.append(nxt)
     return np.stack(xs)
+
+
+# States per chunk of the sampled check (measured on CartPole 25 px: the policy's cost per
+# state at 1000 is half that at 2000, where its arrays no longer fit in the caches)
+SIM_CHUNK = 1024
 
 
 def _in_frames(samples: np.ndarray, boxes: np.ndarray, wrapped) -> np.ndarray:

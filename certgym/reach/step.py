@@ -278,7 +278,8 @@ class Bounder:
         return out, time.perf_counter() - t0
 
 
-PIXELS_PER_BATCH = 160_000
+# image pixels times pixel-grid cells (`ReachConfig.cells`) per batch of cells
+GRID_PIXELS_PER_BATCH = 2_560_000
 
 
 class Stepper:
@@ -311,11 +312,15 @@ class Stepper:
         return self.pool.map(fn, jobs)
 
     def _chunks(self, n: int):
-        # A cell's pixel bounds take memory in proportion to the image and to how much of it
-        # the cell's box sweeps: up to about 0.4 GB for a box over every angle at 100 px. So a
-        # batch holds at most PIXELS_PER_BATCH image pixels (16 cells at 100 px, 64 at 50 px,
-        # 256 at 25 px), a few GB at worst.
-        k = min(self.cfg.batch_cells, max(1, PIXELS_PER_BATCH // self.scene.size**2))
+        # A cell's pixel bounds take memory in proportion to the image, to the pixel grid and
+        # to how much of the image the cell's box sweeps: Acrobot's cells that cover every
+        # angle at 25 px with a grid of 64 took 11 GB in batches of 64 (and were killed for
+        # memory in batches of 256). So a batch holds at most GRID_PIXELS_PER_BATCH image
+        # pixels times grid cells: with the default grid of 32, 128 cells at 25 px, 32 at
+        # 50 px, 8 at 100 px. (CROWN's bounds are the same in any batch, to rounding; only
+        # alpha-CROWN's stopping rule looks at the whole batch.)
+        per_cell = self.scene.size**2 * self.cfg.cells
+        k = min(self.cfg.batch_cells, max(1, GRID_PIXELS_PER_BATCH // per_cell))
         return [slice(s, min(n, s + k)) for s in range(0, n, k)]
 
     # ------------------------------------------------------------------ the policy

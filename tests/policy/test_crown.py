@@ -219,3 +219,31 @@ def test_register_layer_extends_crown():
         LAYERS.pop(Half)
     with pytest.raises(ValueError, match="Unsupported layer for CROWN: Half"):
         Network(nn.Sequential(Half()), (3,))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_a_cells_bounds_do_not_depend_on_its_batch(seed):
+    """Boxes of very different widths (so their cells need different numbers of neurons
+    bounded) give the same bounds in one batch and one at a time, to float64 rounding (torch
+    may sum a batch of one in another order). Before, a cell's intermediate bounds used the
+    rows that padded it up to its neediest batch-mate's count, and differed by up to 0.6%."""
+    g = torch.Generator().manual_seed(seed)
+    box = random_box(4, g, 1.0, batch=6)
+    w = torch.tensor([0.0, 1e-3, 0.05, 0.3, 1.0, 3.0], dtype=DTYPE)[:, None]
+    box = Box(box.lo, box.lo + w * (box.hi - box.lo))
+    x = random_affine(box, 10, g)
+    net = Network(mlp(10, [16, 16, 16], "relu", seed), (10,))
+    C = torch.tensor([[1.0, -1.0, 0.0]], dtype=DTYPE)
+    whole = crown(net, x, C=C)
+    for i in range(box.batch):
+        k = slice(i, i + 1)
+        xi = LinearBounds(
+            x.lA[k], x.lb[k], x.uA[k], x.ub[k], Box(box.lo[k], box.hi[k]), x.lo[k], x.hi[k]
+        )
+        one = crown(net, xi, C=C)
+        for a, b in zip(
+            (whole.lA, whole.lb, whole.uA, whole.ub, whole.lo, whole.hi),
+            (one.lA, one.lb, one.uA, one.ub, one.lo, one.hi),
+            strict=True,
+        ):
+            assert ((a[k] - b).abs() <= 1e-12 * (1.0 + b.abs())).all()

@@ -316,3 +316,60 @@ def test_bad_input_is_named_before_any_bound():
         reach(model, scene, 1, BOXES["pendulum"], properties={"theta": (1.0, 0.0)})
     with pytest.raises(ValueError, match="partitions=9 exceeds the cell budget max_cells=8"):
         ReachConfig(partitions=9, max_cells=8)
+
+
+@pytest.mark.parametrize(
+    "name, nuisance, threads",
+    [
+        ("cartpole", None, 1),
+        ("cartpole", None, 2),
+        ("acrobot", {"camera_dx": [-1.0, 1.0]}, 2),
+        ("pendulum", None, 2),
+    ],
+)
+def test_sampled_check_is_the_real_closed_loop_state_by_state(name, nuisance, threads, monkeypatch):
+    """`simulate`, in chunks of 7 states on one or two threads, gives exactly what the plain closed
+    loop gives state by state: the wrapper's own image of that one state (with the step's
+    nuisance draw), SB3's `predict` on it, and Gymnasium's own `step` from that state
+    (continuous actions: to the float32 rounding of a batched forward pass)."""
+    from certgym.dynamics import get_system
+    from certgym.reach import check
+    from certgym.reach.step import Deployed
+
+    monkeypatch.setattr(check, "SIM_CHUNK", 7)
+    model = tiny_policy(name)
+    env = make_env(name, image_size=SIZE, nuisance=nuisance)
+    system = get_system(name)
+    box = np.array(BOXES[name])
+    x0 = box[:, 0] + np.random.default_rng(0).random((30, box.shape[0])) * (box[:, 1] - box[:, 0])
+    T = 3
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        got = check.simulate(Deployed(model, None), system, env, x0, T, np.random.default_rng(1))
+    finally:
+        torch.set_num_threads(before)
+    assert torch.get_num_threads() == before  # the threads' setting is given back
+
+    rng = np.random.default_rng(1)
+    names = env.scene.nuisance_names
+    w_lo = np.array([env.scene.nuisance[k][0] for k in names])
+    w_hi = np.array([env.scene.nuisance[k][1] for k in names])
+    gym_env = make_env(name, image_size=SIZE).unwrapped
+    gym_env.reset(seed=0)
+    want = [x0]
+    for _ in range(T):
+        w = w_lo + rng.random((len(x0), len(names))) * (w_hi - w_lo) if names else None
+        nxt = []
+        for i, x in enumerate(want[-1]):
+            obs = env.observe(x[None], None if w is None else w[i : i + 1])[0]
+            action = model.predict(obs, deterministic=True)[0]
+            system.set_state(gym_env, x)
+            gym_env.step(action)
+            nxt.append(system.get_state(gym_env))
+        want.append(np.array(nxt))
+    want = np.stack(want)
+    if system.action == "discrete":
+        assert np.array_equal(got, want)
+    else:  # SB3's float32 forward pass of a batch and of one state may round differently
+        assert np.abs(got - want).max() <= 1e-6 and not np.array_equal(got[0], got[-1])
