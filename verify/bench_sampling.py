@@ -131,8 +131,9 @@ def main(argv=None) -> None:
         "Where the time went: the base rendered each batch with `certgym.scene.render` and "
         "stepped Gymnasium one state at a time. This checkout renders with the compiled "
         "`Renderer`, steps CartPole through Gymnasium's own vectorised `CartPoleVectorEnv` "
-        "(`System.step_batch`), and renders and runs the policy in chunks of "
-        "`certgym.reach.check.SIM_CHUNK` states, one chunk per torch thread.",
+        "(`System.step_batch`), draws the images in chunks of "
+        "`certgym.reach.check.SIM_CHUNK` states on torch's threads, and runs SB3's predict "
+        "on one chunk at a time (it is not thread-safe).",
         "",
         f"Reproduce: `python verify/bench_sampling.py --base {args.base}`.",
     ]
