@@ -314,6 +314,8 @@ def main(argv=None) -> None:
                         flush=True,
                     )
                     (out / "tightness.json").write_text(json.dumps(rows, indent=1) + "\n")
+    for env in {r["env"] for r in rows} - set(names):  # kept from an earlier run (--resume)
+        names[env] = get_system(env).state_names
     figure(rows, names, out)
     lines = [
         "# Tightness of the reach sets",
