@@ -53,11 +53,13 @@ class ReachConfig:
         budget_s: stop at the first step boundary after this many seconds (None: no budget);
             the result then holds the steps completed (`horizon_done`).
         batch_cells: at most this many cells per batched tensor computation (memory); fewer
-            at large images and fine pixel grids, so that a batch covers at most 2 560 000
-            image pixels times grid cells (with the default grid of 32: 128 cells at 25 px,
-            8 at 100 px), since one wide cell's pixel bounds can take 0.2 GB at 25 px. CROWN's
-            bounds do not depend on how the cells are batched (alpha-CROWN's stopping rule
-            does: it looks at the batch's summed bound).
+            at large images and fine pixel grids, so that a batch covers at most 1 280 000
+            image pixels times grid cells (with the default grid of 32: 64 cells at 25 px,
+            4 at 100 px), since one wide cell's pixel bounds can take 0.2 GB at 25 px.
+            CROWN's bounds do not depend on how the cells are batched, up to float64
+            rounding (alpha-CROWN's stopping rule does: it looks at the batch's summed bound);
+            the reach loop's discrete choices (cuts, merges) can turn such a rounding
+            difference into slightly different boxes.
         workers, n_workers: "none" (this process), "joblib" (local processes) or "ray" (Ray
             tasks) for the cells of a step, in batches of `batch_cells`.
         progress: progress bars on stderr.
