@@ -131,9 +131,8 @@ def main(argv=None) -> None:
         "Where the time went: the base rendered each batch with `certgym.scene.render` and "
         "stepped Gymnasium one state at a time. This checkout renders with the compiled "
         "`Renderer`, steps CartPole through Gymnasium's own vectorised `CartPoleVectorEnv` "
-        "(`System.step_batch`), draws the images in chunks of "
-        "`certgym.reach.check.SIM_CHUNK` states on torch's threads, and runs SB3's predict "
-        "on one chunk at a time (it is not thread-safe).",
+        "(`System.step_batch`), and renders and runs SB3's predict in chunks of "
+        "`certgym.reach.check.SIM_CHUNK` states, whose arrays stay in the caches.",
         "",
         f"Reproduce: `python verify/bench_sampling.py --base {args.base}`.",
     ]

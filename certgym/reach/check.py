@@ -15,8 +15,6 @@ Reach boxes of wrapped angles are arcs; to compare, a sampled angle is shifted i
 from __future__ import annotations
 
 import copy
-from concurrent.futures import ThreadPoolExecutor
-from contextlib import nullcontext
 
 import numpy as np
 import torch
@@ -70,13 +68,10 @@ def simulate(
     `system.get_state` (or all states at once with `system.step_batch` where the system has
     one). Returns the states (T + 1, N, n_x) in the environment's coordinates.
 
-    A step's images are drawn in chunks of at most `SIM_CHUNK` states, on as many threads as
-    torch has (the renderer's NumPy and `grid_sample` release the GIL), and the policy runs on
-    one chunk at a time (SB3's `predict` keeps its distribution on the model, so it must not
-    run on two threads at once; a chunk's arrays stay in the caches). Every state's image,
-    action and next state are what one call on the whole batch gives, since each is a
-    function of that state alone (the nuisance is drawn for all steps first, in the order the
-    steps would draw it)."""
+    A step's images and actions go in chunks of at most `SIM_CHUNK` states, whose arrays stay
+    in the caches. Every state's image, action and next state are what one call on the whole
+    batch gives, since each is a function of that state alone (the nuisance is drawn for all
+    steps first, in the order the steps would draw it)."""
     env = _live_env(wrapper)
     scene = wrapper.scene
     N = x0.shape[0]
@@ -91,31 +86,22 @@ def simulate(
     edges = np.linspace(0, N, n_chunks + 1).round().astype(int)
     chunks = [slice(a, b) for a, b in zip(edges[:-1], edges[1:], strict=True)]
     obs = np.empty((N, *wrapper.observation_space.shape), dtype=np.float32)
-    threads = min(torch.get_num_threads(), n_chunks)
     from certgym.utils import progress
 
-    with ThreadPoolExecutor(threads) if threads > 1 else nullcontext() as pool:
-        for t in progress(range(horizon), desc=f"sampled check ({N} trajectories)", enabled=show):
-            x = xs[-1]
-
-            def draw(s, x=x, t=t):
-                wrapper.observe(x[s], None if nuis is None else nuis[t, s], out=obs[s])
-
-            if pool is None:
-                for s in chunks:
-                    draw(s)
-            else:
-                list(pool.map(draw, chunks))
-            actions = np.concatenate([pol.act(obs[s]) for s in chunks])
-            if system.step_batch is not None:
-                xs.append(np.asarray(system.step_batch(x, actions), dtype=np.float64))
-                continue
-            nxt = np.empty_like(x)
-            for i in range(N):
-                system.set_state(env, x[i])
-                env.step(int(actions[i]) if discrete else actions[i])
-                nxt[i] = system.get_state(env)
-            xs.append(nxt)
+    for t in progress(range(horizon), desc=f"sampled check ({N} trajectories)", enabled=show):
+        x = xs[-1]
+        for s in chunks:
+            wrapper.observe(x[s], None if nuis is None else nuis[t, s], out=obs[s])
+        actions = np.concatenate([pol.act(obs[s]) for s in chunks])
+        if system.step_batch is not None:
+            xs.append(np.asarray(system.step_batch(x, actions), dtype=np.float64))
+            continue
+        nxt = np.empty_like(x)
+        for i in range(N):
+            system.set_state(env, x[i])
+            env.step(int(actions[i]) if discrete else actions[i])
+            nxt[i] = system.get_state(env)
+        xs.append(nxt)
     return np.stack(xs)
 
 

@@ -328,10 +328,10 @@ def test_bad_input_is_named_before_any_bound():
     ],
 )
 def test_sampled_check_is_the_real_closed_loop_state_by_state(name, nuisance, threads, monkeypatch):
-    """`simulate`, in chunks of 7 states on one or two threads, gives exactly what the plain closed
-    loop gives state by state: the wrapper's own image of that one state (with the step's
-    nuisance draw), SB3's `predict` on it, and Gymnasium's own `step` from that state
-    (continuous actions: to the float32 rounding of a batched forward pass)."""
+    """`simulate`, in chunks of 7 states, with one or two torch threads, gives exactly what
+    the plain closed loop gives state by state: the wrapper's own image of that one state
+    (with the step's nuisance draw), SB3's `predict` on it, and Gymnasium's own `step` from
+    that state (continuous actions: to the float32 rounding of a batched forward pass)."""
     from certgym.dynamics import get_system
     from certgym.reach import check
     from certgym.reach.step import Deployed
