@@ -65,7 +65,7 @@ Goals (issue 11), from the paper's boxes on this 2-core CPU:
 
 
 def _code_version() -> str:
-    """This checkout's commit, with `+changes` when the tree differs from it."""
+    """This checkout's commit, with `+changes` when the tree (results/ aside) differs from it."""
     import subprocess
 
     root = Path(__file__).resolve().parents[1]
@@ -73,7 +73,7 @@ def _code_version() -> str:
         ["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True
     ).stdout.strip()
     dirty = subprocess.run(
-        ["git", "status", "--porcelain", "--untracked-files=no"],
+        ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":!results"],
         cwd=root,
         capture_output=True,
         text=True,
