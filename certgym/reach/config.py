@@ -52,10 +52,11 @@ class ReachConfig:
         seed: of the samples and nuisance draws.
         budget_s: stop at the first step boundary after this many seconds (None: no budget);
             the result then holds the steps completed (`horizon_done`).
-        batch_cells: at most this many cells per batched tensor computation (memory); fewer
-            at large images and fine pixel grids, so that a batch covers at most 1 280 000
-            image pixels times grid cells (with the default grid of 32: 64 cells at 25 px,
-            4 at 100 px), since one wide cell's pixel bounds can take 0.2 GB at 25 px.
+        batch_cells: at most this many cells per batched tensor computation (64: faster than
+            256 at 25 px); fewer at large images and fine pixel grids, so that a batch covers
+            at most 5 120 000 image pixels times grid cells (with the default grid of 32: 64
+            cells at 25 and 50 px, 16 at 100 px; with a grid of 64, half that from 50 px),
+            since one wide cell's pixel bounds can take 0.2 GB at 25 px.
             CROWN's bounds do not depend on how the cells are batched, up to float64
             rounding (alpha-CROWN's stopping rule does: it looks at the batch's summed bound);
             the reach loop's discrete choices (cuts, merges) can turn such a rounding
@@ -80,7 +81,7 @@ class ReachConfig:
     n_samples: int = 2000
     seed: int = 0
     budget_s: float | None = None
-    batch_cells: int = 256
+    batch_cells: int = 64
     workers: str = "none"
     n_workers: int = 2
     progress: bool = True

@@ -279,7 +279,7 @@ class Bounder:
 
 
 # image pixels times pixel-grid cells (`ReachConfig.cells`) per batch of cells
-GRID_PIXELS_PER_BATCH = 1_280_000
+GRID_PIXELS_PER_BATCH = 5_120_000
 
 
 class Stepper:
@@ -316,12 +316,13 @@ class Stepper:
         # to how much of the image the cell's box sweeps: Acrobot's cells that cover every
         # angle at 25 px with a grid of 64 took 11 GB in batches of 64 (and were killed for
         # memory in batches of 256). So a batch holds at most GRID_PIXELS_PER_BATCH image
-        # pixels times grid cells: with the default grid of 32, 64 cells at 25 px, 16 at
-        # 50 px, 4 at 100 px. Smaller batches are also faster here (CartPole 25 px, 256
-        # cells: 1.6 to 1.9 s in batches of 64, 2.1 s in one). CROWN's bounds are the same
-        # in any batch, to rounding (alpha-CROWN's stopping rule looks at the whole batch);
-        # the loop's discrete choices can still turn a rounding difference into another
-        # cut or merge.
+        # pixels times grid cells (with the default grid of 32: 256 cells at 25 px, 64 at
+        # 50 px, 16 at 100 px, as before), and at most `batch_cells` (default 64: CartPole
+        # 25 px, 256 cells, took 1.6 to 1.9 s in batches of 64, 2.1 s in one; at 100 px,
+        # batches of 4 ran about 1.5 times slower than batches of 16). CROWN's bounds are
+        # the same in any batch, to rounding (alpha-CROWN's stopping rule looks at the whole
+        # batch); the loop's discrete choices can still turn a rounding difference into
+        # another cut or merge.
         per_cell = self.scene.size**2 * self.cfg.cells
         k = min(self.cfg.batch_cells, max(1, GRID_PIXELS_PER_BATCH // per_cell))
         return [slice(s, min(n, s + k)) for s in range(0, n, k)]
