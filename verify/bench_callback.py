@@ -99,7 +99,9 @@ def one_run(variant: str, steps: int, horizon: int, seed: int, logdir: str) -> d
             {n: tuple(envcfg["initial_box"][n]) for n in names},
             horizon=horizon,
             every=steps // 10,
-            config=ReachConfig(max_cells=16, split_depth=4, n_samples=200, progress=False),
+            config=ReachConfig(
+                max_cells=16, split_depth=4, fine_cells=0, n_samples=200, progress=False
+            ),
             properties={n: tuple(v) for n, v in envcfg["properties"].items()},
             **VARIANTS[variant],
         )

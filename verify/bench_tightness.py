@@ -10,8 +10,9 @@ verifier settings run on the same policy:
 - `single`: today's single-box `tight` reach (one box per step, the union over actions);
 - `partition64`: the initial box cut into 64 cells (each propagated as a box, no splitting);
 - `split K=64/256/1024`: boxes, with per-step splitting of undecided cells and a cell budget K;
-- `symbolic K=256`: splitting up to 12 cuts deep, cells linear in their initial states (the
-  verifier's default, conf/verify/default.yaml).
+- `symbolic K=256`: splitting up to 12 cuts deep, cells linear in their initial states;
+- `symbolic K=256 fine`: the same, with a last try on a pixel grid of 128 cells for the cells
+  left undecided near deciding (the verifier's default, conf/verify/default.yaml).
 
 Each run's verification time is capped by `--budget` seconds (the run then reports the steps it
 completed). For each: the final step's width ratio per variable (box width over the sampled
@@ -45,15 +46,20 @@ from certgym.utils import machine_info
 CONF = Path(__file__).resolve().parents[1] / "conf"
 SIZES = (25, 50, 100)
 ENVS = ("cartpole", "pendulum", "acrobot")
-# `cells`: the pixel-bound grid per entity (the default, 32), pinned so that a change of the
-# default does not silently change what a row measures
+# `cells` (the pixel-bound grid per entity, default 32) and `fine_cells` (the finer grid's
+# last try, default 128) pinned, so that a change of a default does not silently change what a
+# row measures
+_COARSE = dict(cells=32, fine_cells=0)
 SETTINGS = {
-    "single": dict(mode="tight", max_cells=1, split_depth=0, cells=32),
-    "partition64": dict(mode="tight", partitions=64, max_cells=64, split_depth=0, cells=32),
-    "split K=64": dict(mode="tight", max_cells=64, split_depth=8, cells=32),
-    "split K=256": dict(mode="tight", max_cells=256, split_depth=8, cells=32),
-    "split K=1024": dict(mode="tight", max_cells=1024, split_depth=8, cells=32),
-    "symbolic K=256": dict(mode="symbolic", max_cells=256, split_depth=12, cells=32),  # default
+    "single": dict(mode="tight", max_cells=1, split_depth=0, **_COARSE),
+    "partition64": dict(mode="tight", partitions=64, max_cells=64, split_depth=0, **_COARSE),
+    "split K=64": dict(mode="tight", max_cells=64, split_depth=8, **_COARSE),
+    "split K=256": dict(mode="tight", max_cells=256, split_depth=8, **_COARSE),
+    "split K=1024": dict(mode="tight", max_cells=1024, split_depth=8, **_COARSE),
+    "symbolic K=256": dict(mode="symbolic", max_cells=256, split_depth=12, **_COARSE),
+    "symbolic K=256 fine": dict(  # the default
+        mode="symbolic", max_cells=256, split_depth=12, cells=32, fine_cells=128
+    ),
 }
 GOALS = """\
 Goals (issue 11), from the paper's boxes on this 2-core CPU:

@@ -60,7 +60,9 @@ class CertCallback(BaseCallback):
         initial_box: {state variable: (lo, hi)}, or (n_x, 2) in the scene's state order.
         horizon: T.
         every: interval in environment steps (the first run happens after `every` steps).
-        config: the `ReachConfig` (by default 200 samples and no progress bars).
+        config: the `ReachConfig` (by default a light one, as conf/verify/split.yaml: 16 cells,
+            3 cuts per step, no finer-grid try (`fine_cells=0`), 200 samples, no progress
+            bars).
         properties, nuisance: as in `certgym.reach.reach`.
         figure: log the reachable-set figure `cert/reach` (TensorBoard).
         verbose: 1 prints a line per run (and per skipped or failed run) to stderr.
@@ -158,7 +160,9 @@ class CertCallback(BaseCallback):
 
         # THE RUN
         if config is None:  # light enough to run during training (conf/verify/split.yaml)
-            config = ReachConfig(max_cells=16, split_depth=3, n_samples=200, progress=False)
+            config = ReachConfig(
+                max_cells=16, split_depth=3, fine_cells=0, n_samples=200, progress=False
+            )
         if not isinstance(config, ReachConfig):
             raise TypeError(
                 f"CertCallback: config must be a ReachConfig, got {type(config).__name__}"

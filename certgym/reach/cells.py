@@ -184,12 +184,16 @@ def bisect(cells: Cells, dim: Tensor) -> Cells:
         halves.append(c)
     out = Cells.cat(halves)
     # each half's state box: the linear functions concretised over the half's root, inside the
-    # parent's box
+    # parent's box. Where they miss it (the parent's box was clipped to limits or to the
+    # envelope, and this half's states all lie beyond), the half holds no reachable state; it
+    # keeps the parent's box there, as `clip` does (conservative, and a valid box).
     box = Box(out.root_lo, out.root_hi)
     lo, _ = concrete(out.lA, out.lb, box)
     _, hi = concrete(out.uA, out.ub, box)
-    out.lo = torch.maximum(out.lo, lo)
-    out.hi = torch.minimum(out.hi, hi)
+    nlo, nhi = torch.maximum(out.lo, lo), torch.minimum(out.hi, hi)
+    empty = nlo > nhi
+    out.lo = torch.where(empty, out.lo, nlo)
+    out.hi = torch.where(empty, out.hi, nhi)
     return out
 
 

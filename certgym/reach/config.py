@@ -11,6 +11,13 @@ from dataclasses import dataclass, fields
 
 from certgym.options import ALPHA_MODES, OBSERVATION_MODES, PARTITIONS, REACH_MODES, WORKERS
 
+# `fine_cells` tries the finer grid where a logit difference's lower bound lies within this
+# fraction of its width below deciding. On CartPole's step-1 cells a grid 4 times finer cuts
+# the mean logit-difference width by about a quarter (results/decision_slack.md), so cells
+# farther than this from deciding seldom turn decided, and the try costs about 2.7 cell
+# bounds. (0.15 and 0.35 did worse on the main command; see the README.)
+FINE_NEAR = 0.25
+
 
 @dataclass
 class ReachConfig:
@@ -31,6 +38,11 @@ class ReachConfig:
             off.
         split_evals: the splitting's budget per step: at most split_evals * max_cells cell
             bounds (the cells whose undecided quantity varies most are cut first).
+        fine_cells: discrete actions: a finer pixel grid (cells per entity) for one more try
+            on each cell the splitting leaves undecided, when its undecided logit difference
+            is within `FINE_NEAR` of its bound's width from ruling an action out (0: off).
+            The pixel grid holds most of the policy bound's slack on small cells, and a cell
+            decided here goes on with one action instead of two.
         action_tol: continuous actions: bound width below which a cell is not split.
         partitions, partition: cut the initial box into `partitions` cells, "uniform"ly (exactly
             that many: the count is factored over the box's non-degenerate variables) or by
@@ -70,6 +82,7 @@ class ReachConfig:
     max_cells: int = 256
     split_depth: int = 12
     split_evals: int = 4
+    fine_cells: int = 128
     action_tol: float = 1e-3
     partitions: int = 1
     partition: str = "uniform"
@@ -118,6 +131,7 @@ class ReachConfig:
         integer("partitions", 1)
         integer("cells", 1)
         integer("split_evals", 1)
+        integer("fine_cells", 0)
         integer("alpha_steps", 1)
         integer("n_samples", 1)
         integer("seed", 0)

@@ -9,7 +9,8 @@ One step (DESIGN §3.6, "reach sets as unions of cells"):
    variable that most moves the undecided quantity (a logit difference's CROWN coefficient
    times the cell's width), and its halves are bounded again, recursively, until each part is
    decided, `split_depth` cuts are spent or the cell budget would be exceeded (the most
-   variable cells are cut first);
+   variable cells are cut first); a part left undecided but near deciding is bounded once
+   more on a finer pixel grid (`ReachConfig.fine_cells`);
 2. every part goes through the dynamics with each of its possible actions, each pair a
    successor cell (decided parts: one);
 3. successors are wrapped (periodic angles as arcs), clipped to the state's limits and to the
@@ -28,7 +29,8 @@ import torch
 
 from certgym.bounds import DTYPE
 from certgym.reach.cells import Cells, arc_hull, bisect, clip, merge, wrap_angles
-from certgym.reach.step import Stepper
+from certgym.reach.config import FINE_NEAR
+from certgym.reach.step import Stepper, _replace
 from certgym.utils import progress
 
 
@@ -120,13 +122,16 @@ def run(
 def _decide(stepper: Stepper, cells: Cells, depth_max: int, cap: int):
     """Bound the policy on every cell, bisecting undecided ones (each half first tries its
     parent's bounds over its own box) until decided, `depth_max` cuts deep, or `cap` parts
-    evaluated in all (the most variable cells are cut first). Then, for discrete actions, the
-    two halves of a cut that turned out to allow the very same actions are joined back into
-    their parent (sound: every state of the parent lies in one of them). Returns the parts,
-    their decisions, and the numbers of cuts and of parts evaluated."""
+    evaluated in all (the most variable cells are cut first). A cell left undecided that is
+    near deciding gets one more try on the finer pixel grid `fine_cells` (and with
+    `alpha="full"`, every one left undecided a try with full alpha-CROWN). Then, for discrete
+    actions, the two halves of a cut that turned out to allow the very same actions are joined
+    back into their parent (sound: every state of the parent lies in one of them). Returns the
+    parts, their decisions, and the numbers of cuts and of parts evaluated."""
     rounds = []  # (cells, decision, cut mask) per depth
     todo, inherit, depth, total, cuts = cells, None, 0, 0, 0
     full = stepper.cfg.alpha == "full"
+    fine = stepper.cfg.fine_cells if stepper.pol.kind == "discrete" else 0
     while True:
         dec = stepper.decide(todo, inherit)
         total += todo.batch
@@ -137,12 +142,14 @@ def _decide(stepper: Stepper, cells: Cells, depth_max: int, cap: int):
             keep = torch.zeros_like(can)
             keep[order[: max(room, 0)]] = True
             can = can & keep
+        if fine > stepper.cfg.cells:  # a finer pixel grid on the near-decided leaves
+            last = (dec.undecided & ~can & (dec.near < FINE_NEAR)).nonzero()[:, 0]
+            if len(last):
+                dec = _replace(dec, last, stepper.decide(todo[last], dec[last], grid=fine))
         if full:  # the last resort before a cell is propagated with several actions
             last = (dec.undecided & ~can).nonzero()[:, 0]
             if len(last):
-                from certgym.reach.step import _replace
-
-                dec = _replace(dec, last, stepper.decide(todo[last], full_alpha=True))
+                dec = _replace(dec, last, stepper.decide(todo[last], dec[last], full_alpha=True))
         rounds.append((todo, dec, can))
         if not bool(can.any()):
             break

@@ -85,6 +85,9 @@ class Decision:
     undecided: (B,) more than one action possible, or the action's bound wider than the
         tolerance; score (B,): how much the undecided quantity varies over the cell; dim (B,):
         the variable to bisect (root variables, then nuisance).
+    near: (B,) discrete actions: how far the cell is from ruling out one more action, as a
+        fraction of that logit difference's bound width (over the undecided pairs, the least
+        (margin - lower) / (upper - lower)); 0 where decided, inf for continuous actions.
     fresh: (B,) whether CROWN ran on this very cell (else the bounds are its parent's).
     """
 
@@ -93,6 +96,7 @@ class Decision:
     undecided: Tensor
     score: Tensor
     dim: Tensor
+    near: Tensor
     fresh: Tensor
 
     def __getitem__(self, key) -> Decision:
@@ -187,16 +191,17 @@ class Bounder:
         return LinearBounds.cat([x, w], 1)
 
     def crown(self, job) -> tuple[Decision, float, float]:
-        """job = (cells, full_alpha): the observation bounds and CROWN on one batch; returns
-        the decision and the seconds of both stages."""
-        cells, full_alpha = job
+        """job = (cells, full_alpha, grid): the observation bounds (on a pixel grid of `grid`
+        cells per entity) and CROWN on one batch; returns the decision and the seconds of both
+        stages."""
+        cells, full_alpha, grid = job
         t0 = time.perf_counter()
         Z = cells.variables_box()
         img = observation_bounds(
             self.scene,
             cells.state_box(self.scene.variables),
             mode=self.cfg.observation_mode,
-            cells=self.cfg.cells,
+            cells=grid,
             deployed=True,
         )
         obs = flat_observation(img, self.velocities)
@@ -237,11 +242,17 @@ class Bounder:
             var = L.lA[:, n:].abs() * width  # (B, R, d)
             var = torch.where(both[..., None], var, 0.0).amax(1)  # (B, d)
             undecided = possible.sum(1) > 1
-            return Decision(raw, possible, undecided, var.sum(1), var.argmax(1), undecided)
+            rows = low[:, n:]
+            spread = (L.hi[:, n:] - rows).clamp(min=1e-300)
+            near = ((margin[:, None] - rows) / spread).clamp(min=0.0)
+            near = torch.where(both, near, math.inf).amin(1)
+            near = torch.where(undecided, near, 0.0)
+            return Decision(raw, possible, undecided, var.sum(1), var.argmax(1), near, undecided)
         gap = (L.hi - L.lo).amax(1)
         var = (torch.maximum(L.lA.abs(), L.uA.abs()) * width).amax(1)  # (B, d)
         undecided = gap > self.cfg.action_tol
-        return Decision(raw, None, undecided, gap, var.argmax(1), undecided)
+        near = torch.full_like(gap, math.inf)
+        return Decision(raw, None, undecided, gap, var.argmax(1), near, undecided)
 
     def advance(self, job) -> tuple[Cells, float]:
         """job = (cells, input): step the cells' states through the dynamics; `input` is
@@ -311,7 +322,7 @@ class Stepper:
             return [fn(j) for j in jobs]
         return self.pool.map(fn, jobs)
 
-    def _chunks(self, n: int):
+    def _chunks(self, n: int, grid: int | None = None):
         # A cell's pixel bounds take memory in proportion to the image, to the pixel grid and
         # to how much of the image the cell's box sweeps: Acrobot's cells that cover every
         # angle at 25 px with a grid of 64 took 11 GB in batches of 64 (and were killed for
@@ -323,32 +334,41 @@ class Stepper:
         # the same in any batch, to rounding (alpha-CROWN's stopping rule looks at the whole
         # batch); the loop's discrete choices can still turn a rounding difference into
         # another cut or merge.
-        per_cell = self.scene.size**2 * self.cfg.cells
+        per_cell = self.scene.size**2 * (grid or self.cfg.cells)
         k = min(self.cfg.batch_cells, max(1, GRID_PIXELS_PER_BATCH // per_cell))
         return [slice(s, min(n, s + k)) for s in range(0, n, k)]
 
     # ------------------------------------------------------------------ the policy
-    def decide(self, cells: Cells, inherit: Decision | None = None, full_alpha=False) -> Decision:
-        """The policy bounds on every cell. With `inherit` (the parents' decisions, one row
-        per cell), the inherited bounds are tried first over each cell's own box, and CROWN
-        runs only where they leave the action undecided; then the tighter of the two counts."""
+    def decide(
+        self,
+        cells: Cells,
+        inherit: Decision | None = None,
+        full_alpha: bool = False,
+        grid: int | None = None,
+    ) -> Decision:
+        """The policy bounds on every cell, from pixel bounds on a grid of `grid` cells per
+        entity (default `cfg.cells`). With `inherit` (earlier decisions, one row per cell:
+        the parents', or the same cells' own), the inherited bounds are tried first over each
+        cell's own box, and CROWN runs only where they leave the action undecided; then the
+        tighter of the two counts."""
+        grid = grid or self.cfg.cells
         if inherit is None:
-            return self._fresh(cells, full_alpha)
+            return self._fresh(cells, full_alpha, grid)
         dec = self.bounder.judge(inherit.out, cells.variables_box())
         dec.fresh = torch.zeros_like(dec.undecided)
         redo = dec.undecided.nonzero()[:, 0]
         if not len(redo):
             return dec
-        new = self._fresh(cells[redo], full_alpha)
+        new = self._fresh(cells[redo], full_alpha, grid)
         old = tuple(t[redo] for t in dec.out)
         both = new.out[:4] + (torch.maximum(new.out[4], old[4]), torch.minimum(new.out[5], old[5]))
         new = self.bounder.judge(both, cells[redo].variables_box())
         new.fresh = torch.ones_like(new.undecided)
         return _replace(dec, redo, new)
 
-    def _fresh(self, cells: Cells, full_alpha: bool) -> Decision:
+    def _fresh(self, cells: Cells, full_alpha: bool, grid: int) -> Decision:
         """CROWN on every cell, in batches."""
-        jobs = [(cells[s], full_alpha) for s in self._chunks(cells.batch)]
+        jobs = [(cells[s], full_alpha, grid) for s in self._chunks(cells.batch, grid)]
         parts = self._map(self.bounder.crown, jobs)
         self.t_obs += sum(p[1] for p in parts)
         self.t_pol += sum(p[2] for p in parts)

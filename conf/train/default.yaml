@@ -18,5 +18,6 @@ cert:
   mode: symbolic
   max_cells: 16
   split_depth: 3
+  fine_cells: 0
   budget_s: null       # stop a run at the first step boundary after this many seconds
   background: false    # run in a worker process on a snapshot of the actor; training goes on

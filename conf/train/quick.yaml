@@ -13,5 +13,6 @@ cert:
   mode: symbolic
   max_cells: 8
   split_depth: 2
+  fine_cells: 0
   budget_s: null
   background: false

@@ -7,5 +7,6 @@ defaults:
 mode: paper
 max_cells: 1
 split_depth: 0
+fine_cells: 0
 partitions: 1
 observation_mode: paper

@@ -5,4 +5,5 @@ defaults:
   - _self_
 max_cells: 8
 split_depth: 2
+fine_cells: 0
 n_samples: 100

@@ -6,5 +6,6 @@ defaults:
 mode: tight
 max_cells: 1
 split_depth: 0
+fine_cells: 0
 partitions: 1
 observation_mode: state

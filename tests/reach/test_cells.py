@@ -234,3 +234,20 @@ def test_join_keeps_wrapped_angles_symbolic_within_one_frame_only():
     j = _join(seam_a, seam_b, (0,))
     assert float(j.lA[0, 0, 0]) == 1.0  # a box cell (the identity map) over the arc hull
     assert float(j.lo[0, 0]) < 3.10 and float(j.hi[0, 0]) > math.pi
+
+
+def test_bisect_half_beyond_a_clipped_box_stays_a_valid_box():
+    """A cell whose box was clipped (to limits or the envelope) below what its linear functions
+    reach on one half of its root: that half holds no reachable state, and keeps the parent's
+    box (a valid one, lo <= hi, as `clip` keeps an empty meet); the other half is tightened."""
+    c = _cells([[0.0, 0.0]], [[1.0, 1.0]])
+    c.lA = torch.tensor([[[1.0, 0.0], [0.0, 1.0]]], dtype=DTYPE)
+    c.uA = c.lA.clone()
+    c.lb = torch.tensor([[0.0, 0.0]], dtype=DTYPE)
+    c.ub = c.lb.clone()
+    c.lo = torch.tensor([[0.0, 0.0]], dtype=DTYPE)
+    c.hi = torch.tensor([[0.4, 1.0]], dtype=DTYPE)  # clipped: x0 > 0.4 is unreachable
+    h = bisect(c, torch.tensor([0]))
+    assert (h.lo <= h.hi).all()
+    assert h.hi[0, 0] == 0.4 and h.lo[0, 0] == 0.0  # [0, 0.5] meets [0, 0.4]
+    assert h.lo[1, 0] == 0.0 and h.hi[1, 0] == 0.4  # [0.5, 1] misses it: the parent's box

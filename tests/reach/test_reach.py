@@ -373,3 +373,42 @@ def test_sampled_check_is_the_real_closed_loop_state_by_state(name, nuisance, th
         assert np.array_equal(got, want)
     else:  # SB3's float32 forward pass of a batch and of one state may round differently
         assert np.abs(got - want).max() <= 1e-6 and not np.array_equal(got[0], got[-1])
+
+
+@pytest.mark.parametrize("name, seed", [("cartpole", 1), ("acrobot", 2)])
+def test_finer_grid_try_is_sound_and_never_looser(name, seed):
+    """`fine_cells`: a cell's decision on a finer pixel grid, inheriting its coarse one, keeps
+    the action the deployed actor (`predict`) takes at every sampled state of the cell (the
+    corners included), never allows an action the coarse grid ruled out, keeps its logit
+    bounds inside the coarse ones, and decides more cells. `near` is 0 exactly on the decided
+    cells."""
+    from certgym.bounds import DTYPE, Box
+    from certgym.dynamics import get_system
+    from certgym.reach.cells import Cells, partition_box
+    from certgym.reach.step import Deployed, Stepper
+
+    model, env = tiny_policy(name, seed=seed), make_env(name, image_size=SIZE)
+    pol = Deployed(model, None)
+    stepper = Stepper(pol, env.scene, get_system(name), env, _cfg())
+    box = np.array(BOXES[name])
+    clo, chi = partition_box(box[:, 0], box[:, 1], 12)
+    lo, hi = torch.as_tensor(clo, dtype=DTYPE), torch.as_tensor(chi, dtype=DTYPE)
+    none = torch.zeros(12, 0, dtype=DTYPE)
+    cells = Cells.boxes(lo, hi, none, none, torch.arange(12))
+    coarse = stepper.decide(cells)
+    fine = stepper.decide(cells, coarse, grid=4 * stepper.cfg.cells)
+    assert not (fine.possible & ~coarse.possible).any()
+    assert (fine.out[4] >= coarse.out[4]).all() and (fine.out[5] <= coarse.out[5]).all()
+    assert (fine.out[5] - fine.out[4]).sum() < (coarse.out[5] - coarse.out[4]).sum()
+    assert fine.undecided.sum() < coarse.undecided.sum()
+    for dec in (coarse, fine):
+        assert ((dec.near == 0) == ~dec.undecided).all() and (dec.near >= 0).all()
+    z = Box(lo, hi).sample(300, generator=torch.Generator().manual_seed(0))
+    for c in range(12):
+        obs = env.observe(z[c].numpy())
+        taken = np.unique(model.predict(obs, deterministic=True)[0])
+        assert fine.possible[c, taken].all(), f"cell {c}: action {taken} ruled out"
+        # the real-valued network on the same observations, within the logit bounds
+        y = stepper.bounder.net(torch.as_tensor(obs, dtype=DTYPE))
+        n = y.shape[1]
+        assert (fine.out[4][c, :n] - 1e-9 <= y).all() and (y <= fine.out[5][c, :n] + 1e-9).all()
