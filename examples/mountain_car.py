@@ -121,7 +121,9 @@ def main(argv=None) -> dict:
     env = make_env(size)
     box = {"position": (-0.55, -0.45), "velocity": (0.0, 0.0)}  # where episodes start
     props = {"position": (MIN_POSITION, MAX_POSITION), "velocity": (-MAX_SPEED, MAX_SPEED)}
-    light = ReachConfig(max_cells=8, split_depth=2, n_samples=samples // 4, progress=False)
+    light = ReachConfig(
+        max_cells=8, split_depth=2, fine_cells=0, n_samples=samples // 4, progress=False
+    )
 
     # TRAINING, verified every `every` steps on this env's own scene, system and wrapper
     model = PPO(

@@ -8,10 +8,10 @@ actor (`policy_kwargs("paper6", ...)` behind the centring extractor), conf/env/c
 PPO hyper-parameters (8 environments), a TensorBoard logger, torch with one thread. The
 callback verifies every 10% of the run (the last run is due at the final step), from the env's
 initial box with its properties, with a small reach configuration (`ReachConfig(max_cells=16,
-split_depth=4, n_samples=200)`) and the figure. All three variants run in this one process,
-one after the other (`--repeats` rounds), from the same seed. `training s` ends at the last
-PPO update; `learn() s` also holds the wait for the background run still in flight then (its
-result is logged before learn() returns).
+split_depth=4, fine_cells=0, n_samples=200)`) and the figure. All three variants run in this
+one process, one after the other (`--repeats` rounds), from the same seed. `training s` ends
+at the last PPO update; `learn() s` also holds the wait for the background run still in flight
+then (its result is logged before learn() returns).
 """
 
 from __future__ import annotations
@@ -174,7 +174,8 @@ def main(argv=None) -> None:
         "six-layer actor, conf/env/cartpole.yaml's PPO settings with 8 environments, a "
         "TensorBoard logger, torch with 1 thread), verified every 10% of the run "
         f"(every {args.steps // 10} steps; T = {args.horizon}, the env's initial box and "
-        "properties, `ReachConfig(max_cells=16, split_depth=4, n_samples=200)`, the figure "
+        "properties, `ReachConfig(max_cells=16, split_depth=4, fine_cells=0, n_samples=200)`, the "
+        "figure "
         "on). `training s`: wall time until the last PPO update; `learn() s`: until `learn()` "
         "returns, which with `background=True` includes waiting for the run in flight at the "
         "end; `CPU s`: the training process's own CPU time (not the worker's), and `share` "

@@ -99,9 +99,10 @@ def main(argv=None) -> None:
         f"| sampled ({args.samples} states per cell) | {sampled_width:.2f} | {mixed:.2f} "
         "(sign changes) | - |",
         "",
-        "Both the pixel grid and CROWN's relaxation hold slack. A finer grid narrows the bound",
-        "about as far as full alpha-CROWN does and decides more cells, at a fraction of its",
-        "cost; the default verifier therefore bounds each near-decided cell it leaves undecided",
+        "Both the pixel grid and CROWN's relaxation hold slack. The finest grids narrow the",
+        "bound about as far as full alpha-CROWN does, and decide more cells, at a fraction of",
+        "its cost; a grid of 128 takes a good part of that gain for about 3 times the default's",
+        "cost. The default verifier therefore bounds each near-decided cell it leaves undecided",
         "once more on a grid of 128 (`verify.fine_cells`). What is left at the finest grid is",
         "the linear pixel bounds' own slack (they cannot follow the kinks of bilinear",
         "interpolation) and CROWN's relaxation of the network.",

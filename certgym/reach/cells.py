@@ -184,16 +184,20 @@ def bisect(cells: Cells, dim: Tensor) -> Cells:
         halves.append(c)
     out = Cells.cat(halves)
     # each half's state box: the linear functions concretised over the half's root, inside the
-    # parent's box. Where they miss it (the parent's box was clipped to limits or to the
-    # envelope, and this half's states all lie beyond), the half holds no reachable state; it
-    # keeps the parent's box there, as `clip` does (conservative, and a valid box).
+    # parent's box. Where they miss it in some variable (the parent's box was clipped to limits
+    # or to the envelope, and this half's states all lie beyond), the half holds no reachable
+    # state: it keeps the parent's box, with constant functions spanning it (conservative, and
+    # a valid cell whose functions and box agree, as the steps after need).
     box = Box(out.root_lo, out.root_hi)
     lo, _ = concrete(out.lA, out.lb, box)
     _, hi = concrete(out.uA, out.ub, box)
     nlo, nhi = torch.maximum(out.lo, lo), torch.minimum(out.hi, hi)
-    empty = nlo > nhi
-    out.lo = torch.where(empty, out.lo, nlo)
-    out.hi = torch.where(empty, out.hi, nhi)
+    empty = (nlo > nhi).any(1)
+    out.lo = torch.where(empty[:, None], out.lo, nlo)
+    out.hi = torch.where(empty[:, None], out.hi, nhi)
+    if bool(empty.any()):
+        out.lA[empty], out.uA[empty] = 0.0, 0.0
+        out.lb[empty], out.ub[empty] = out.lo[empty], out.hi[empty]
     return out
 
 

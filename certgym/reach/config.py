@@ -15,7 +15,8 @@ from certgym.options import ALPHA_MODES, OBSERVATION_MODES, PARTITIONS, REACH_MO
 # fraction of its width below deciding. On CartPole's step-1 cells a grid 4 times finer cuts
 # the mean logit-difference width by about a quarter (results/decision_slack.md), so cells
 # farther than this from deciding seldom turn decided, and the try costs about 2.7 cell
-# bounds. (0.15 and 0.35 did worse on the main command; see the README.)
+# bounds. (On the main command, 0.15 lost theta at step 10; 0.35, with split_evals=3, verified
+# it but took 110 s against 82.)
 FINE_NEAR = 0.25
 
 
@@ -37,12 +38,14 @@ class ReachConfig:
             `action_tol`) before it is propagated with every possible action; 0 turns splitting
             off.
         split_evals: the splitting's budget per step: at most split_evals * max_cells cell
-            bounds (the cells whose undecided quantity varies most are cut first).
+            bounds (the cells whose undecided quantity varies most are cut first; the finer
+            grid's tries come on top).
         fine_cells: discrete actions: a finer pixel grid (cells per entity) for one more try
-            on each cell the splitting leaves undecided, when its undecided logit difference
-            is within `FINE_NEAR` of its bound's width from ruling an action out (0: off).
-            The pixel grid holds most of the policy bound's slack on small cells, and a cell
-            decided here goes on with one action instead of two.
+            on each cell the splitting leaves undecided, when one of its logit differences is
+            within `FINE_NEAR` of its bound's width from ruling an action out. 0, or a grid no
+            finer than `cells`, turns it off. The pixel grid holds much of the policy bound's
+            slack on small cells, and a cell it decides further goes on with one action fewer
+            (results/decision_slack.md).
         action_tol: continuous actions: bound width below which a cell is not split.
         partitions, partition: cut the initial box into `partitions` cells, "uniform"ly (exactly
             that many: the count is factored over the box's non-degenerate variables) or by

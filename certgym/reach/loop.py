@@ -142,14 +142,12 @@ def _decide(stepper: Stepper, cells: Cells, depth_max: int, cap: int):
             keep = torch.zeros_like(can)
             keep[order[: max(room, 0)]] = True
             can = can & keep
-        if fine > stepper.cfg.cells:  # a finer pixel grid on the near-decided leaves
-            last = (dec.undecided & ~can & (dec.near < FINE_NEAR)).nonzero()[:, 0]
-            if len(last):
-                dec = _replace(dec, last, stepper.decide(todo[last], dec[last], grid=fine))
-        if full:  # the last resort before a cell is propagated with several actions
-            last = (dec.undecided & ~can).nonzero()[:, 0]
-            if len(last):
-                dec = _replace(dec, last, stepper.decide(todo[last], dec[last], full_alpha=True))
+        # the last tries before a cell goes on with several actions: a finer pixel grid on
+        # the near-decided ones, then (alpha="full") full alpha-CROWN on every one left
+        if fine > stepper.cfg.cells:
+            dec = _retry(stepper, todo, dec, ~can & (dec.near < FINE_NEAR), grid=fine)
+        if full:
+            dec = _retry(stepper, todo, dec, ~can, full_alpha=True)
         rounds.append((todo, dec, can))
         if not bool(can.any()):
             break
@@ -158,6 +156,15 @@ def _decide(stepper: Stepper, cells: Cells, depth_max: int, cap: int):
         depth += 1
     parts, decs = _collapse(rounds, discrete=dec.possible is not None)
     return parts, decs, cuts, total
+
+
+def _retry(stepper: Stepper, cells: Cells, dec, where, **how):
+    """`dec` with the undecided cells among `where` bounded again (`Stepper.decide` options
+    `how`), each keeping the tighter of its two bounds."""
+    idx = (dec.undecided & where).nonzero()[:, 0]
+    if not len(idx):
+        return dec
+    return _replace(dec, idx, stepper.decide(cells[idx], dec[idx], **how))
 
 
 def _collapse(rounds, discrete: bool):
@@ -205,8 +212,9 @@ def _collapse(rounds, discrete: bool):
 
 
 def envelope(stepper: Stepper, cells0: Cells, horizon: int, deadline=None) -> np.ndarray:
-    """The single-box `tight` run from the hull of `cells0` (today's single-box reach, whose
-    boxes every finer run's cells are intersected with): (t + 1, n_x, 2)."""
+    """The single-box `tight` run from the hull of `cells0` (today's single-box reach, with
+    the run's pixel grids, `fine_cells` included; every finer run's cells are intersected with
+    its boxes): (t + 1, n_x, 2)."""
     lo, hi = cells0.lo.amin(0, keepdim=True), cells0.hi.amax(0, keepdim=True)
     root = Cells.boxes(lo, hi, cells0.w_lo[:1], cells0.w_hi[:1], torch.zeros(1, dtype=torch.long))
     mode = stepper.cfg.mode

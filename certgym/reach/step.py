@@ -86,8 +86,9 @@ class Decision:
         tolerance; score (B,): how much the undecided quantity varies over the cell; dim (B,):
         the variable to bisect (root variables, then nuisance).
     near: (B,) discrete actions: how far the cell is from ruling out one more action, as a
-        fraction of that logit difference's bound width (over the undecided pairs, the least
-        (margin - lower) / (upper - lower)); 0 where decided, inf for continuous actions.
+        fraction of that logit difference's bound width (over the rows e_i - e_j whose j is
+        still possible, the least (margin - lower) / (upper - lower)); 0 where decided, inf
+        for continuous actions.
     fresh: (B,) whether CROWN ran on this very cell (else the bounds are its parent's).
     """
 
@@ -242,10 +243,12 @@ class Bounder:
             var = L.lA[:, n:].abs() * width  # (B, R, d)
             var = torch.where(both[..., None], var, 0.0).amax(1)  # (B, d)
             undecided = possible.sum(1) > 1
+            # how near each row e_i - e_j is to ruling out a possible j (whatever i's status)
             rows = low[:, n:]
             spread = (L.hi[:, n:] - rows).clamp(min=1e-300)
             near = ((margin[:, None] - rows) / spread).clamp(min=0.0)
-            near = torch.where(both, near, math.inf).amin(1)
+            open_j = torch.stack([possible[:, j] for _, j in self.pairs], 1)
+            near = torch.where(open_j, near, math.inf).amin(1)
             near = torch.where(undecided, near, 0.0)
             return Decision(raw, possible, undecided, var.sum(1), var.argmax(1), near, undecided)
         gap = (L.hi - L.lo).amax(1)

@@ -236,18 +236,23 @@ def test_join_keeps_wrapped_angles_symbolic_within_one_frame_only():
     assert float(j.lo[0, 0]) < 3.10 and float(j.hi[0, 0]) > math.pi
 
 
-def test_bisect_half_beyond_a_clipped_box_stays_a_valid_box():
-    """A cell whose box was clipped (to limits or the envelope) below what its linear functions
-    reach on one half of its root: that half holds no reachable state, and keeps the parent's
-    box (a valid one, lo <= hi, as `clip` keeps an empty meet); the other half is tightened."""
-    c = _cells([[0.0, 0.0]], [[1.0, 1.0]])
-    c.lA = torch.tensor([[[1.0, 0.0], [0.0, 1.0]]], dtype=DTYPE)
-    c.uA = c.lA.clone()
-    c.lb = torch.tensor([[0.0, 0.0]], dtype=DTYPE)
-    c.ub = c.lb.clone()
-    c.lo = torch.tensor([[0.0, 0.0]], dtype=DTYPE)
-    c.hi = torch.tensor([[0.4, 1.0]], dtype=DTYPE)  # clipped: x0 > 0.4 is unreachable
-    h = bisect(c, torch.tensor([0]))
+def test_bisect_half_beyond_a_clipped_box_stays_a_valid_cell():
+    """A CartPole cell whose theta box was clipped (to limits or the envelope) below what its
+    linear functions reach on one half of its root: that half holds no reachable state. It
+    keeps the parent's box with constant functions spanning it (a valid cell: its state bounds
+    and one dynamics step have lo <= hi), and the other half is tightened."""
+    from certgym.bounds import LinearBounds
+    from certgym.dynamics import get_system
+
+    c = _cells([[-0.1, 0.0, -0.05, 0.0]], [[0.1, 0.0, 0.05, 0.0]])
+    c.hi[0, 2] = -0.01  # clipped: theta > -0.01 is unreachable
+    h = bisect(c, torch.tensor([2]))
     assert (h.lo <= h.hi).all()
-    assert h.hi[0, 0] == 0.4 and h.lo[0, 0] == 0.0  # [0, 0.5] meets [0, 0.4]
-    assert h.lo[1, 0] == 0.0 and h.hi[1, 0] == 0.4  # [0.5, 1] misses it: the parent's box
+    assert h.lo[0, 2] == -0.05 and h.hi[0, 2] == -0.01  # [-0.05, 0] meets [-0.05, -0.01]
+    assert (h.lo[1] == c.lo[0]).all() and (h.hi[1] == c.hi[0]).all()  # [0, 0.05] misses it
+    assert (h.lA[1] == 0).all() and (h.uA[1] == 0).all()
+    assert (h.lb[1] == h.lo[1]).all() and (h.ub[1] == h.hi[1]).all()
+    x = LinearBounds(h.lA, h.lb, h.uA, h.ub, Box(h.root_lo, h.root_hi), h.lo, h.hi)
+    assert (x.lower() <= x.upper()).all()
+    nxt = get_system("cartpole").step(x, torch.tensor([10.0, 10.0], dtype=DTYPE))
+    assert (nxt.lower() <= nxt.upper()).all()
