@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import torch
+from bench_tightness import env_config  # the sibling script in verify/
 from stable_baselines3 import PPO
 
 from certgym.bounds import DTYPE, Box
@@ -29,7 +30,6 @@ from certgym.reach.cells import Cells
 from certgym.reach.step import Deployed, Stepper
 from certgym.utils import machine_info
 
-BOX = [[-0.1, 0.1], [0.0, 0.0], [-0.05235987755982988, 0.05235987755982988], [0.0, 0.0]]
 GRIDS = (8, 32, 128, 512, 2048)
 
 
@@ -45,7 +45,8 @@ def main(argv=None) -> None:
 
     model = PPO.load(args.policy, device="cpu")
     env, system = make_env("cartpole", image_size=25), get_system("cartpole")
-    first = reach(model, env.scene, 1, BOX, config=ReachConfig(n_samples=1, progress=False))
+    box, _ = env_config("cartpole")  # the paper's box, as the main command uses
+    first = reach(model, env.scene, 1, box, config=ReachConfig(n_samples=1, progress=False))
     boxes = torch.as_tensor(first.cell_boxes[1][: args.cells], dtype=DTYPE)
     B = boxes.shape[0]
     none = torch.zeros(B, 0, dtype=DTYPE)
