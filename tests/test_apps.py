@@ -34,7 +34,7 @@ def policy(tmp_path_factory):
     cfg = _cfg(
         "train_app",
         ["env=pendulum", "image_size=10", "train=quick", "policy=tiny", f"train.out={out}"]
-        + ["policy.pixel_scale=0.5"],
+        + ["policy.pixel_scale=0.5", "train.checkpoint_every=2048"],
     )
     report = train(cfg, d / "run")
     assert (d / "run" / "model.zip").exists() and (d / "run" / "train.json").exists()
@@ -52,6 +52,13 @@ def test_shipped_policy_loads_and_acts_like_the_trained_one(policy):
         shipped.predict(obs, deterministic=True)[0], full.predict(obs, deterministic=True)[0]
     )
     assert policy.stat().st_size < (policy.parent / "run" / "model.zip").stat().st_size
+    # train.checkpoint_every=2048: 4 envs x 1024 steps, a checkpoint at 2048 and 4096 steps
+    # (the last one taken in the rollout, before PPO's last update)
+    saved = sorted(p.name for p in (policy.parent / "run" / "checkpoints").iterdir())
+    assert saved == ["model_2048_steps.zip", "model_4096_steps.zip"]
+    first = PPO.load(policy.parent / "run" / "checkpoints" / saved[0], device="cpu")
+    assert first.num_timesteps == 2048
+    assert first.predict(obs, deterministic=True)[0].shape == (16, 1)
 
 
 def test_verify_writes_reach_json_and_png(policy, tmp_path):
@@ -233,6 +240,7 @@ def test_a_real_multirun(tmp_path):
     [
         (["train.total_timesteps=0"], "train.total_timesteps must be an integer >= 1, got 0"),
         (["train.randomize=true"], "train.randomize=true needs a nuisance box"),
+        (["train.checkpoint_every=-1"], "train.checkpoint_every must be an integer >= 0, got -1"),
         (["policy.pixel_scale=0"], "policy.pixel_scale must be a positive number, got 0"),
         (["policy.pixel_scale=inf"], "policy.pixel_scale must be a positive number, got inf"),
         (

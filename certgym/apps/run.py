@@ -179,6 +179,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     # rewards only): training's business, the actor (and so what is verified) is unchanged
     norm_reward = bool(ppo.pop("norm_reward", False))
     total = _int(cfg.train.total_timesteps, "train.total_timesteps")
+    checkpoint_every = _int(cfg.train.get("checkpoint_every", 0), "train.checkpoint_every", 0)
     cert = cfg.train.get("cert")
     cert_every = _int(cert.every, "train.cert.every", 0) if cert else 0
     if cert_every:
@@ -294,6 +295,15 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
             )
         except (ValueError, TypeError) as err:
             raise AppError(f"train.cert: {err}") from err
+    if checkpoint_every:
+        from stable_baselines3.common.callbacks import CheckpointCallback
+
+        # SB3 counts calls, each one step of every env: the nearest multiple of n_envs steps
+        callbacks.append(
+            CheckpointCallback(
+                max(checkpoint_every // n_envs, 1), str(run_dir / "checkpoints"), "model"
+            )
+        )
     run_dir.mkdir(parents=True, exist_ok=True)
     model = PPO(
         "MlpPolicy",
@@ -332,8 +342,9 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         "reset_options": reset_options,
         "config": OmegaConf.to_container(cfg, resolve=True),
     }
-    if len(callbacks) > 1:
-        report["cert"] = callbacks[1].results
+    cert_cb = [c for c in callbacks if isinstance(c, CertCallback)]
+    if cert_cb:
+        report["cert"] = cert_cb[0].results
     model.save(run_dir / "model.zip")
     (run_dir / "train.json").write_text(json.dumps(report, indent=2) + "\n")
     if cfg.train.out:

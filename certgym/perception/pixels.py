@@ -228,7 +228,7 @@ def bilinear_range(entity: Entity, x0: Tensor, x1: Tensor, y0: Tensor, y1: Tenso
 def _bilinear_range(entity: Entity, x0, x1, y0, y1, under):
     fx0 = torch.floor(x0)
     fy0 = torch.floor(y0)
-    wide = ((x1 - fx0) > _K_MAX - 1) | ((y1 - fy0) > _K_MAX - 1)
+    wide = (_points(x1, fx0) > _K_MAX) | (_points(y1, fy0) > _K_MAX)
     if not bool(wide.any()):
         return _lattice_range(entity, x0, x1, y0, y1, fx0, fy0, under)
     # Wide rectangles get the sprite's global range (and interval arithmetic for the
@@ -253,30 +253,78 @@ def _bilinear_range(entity: Entity, x0, x1, y0, y1, under):
     return (lo, hi) if under is None else (lo, hi, clo, chi)
 
 
+def _points(x1: Tensor, fx0: Tensor) -> Tensor:
+    """Lattice points per axis a rectangle [x0, x1] needs, fx0 = floor(x0): the texel-centre
+    lines fx0 + k, k = 0 .. ceil(x1) - fx0, clamped into [x0, x1], so the first is x0 and the
+    last x1 (integer arithmetic on floats, exact: no rounding can drop x1)."""
+    return torch.ceil(x1) - fx0 + 1.0
+
+
 def _lattice_range(entity: Entity, x0, x1, y0, y1, fx0, fy0, under):
     """`bilinear_range` for rectangles spanning at most _K_MAX - 1 texels: the exact range
-    over the lattice."""
-    span_x = (x1 - fx0).amax() if x0.numel() else torch.tensor(0.0)
-    span_y = (y1 - fy0).amax() if y0.numel() else torch.tensor(0.0)
-    Kx = int(min(math.ceil(float(span_x)) + 1, _K_MAX))
-    Ky = int(min(math.ceil(float(span_y)) + 1, _K_MAX))
-    ax = torch.arange(max(Kx, 1), dtype=DTYPE, device=x0.device)
-    ay = torch.arange(max(Ky, 1), dtype=DTYPE, device=x0.device)
-    xs = torch.minimum(torch.maximum(fx0[..., None] + ax, x0[..., None]), x1[..., None])  # (S, Kx)
-    ys = torch.minimum(torch.maximum(fy0[..., None] + ay, y0[..., None]), y1[..., None])  # (S, Ky)
-    # `bilinear` at the lattice (S, Kx, Ky); the normalisation is elementwise, so it is taken
+    over the lattice. Rectangles are grouped by the lattice they need (most need 2 x 2 or
+    2 x 3 points, a few 3 x 3 or more), each group on a lattice of its own size: the same
+    points as one lattice of the largest size, less the duplicates of x1 and y1."""
+    shape = x0.shape
+    if not x0.numel():
+        return _lattice_group(entity, x0, x1, y0, y1, fx0, fy0, under, 1, 1)
+    kx = _points(x1, fx0).clamp(1, _K_MAX).reshape(-1).long()
+    ky = _points(y1, fy0).clamp(1, _K_MAX).reshape(-1).long()
+    key = kx * (_K_MAX + 1) + ky
+    groups, counts = torch.unique(key, return_counts=True)
+    if len(groups) == 1:
+        g = int(groups[0])
+        return _lattice_group(
+            entity, x0, x1, y0, y1, fx0, fy0, under, g // (_K_MAX + 1), g % (_K_MAX + 1)
+        )
+    # sorted by group, each group is one slice
+    perm = torch.argsort(key)
+    flat = [t.reshape(-1)[perm] for t in (x0, x1, y0, y1, fx0, fy0)]
+    und = None if under is None else under.reshape(-1, under.shape[-1])[perm]
+    parts, start = [], 0
+    for g, n in zip(groups.tolist(), counts.tolist(), strict=True):
+        s = slice(start, start + n)
+        start += n
+        parts.append(
+            _lattice_group(
+                entity,
+                *(t[s] for t in flat),
+                None if und is None else und[s],
+                g // (_K_MAX + 1),
+                g % (_K_MAX + 1),
+            )
+        )
+    outs = []
+    for k in range(len(parts[0])):
+        got = torch.cat([p[k] for p in parts])
+        o = torch.empty_like(got)
+        o[perm] = got
+        outs.append(o.reshape(shape + got.shape[-1:]))
+    return tuple(outs)
+
+
+def _lattice_group(entity: Entity, x0, x1, y0, y1, fx0, fy0, under, Kx: int, Ky: int):
+    """The exact range over lattices of Kx x Ky points (enough for every rectangle given)."""
+    shape = x0.shape
+    x0, x1, y0, y1, fx0, fy0 = (t.reshape(-1) for t in (x0, x1, y0, y1, fx0, fy0))
+    ax = torch.arange(Kx, dtype=DTYPE, device=x0.device)[:, None]
+    ay = torch.arange(Ky, dtype=DTYPE, device=x0.device)[:, None]
+    xs = torch.minimum(torch.maximum(fx0 + ax, x0), x1)  # (Kx, S)
+    ys = torch.minimum(torch.maximum(fy0 + ay, y0), y1)  # (Ky, S)
+    # `bilinear` at the lattice (Kx, Ky, S), the rectangles last so that the reductions over
+    # the lattice run along contiguous rows; the normalisation is elementwise, so it is taken
     # on xs and ys before they are broadcast (the same floats, Kx + Ky instead of Kx Ky work)
-    gx = normalised(xs, entity.width)[..., :, None]
-    gy = normalised(ys, entity.height)[..., None, :]
-    v = sample_normalised(entity, gx, gy)  # (4, S, Kx, Ky)
-    lo = v.amin((-2, -1)).movedim(0, -1)
-    hi = v.amax((-2, -1)).movedim(0, -1)
+    gx = normalised(xs, entity.width)[:, None]
+    gy = normalised(ys, entity.height)[None]
+    v = sample_normalised(entity, gx, gy).reshape(4, Kx * Ky, x0.shape[0])  # (4, Kx Ky, S)
+    lo = v.amin(1).t().reshape(shape + (4,))
+    hi = v.amax(1).t().reshape(shape + (4,))
     if under is None:
         return lo, hi
-    u = under.movedim(-1, 0)[..., None, None]  # (3, S, 1, 1)
-    comp = (u * (1.0 - v[3:4])).add_(v[:3])  # (3, S, Kx, Ky); in place: the same floats
-    clo = comp.amin((-2, -1)).movedim(0, -1)
-    chi = comp.amax((-2, -1)).movedim(0, -1)
+    u = under.reshape(-1, 3).t()[:, None]  # (3, 1, S)
+    comp = (u * (1.0 - v[3:4])).add_(v[:3])  # (3, Kx Ky, S); in place: the same floats
+    clo = comp.amin(1).t().reshape(shape + (3,))
+    chi = comp.amax(1).t().reshape(shape + (3,))
     return lo, hi, clo, chi
 
 
@@ -504,23 +552,32 @@ def fit_lines(cells: CellIntervals, d: int) -> tuple[Tensor, Tensor, Tensor, Ten
         return torch.einsum("bjq,bpqc->bpcj", pinv[:, :-1], y)
 
     mid = 0.5 * (m + M)
+    s_mid, s_m, s_M = slope(mid), slope(m), slope(M)
     zero = torch.zeros(B, P, C, len(dims), dtype=DTYPE, device=m.device)
-    cand_low = [slope(mid), slope(m), zero]
-    cand_up = [slope(mid), slope(M), zero]
+    cmag = (c.abs().amax(1) + r)[:, None, None]
 
-    def offset(a, vals, lower):
-        # b = min_q (m_q - max_{z in q} a.z)  (lower)   or   max_q (M_q - min_{z in q} a.z)
-        az = torch.einsum("bpcj,bqj->bpqc", a, c)  # a.c_q
+    def terms(a):  # a.c_q, the reach of a over a cell, and its rounding pad (None: a = 0)
+        if a is None:
+            return None, None, 8 * 2.0**-52
+        az = torch.einsum("bpcj,bqj->bpqc", a, c)
         reach = (a.abs() * r[:, None, None]).sum(-1)  # max over a cell of |a.(z - c_q)|
-        pad = 8 * 2.0**-52 * (1.0 + (a.abs() * (c.abs().amax(1) + r)[:, None, None]).sum(-1))
+        return az, reach, 8 * 2.0**-52 * (1.0 + (a.abs() * cmag).sum(-1))
+
+    t_mid = terms(s_mid)  # (shared by both sides)
+
+    def offset(a, t, vals, lower):
+        # b = min_q (m_q - max_{z in q} a.z)  (lower)   or   max_q (M_q - min_{z in q} a.z)
+        az, reach, pad = t
+        if az is None:  # a = 0: nothing to take off but the pad
+            return vals.amin(2) - pad if lower else vals.amax(2) + pad
         if lower:
             return (vals - az).amin(2) - reach - pad
         return (vals - az).amax(2) + reach + pad
 
     def best(cands, vals, lower):
         out_a, out_b, out_v = None, None, None
-        for a in cands:
-            b = offset(a, vals, lower)
+        for a, t in cands:
+            b = offset(a, t, vals, lower)
             v = (a * cbox[:, None, None]).sum(-1) + b  # mean over the box
             if out_a is None:
                 out_a, out_b, out_v = a, b, v
@@ -531,6 +588,8 @@ def fit_lines(cells: CellIntervals, d: int) -> tuple[Tensor, Tensor, Tensor, Ten
             out_v = torch.where(take, v, out_v)
         return out_a, out_b
 
+    cand_low = [(s_mid, t_mid), (s_m, terms(s_m)), (zero, terms(None))]
+    cand_up = [(s_mid, t_mid), (s_M, terms(s_M)), (zero, terms(None))]
     la, lb = best(cand_low, m, True)
     ua, ub = best(cand_up, M, False)
     lA = torch.zeros(B, P, C, d, dtype=DTYPE, device=m.device)

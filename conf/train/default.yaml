@@ -4,6 +4,10 @@ eval_episodes: 10
 # Where to put a copy of the final model (stripped for shipping: actor kept, critic and
 # optimizer state zeroed); null = only the run directory's model.zip.
 out: null
+# Save the whole model to the run directory's checkpoints/model_<steps>_steps.zip every
+# this many steps (0: off; taken during the rollout, before that rollout's update), so that a
+# long run stopped early still leaves a policy.
+checkpoint_every: 0
 tensorboard: true
 # Domain randomisation of the env's nuisance box during training.
 randomize: false

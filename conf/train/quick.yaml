@@ -2,6 +2,10 @@
 total_timesteps: 512
 eval_episodes: 1
 out: null
+# Save the whole model to the run directory's checkpoints/model_<steps>_steps.zip every
+# this many steps (0: off; taken during the rollout, before that rollout's update), so that a
+# long run stopped early still leaves a policy.
+checkpoint_every: 0
 tensorboard: false
 randomize: false
 # Verify the policy during training (certgym.callbacks.CertCallback) every `every` steps;
