@@ -28,8 +28,8 @@ from certgym.perception.pixels import (
     footprint,
     footprint_intervals,
     share_cells,
-    unit_top,
 )
+from certgym.perception.texels import unit_top
 from certgym.scene.scene import NUISANCE, Scene
 from certgym.scene.transforms import Pose
 
@@ -331,7 +331,7 @@ def _select(mask: Tensor, a: LinearBounds, b: LinearBounds) -> LinearBounds:
 
 def _in_unit(Y: LinearBounds, top: float = 1.0) -> LinearBounds:
     """Every composited pixel lies in [0, 1]: Y (1 - a) + C <= (1 - a) + a when Y <= 1, C <= a,
-    in float64 too (`pixels.unit_top`; `top` is above 1 only for sprites whose colour exceeds
+    in float64 too (`texels.unit_top`; `top` is above 1 only for sprites whose colour exceeds
     their alpha)."""
     return LinearBounds(Y.lA, Y.lb, Y.uA, Y.ub, Y.box, Y.lo.clamp(min=0.0), Y.hi.clamp(max=top))
 

@@ -25,7 +25,7 @@ float32 observation the wrapper returns: the exact pixels are the float32 values
 bounded pixel is widened by one float32 rounding per compositing step.
 
 The bounds hold for the float64 renderer's own arithmetic (issue 10): the pixel ranges pad for
-grid_sample (`pixels.bilinear_range`), and every compositing step `Y (1 - a) + C` (values in
+grid_sample (`texels.bilinear_range`), and every compositing step `Y (1 - a) + C` (values in
 [0, 1]: three roundings of at most UNIT each) is widened by `_COMPOSITE_PAD`, brightness and
 contrast by two roundings of their magnitude.
 """

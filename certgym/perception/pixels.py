@@ -7,9 +7,7 @@ Holds
 - `footprint` (the pixels the entity can reach, as a `Footprint`, with the sprite rectangle
   each pixel sees on every cell), `cell_ranges` (the exact RGBA range on every such pixel and
   cell, optionally composited over a given colour) and `footprint_intervals` (both in one,
-  as `CellIntervals`);
-- `bilinear_range`: the exact range of the bilinear interpolant over a rectangle of sprite
-  coordinates;
+  as `CellIntervals`; the ranges come from `certgym.perception.texels.bilinear_range`);
 - `fit_lines`: sound affine lower and upper functions from per-cell intervals.
 
 The recipe, vectorised over boxes, pixels, cells and channels:
@@ -32,8 +30,8 @@ Soundness against the float64 renderer, to the last ulp (issue 10):
   the box (and the renderer evaluates floats inside it);
 - interval arithmetic is rounded outward, and float rounding is monotone, so the rectangle of
   a cell contains the sprite point the renderer's own float64 inverse map computes;
-- `bilinear_range` pads for `grid_sample`'s float64 arithmetic (its coordinate unnormalisation
-  and its weighted sum), see `coordinate_error` and `_VALUE_PAD`.
+- `texels.bilinear_range` pads for `grid_sample`'s float64 arithmetic (its coordinate
+  unnormalisation and its weighted sum), see `texels.coordinate_error` and `_VALUE_PAD`.
 """
 
 from __future__ import annotations
@@ -46,37 +44,9 @@ from torch import Tensor
 
 from certgym.bounds import DTYPE, Box, Interval, split_edges
 from certgym.bounds.rounding import EPS, TINY, UNIT, nearest, up, widen
-from certgym.scene.scene import Entity, Scene, normalised, sample_normalised
+from certgym.perception.texels import bilinear_range, coordinate_error
+from certgym.scene.scene import Entity, Scene
 from certgym.scene.transforms import Pose, apply, inverse_map
-
-_K_MAX = 8  # lattice points per axis; wider rectangles fall back to the sprite's range
-# grid_sample's weighted sum of four texels in [0, 1] with weights from rounded distances:
-# at most 16 UNIT (8 EPS) from the exact bilinear value at its coordinate; a lattice value and
-# the rendered value each carry that, a composite over a colour adds 3 UNIT more per value.
-_VALUE_PAD = 36.0 * EPS
-
-
-def coordinate_error(a0: Tensor, a1: Tensor, size: int) -> Tensor:
-    """Bound on |x - q| where x is the texel coordinate `grid_sample` computes for a sprite
-    coordinate q in [a0, a1] (size: the sprite's width, or height for y).
-
-    `bilinear` passes g = (2 q + 1) / size - 1 and the kernel (align_corners=False, zero
-    padding) unnormalises x = (g + 1) size / 2 - 0.5: six rounded operations on magnitudes
-    |q| and size, which add up to UNIT (6 |q| + size / 2 + 3) (worked through in the notes).
-    Returned with a factor 2 of slack (and one more |q| for the caller's own widening), as
-    EPS (5 |q| + size + 4)."""
-    return EPS * (5.0 * torch.maximum(a0.abs(), a1.abs()) + (size + 4.0))
-
-
-def unit_top(entities) -> float:
-    """Upper bound of any composited value, for the renderer's float64 arithmetic: 1 when every
-    sprite's colour is at most its alpha texel by texel (the built-in ones: then
-    Y (1 - a) + C <= 1 holds in float64 too, by monotone rounding), else 1 plus twice the
-    largest excess summed over the entities (a user sprite may exceed by up to 1e-12)."""
-    excess = 0.0
-    for e in entities:
-        excess += max(0.0, float((e.sprite[:3] - e.sprite[3:]).max()))
-    return 1.0 if excess == 0.0 else 1.0 + 2.0 * excess + 8.0 * EPS
 
 
 @dataclass
@@ -182,150 +152,6 @@ def share_cells(disp: list[float], target: int) -> tuple[int, ...]:
             break
         counts[j] = grown
     return tuple(counts)
-
-
-def bilinear_range(entity: Entity, x0: Tensor, x1: Tensor, y0: Tensor, y1: Tensor, under=None):
-    """Exact [min, max] of the entity's bilinear interpolant over sprite rectangles
-    [x0, x1] x [y0, y1]; returns two tensors of shape (*x0.shape, 4).
-
-    Within a texel square the interpolant is bilinear, so over a rectangle its extremes lie on
-    the lattice {x0, texel-centre lines crossing (x0, x1), x1} x {the same in y}. Rectangles
-    spanning more than _K_MAX - 1 texels get the sprite's global range instead (sound, loose).
-
-    With `under` (*x0.shape, 3), the exact range of the layer composited over that constant
-    colour, `under (1 - alpha) + C`, is returned too (a linear combination of the channels, so
-    also bilinear per texel square): then four tensors. `under` may also be a pair (lower,
-    upper) of colours bounding the colour beneath, w apart: the range is taken over the lower
-    colour, and widened by w (1 + 4 EPS) above and 4 EPS w below, since the composite rises by
-    (u - lower) (1 - alpha) with the colour u, 0 <= 1 - alpha <= 1 (in float64 too, up to a few
-    ulps of alpha). Sound for any w; tight for the tiny ones the layers' pads leave.
-
-    The ranges hold for what the float64 renderer computes at any float point of the
-    rectangle: the rectangle is widened by `coordinate_error` (grid_sample's texel coordinate
-    may leave it by that much), and the range by that error (the interpolant moves by at most
-    one sprite value per texel of coordinate) plus `_VALUE_PAD` for the rounded weighted sums.
-    """
-    W, H = entity.width, entity.height
-    gap = None
-    if isinstance(under, tuple):
-        under, upper = under
-        if upper is not under:
-            gap = upper - under  # >= 0
-    ex, ey = coordinate_error(x0, x1, W), coordinate_error(y0, y1, H)
-    x0, x1, y0, y1 = x0 - ex, x1 + ex, y0 - ey, y1 + ey
-    pad = ex + ey + _VALUE_PAD
-    got = _bilinear_range(entity, x0, x1, y0, y1, under)
-    out = []
-    p = pad[..., None]
-    # the composite's pads (each one rounded sum or product, within the slack of _VALUE_PAD)
-    pads = (p, p) if gap is None else (p + 4.0 * EPS * gap, p + gap * (1.0 + 4.0 * EPS))
-    for k, t in enumerate(got):
-        q = p if k < 2 else pads[k - 2]
-        out.append(t - q if k % 2 == 0 else t + q)
-    return tuple(out)
-
-
-def _bilinear_range(entity: Entity, x0, x1, y0, y1, under):
-    fx0 = torch.floor(x0)
-    fy0 = torch.floor(y0)
-    wide = (_points(x1, fx0) > _K_MAX) | (_points(y1, fy0) > _K_MAX)
-    if not bool(wide.any()):
-        return _lattice_range(entity, x0, x1, y0, y1, fx0, fy0, under)
-    # Wide rectangles get the sprite's global range (and interval arithmetic for the
-    # composite); only the others pay for the lattice.
-    s = entity.sprite.to(x0.device)
-    glo = torch.minimum(s.amin((1, 2)), torch.zeros(4, dtype=DTYPE, device=x0.device))
-    ghi = s.amax((1, 2))
-    lo = glo.expand(x0.shape + (4,)).clone()
-    hi = ghi.expand(x0.shape + (4,)).clone()
-    if under is not None:
-        a = Interval(lo[..., 3:4], hi[..., 3:4])
-        c = Interval(under, under) * (1.0 - a) + Interval(lo[..., :3], hi[..., :3])
-        # a layer over [0, 1] stays there (also in float64, see `unit_top`)
-        clo, chi = c.lo.clamp(min=0.0), c.hi.clamp(max=unit_top([entity]))
-    keep = ~wide
-    if bool(keep.any()):
-        part = [t[keep] for t in (x0, x1, y0, y1, fx0, fy0)]
-        got = _lattice_range(entity, *part, None if under is None else under[keep])
-        lo[keep], hi[keep] = got[0], got[1]
-        if under is not None:
-            clo[keep], chi[keep] = got[2], got[3]
-    return (lo, hi) if under is None else (lo, hi, clo, chi)
-
-
-def _points(x1: Tensor, fx0: Tensor) -> Tensor:
-    """Lattice points per axis a rectangle [x0, x1] needs, fx0 = floor(x0): the texel-centre
-    lines fx0 + k, k = 0 .. ceil(x1) - fx0, clamped into [x0, x1], so the first is x0 and the
-    last x1 (integer arithmetic on floats, exact: no rounding can drop x1)."""
-    return torch.ceil(x1) - fx0 + 1.0
-
-
-def _lattice_range(entity: Entity, x0, x1, y0, y1, fx0, fy0, under):
-    """`bilinear_range` for rectangles spanning at most _K_MAX - 1 texels: the exact range
-    over the lattice. Rectangles are grouped by the lattice they need (most need 2 x 2 or
-    2 x 3 points, a few 3 x 3 or more), each group on a lattice of its own size: the same
-    points as one lattice of the largest size, less the duplicates of x1 and y1."""
-    shape = x0.shape
-    if not x0.numel():
-        return _lattice_group(entity, x0, x1, y0, y1, fx0, fy0, under, 1, 1)
-    kx = _points(x1, fx0).clamp(1, _K_MAX).reshape(-1).long()
-    ky = _points(y1, fy0).clamp(1, _K_MAX).reshape(-1).long()
-    key = kx * (_K_MAX + 1) + ky
-    groups, counts = torch.unique(key, return_counts=True)
-    if len(groups) == 1:
-        g = int(groups[0])
-        return _lattice_group(
-            entity, x0, x1, y0, y1, fx0, fy0, under, g // (_K_MAX + 1), g % (_K_MAX + 1)
-        )
-    # sorted by group, each group is one slice
-    perm = torch.argsort(key)
-    flat = [t.reshape(-1)[perm] for t in (x0, x1, y0, y1, fx0, fy0)]
-    und = None if under is None else under.reshape(-1, under.shape[-1])[perm]
-    parts, start = [], 0
-    for g, n in zip(groups.tolist(), counts.tolist(), strict=True):
-        s = slice(start, start + n)
-        start += n
-        parts.append(
-            _lattice_group(
-                entity,
-                *(t[s] for t in flat),
-                None if und is None else und[s],
-                g // (_K_MAX + 1),
-                g % (_K_MAX + 1),
-            )
-        )
-    outs = []
-    for k in range(len(parts[0])):
-        got = torch.cat([p[k] for p in parts])
-        o = torch.empty_like(got)
-        o[perm] = got
-        outs.append(o.reshape(shape + got.shape[-1:]))
-    return tuple(outs)
-
-
-def _lattice_group(entity: Entity, x0, x1, y0, y1, fx0, fy0, under, Kx: int, Ky: int):
-    """The exact range over lattices of Kx x Ky points (enough for every rectangle given)."""
-    shape = x0.shape
-    x0, x1, y0, y1, fx0, fy0 = (t.reshape(-1) for t in (x0, x1, y0, y1, fx0, fy0))
-    ax = torch.arange(Kx, dtype=DTYPE, device=x0.device)[:, None]
-    ay = torch.arange(Ky, dtype=DTYPE, device=x0.device)[:, None]
-    xs = torch.minimum(torch.maximum(fx0 + ax, x0), x1)  # (Kx, S)
-    ys = torch.minimum(torch.maximum(fy0 + ay, y0), y1)  # (Ky, S)
-    # `bilinear` at the lattice (Kx, Ky, S), the rectangles last so that the reductions over
-    # the lattice run along contiguous rows; the normalisation is elementwise, so it is taken
-    # on xs and ys before they are broadcast (the same floats, Kx + Ky instead of Kx Ky work)
-    gx = normalised(xs, entity.width)[:, None]
-    gy = normalised(ys, entity.height)[None]
-    v = sample_normalised(entity, gx, gy).reshape(4, Kx * Ky, x0.shape[0])  # (4, Kx Ky, S)
-    lo = v.amin(1).t().reshape(shape + (4,))
-    hi = v.amax(1).t().reshape(shape + (4,))
-    if under is None:
-        return lo, hi
-    u = under.reshape(-1, 3).t()[:, None]  # (3, 1, S)
-    comp = (u * (1.0 - v[3:4])).add_(v[:3])  # (3, Kx Ky, S); in place: the same floats
-    clo = comp.amin(1).t().reshape(shape + (3,))
-    chi = comp.amax(1).t().reshape(shape + (3,))
-    return lo, hi, clo, chi
 
 
 def _magnitude(v) -> Tensor | float:

@@ -1,4 +1,4 @@
-"""The exact range of a sprite's bilinear interpolant over rectangles (perception.pixels).
+"""The exact range of a sprite's bilinear interpolant over rectangles (perception.texels).
 
 Containment runs at tolerance 0 against `bilinear` (grid_sample, the renderer's float64
 arithmetic); exactness allows the documented pad (coordinate error plus 36 EPS, ~1e-13)."""
@@ -10,7 +10,7 @@ import torch
 from helpers import TOL_EXACT as TOL
 
 from certgym.bounds import DTYPE
-from certgym.perception.pixels import _K_MAX, bilinear_range
+from certgym.perception.texels import _K_MAX, bilinear_range
 from certgym.scene import Entity, Pose
 from certgym.scene.scene import bilinear
 
