@@ -298,7 +298,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     if checkpoint_every:
         from stable_baselines3.common.callbacks import CheckpointCallback
 
-        # SB3 counts calls, each one step of every env: the nearest multiple of n_envs steps
+        # SB3 counts calls, each one step of every env: every checkpoint_every // n_envs calls
         callbacks.append(
             CheckpointCallback(
                 max(checkpoint_every // n_envs, 1), str(run_dir / "checkpoints"), "model"

@@ -26,6 +26,9 @@ _K_MAX = 8  # lattice points per axis; wider rectangles fall back to the sprite'
 # at most 16 UNIT (8 EPS) from the exact bilinear value at its coordinate; a lattice value and
 # the rendered value each carry that, a composite over a colour adds 3 UNIT more per value.
 _VALUE_PAD = 36.0 * EPS
+# Below this many rectangles one lattice of the largest size serves them all: each group costs
+# about 0.15 ms of calls, more than the points it saves on a small batch.
+_GROUP_FROM = 4096
 
 
 def coordinate_error(a0: Tensor, a1: Tensor, size: int) -> Tensor:
@@ -137,6 +140,8 @@ def _lattice_range(entity: Entity, x0, x1, y0, y1, fx0, fy0, under):
         return _lattice_group(entity, x0, x1, y0, y1, fx0, fy0, under, 1, 1)
     kx = _points(x1, fx0).clamp(1, _K_MAX).reshape(-1).long()
     ky = _points(y1, fy0).clamp(1, _K_MAX).reshape(-1).long()
+    if kx.numel() < _GROUP_FROM:  # few rectangles: one lattice for all (fewer calls)
+        return _lattice_group(entity, x0, x1, y0, y1, fx0, fy0, under, int(kx.max()), int(ky.max()))
     key = kx * (_K_MAX + 1) + ky
     groups, counts = torch.unique(key, return_counts=True)
     if len(groups) == 1:

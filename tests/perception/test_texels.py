@@ -10,6 +10,7 @@ import torch
 from helpers import TOL_EXACT as TOL
 
 from certgym.bounds import DTYPE
+from certgym.perception import texels
 from certgym.perception.texels import _K_MAX, bilinear_range
 from certgym.scene import Entity, Pose
 from certgym.scene.scene import bilinear
@@ -124,17 +125,21 @@ def test_bilinear_range_is_exact_on_narrow_rectangles_and_global_on_wide_ones():
 
 
 @pytest.mark.parametrize("with_under", [False, True])
-def test_rectangles_of_mixed_lattice_sizes_get_what_each_gets_alone(with_under):
-    """Rectangles are grouped by the lattice they need (2 x 2 points up to _K_MAX x _K_MAX,
-    and the wide ones' global range), each group on a lattice of its own size: the ranges are
-    bit for bit those of each rectangle bounded on its own."""
+def test_rectangles_of_mixed_lattice_sizes_get_what_each_gets_alone(with_under, monkeypatch):
+    """Large batches of rectangles are grouped by the lattice they need (2 x 2 points up to
+    _K_MAX x _K_MAX, and the wide ones' global range), each group on a lattice of its own
+    size; small ones share one lattice of the largest size. Both give bit for bit the ranges
+    of each rectangle bounded on its own."""
     e = _entity(4)
     x0, x1, y0, y1 = _rectangles(96, 4)
     x1[::7] = x1[::7].ceil()  # right edges on texel-centre lines, where a lattice ends
     under = torch.rand(96, 3, generator=torch.Generator().manual_seed(4), dtype=DTYPE)
     u = under if with_under else None
-    together = bilinear_range(e, x0, x1, y0, y1, u)
+    shared = bilinear_range(e, x0, x1, y0, y1, u)  # 96 < _GROUP_FROM: one lattice
+    monkeypatch.setattr(texels, "_GROUP_FROM", 1)
+    grouped = bilinear_range(e, x0, x1, y0, y1, u)
+    assert all(torch.equal(a, b) for a, b in zip(shared, grouped, strict=True))
     for i in range(96):
         s = slice(i, i + 1)
         alone = bilinear_range(e, x0[s], x1[s], y0[s], y1[s], None if u is None else u[s])
-        assert all(torch.equal(a[s], b) for a, b in zip(together, alone, strict=True)), i
+        assert all(torch.equal(a[s], b) for a, b in zip(grouped, alone, strict=True)), i
