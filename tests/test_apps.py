@@ -54,11 +54,28 @@ def test_shipped_policy_loads_and_acts_like_the_trained_one(policy):
     assert policy.stat().st_size < (policy.parent / "run" / "model.zip").stat().st_size
     # train.checkpoint_every=2048: 4 envs x 1024 steps, a checkpoint at 2048 and 4096 steps
     # (the last one taken in the rollout, before PPO's last update)
-    saved = sorted(p.name for p in (policy.parent / "run" / "checkpoints").iterdir())
+    saved = sorted(p.name for p in (policy.parent / "run" / "checkpoints").glob("*.zip"))
     assert saved == ["model_2048_steps.zip", "model_4096_steps.zip"]
     first = PPO.load(policy.parent / "run" / "checkpoints" / saved[0], device="cpu")
     assert first.num_timesteps == 2048
     assert first.predict(obs, deterministic=True)[0].shape == (16, 1)
+
+
+def test_train_resumes_from_a_checkpoint(policy, tmp_path):
+    """train.resume: the fixture's checkpoint at 2048 steps (with its reward statistics:
+    Pendulum normalises rewards) goes on to train.total_timesteps in all."""
+    ckpt = policy.parent / "run" / "checkpoints" / "model_2048_steps.zip"
+    assert (ckpt.parent / "model_vecnormalize_2048_steps.pkl").is_file()
+    base = ["env=pendulum", "image_size=10", "train=quick", "policy=tiny", "policy.pixel_scale=0.5"]
+    # (PPO trains whole rollouts of 4 envs x 1024 steps: 2048 + 4096)
+    cfg = _cfg("train_app", base + [f"train.resume={ckpt}", "train.total_timesteps=6144"])
+    report = train(cfg, tmp_path / "run")
+    assert report["resumed_from"] == {"checkpoint": str(ckpt), "steps": 2048}
+    assert PPO.load(tmp_path / "run" / "model.zip", device="cpu").num_timesteps == 6144
+    # a checkpoint that is already as far as the run would go
+    cfg = _cfg("train_app", base + [f"train.resume={ckpt}", "train.total_timesteps=2048"])
+    with pytest.raises(AppError, match="the checkpoint has 2048 steps already"):
+        train(cfg, tmp_path / "again")
 
 
 def test_verify_writes_reach_json_and_png(policy, tmp_path):
@@ -241,6 +258,7 @@ def test_a_real_multirun(tmp_path):
         (["train.total_timesteps=0"], "train.total_timesteps must be an integer >= 1, got 0"),
         (["train.randomize=true"], "train.randomize=true needs a nuisance box"),
         (["train.checkpoint_every=-1"], "train.checkpoint_every must be an integer >= 0, got -1"),
+        (["train.resume=/no/such/model.zip"], "train.resume: no such checkpoint: /no/such/m"),
         (["policy.pixel_scale=0"], "policy.pixel_scale must be a positive number, got 0"),
         (["policy.pixel_scale=inf"], "policy.pixel_scale must be a positive number, got inf"),
         (

@@ -166,6 +166,15 @@ def load_reach(run_dir) -> Any:
 # ------------------------------------------------------------------------------------- train
 
 
+def _vecnormalize_of(checkpoint: Path) -> Path:
+    """The reward statistics SB3's CheckpointCallback saves beside a checkpoint
+    `<prefix>_<steps>_steps.zip`: `<prefix>_vecnormalize_<steps>_steps.pkl`."""
+    stem = checkpoint.stem
+    head, sep, tail = stem.rpartition("_steps")
+    prefix, _, steps = head.rpartition("_")
+    return checkpoint.with_name(f"{prefix}_vecnormalize_{steps}_steps.pkl")
+
+
 def train(cfg: DictConfig, run_dir: Path) -> dict:
     """PPO on the configured pixel environment; writes model.zip and train.json in `run_dir`
     (and a shipped copy at `train.out`). Returns the train.json record."""
@@ -180,6 +189,11 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     norm_reward = bool(ppo.pop("norm_reward", False))
     total = _int(cfg.train.total_timesteps, "train.total_timesteps")
     checkpoint_every = _int(cfg.train.get("checkpoint_every", 0), "train.checkpoint_every", 0)
+    resume = cfg.train.get("resume")
+    if resume is not None:
+        resume = _abs(str(resume))
+        if not resume.is_file():
+            raise AppError(f"train.resume: no such checkpoint: {resume}")
     cert = cfg.train.get("cert")
     cert_every = _int(cert.every, "train.cert.every", 0) if cert else 0
     if cert_every:
@@ -261,7 +275,14 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     if norm_reward:
         from stable_baselines3.common.vec_env import VecNormalize
 
-        venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=ppo.get("gamma", 0.99))
+        # a checkpoint's reward statistics, where it has them (see `_vecnormalize_of`)
+        stats = _vecnormalize_of(resume) if resume else None
+        if stats is not None and stats.is_file():
+            venv = VecNormalize.load(str(stats), venv)
+        else:
+            venv = VecNormalize(
+                venv, norm_obs=False, norm_reward=True, gamma=ppo.get("gamma", 0.99)
+            )
     ppo["batch_size"] = min(int(ppo.get("batch_size", 64)), n_envs * int(ppo.get("n_steps", 2048)))
     try:
         center = centering(first.env, None if pixel_scale is None else float(pixel_scale))
@@ -301,27 +322,45 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         # SB3 counts calls, each one step of every env: every checkpoint_every // n_envs calls
         callbacks.append(
             CheckpointCallback(
-                max(checkpoint_every // n_envs, 1), str(run_dir / "checkpoints"), "model"
+                max(checkpoint_every // n_envs, 1),
+                str(run_dir / "checkpoints"),
+                "model",
+                save_vecnormalize=norm_reward,
             )
         )
     run_dir.mkdir(parents=True, exist_ok=True)
-    model = PPO(
-        "MlpPolicy",
-        venv,
-        seed=int(cfg.seed),
-        device=cfg.device,
-        verbose=0,
-        policy_kwargs=kwargs,
-        tensorboard_log=str(run_dir / "tb") if cfg.train.tensorboard else None,
-        **ppo,
-    )
+    tb = str(run_dir / "tb") if cfg.train.tensorboard else None
+    done = 0
+    if resume:
+        # the checkpoint's policy (its architecture with it) and optimizer state; the run
+        # goes on to train.total_timesteps in all (not bit for bit an uninterrupted run: the
+        # envs restart and the random streams are new)
+        model = PPO.load(resume, env=venv, device=cfg.device, tensorboard_log=tb)
+        done = int(model.num_timesteps)
+        if done >= total:
+            raise AppError(
+                f"train.resume: the checkpoint has {done} steps already, "
+                f"train.total_timesteps is {total}"
+            )
+    else:
+        model = PPO(
+            "MlpPolicy",
+            venv,
+            seed=int(cfg.seed),
+            device=cfg.device,
+            verbose=0,
+            policy_kwargs=kwargs,
+            tensorboard_log=tb,
+            **ppo,
+        )
     print(
-        f"training {spec.name} at {size} px for {total} steps ({cfg.policy.preset} actor)",
+        f"training {spec.name} at {size} px for {total} steps ({cfg.policy.preset} actor)"
+        + (f", from {done} in {resume}" if resume else ""),
         file=sys.stderr,
     )
 
     # LOOP
-    model.learn(total_timesteps=total, callback=callbacks)
+    model.learn(total_timesteps=total - done, callback=callbacks, reset_num_timesteps=not resume)
 
     # LOGGING
     env = limited(with_options(env_parts(spec).env))
@@ -342,6 +381,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         "reset_options": reset_options,
         "config": OmegaConf.to_container(cfg, resolve=True),
     }
+    if resume:
+        report["resumed_from"] = {"checkpoint": str(resume), "steps": done}
     cert_cb = [c for c in callbacks if isinstance(c, CertCallback)]
     if cert_cb:
         report["cert"] = cert_cb[0].results

@@ -24,16 +24,19 @@ class ProgressCallback(BaseCallback):
         self.total, self.every = total, every
         self._next = every
         self._t0 = 0.0
+        self._n0 = 0
 
     def _init_callback(self) -> None:
         self._t0 = time.perf_counter()
-        self._next = self.every
+        # a resumed run starts at its checkpoint's count: the rate counts this run's steps
+        self._n0 = int(self.model.num_timesteps)
+        self._next = (self._n0 // self.every + 1) * self.every
 
     def _on_step(self) -> bool:
         if self.num_timesteps >= self._next or self.num_timesteps >= self.total:
             self._next += self.every
             if self.verbose >= 1:
-                rate = self.num_timesteps / max(time.perf_counter() - self._t0, 1e-9)
+                rate = (self.num_timesteps - self._n0) / max(time.perf_counter() - self._t0, 1e-9)
                 buf = self.model.ep_info_buffer
                 ret = f"{np.mean([e['r'] for e in buf]):8.1f}" if buf else "     n/a"
                 pct = 100.0 * self.num_timesteps / max(self.total, 1)

@@ -8,6 +8,9 @@ out: null
 # this many steps (0: off; taken during the rollout, before that rollout's update), so that a
 # long run stopped early still leaves a policy.
 checkpoint_every: 0
+# Go on from such a checkpoint (its .zip; the reward statistics beside it too, where the env
+# normalises rewards) to total_timesteps in all; null = a fresh run.
+resume: null
 tensorboard: true
 # Domain randomisation of the env's nuisance box during training.
 randomize: false

@@ -6,6 +6,9 @@ out: null
 # this many steps (0: off; taken during the rollout, before that rollout's update), so that a
 # long run stopped early still leaves a policy.
 checkpoint_every: 0
+# Go on from such a checkpoint (its .zip; the reward statistics beside it too, where the env
+# normalises rewards) to total_timesteps in all; null = a fresh run.
+resume: null
 tensorboard: false
 randomize: false
 # Verify the policy during training (certgym.callbacks.CertCallback) every `every` steps;
