@@ -132,9 +132,10 @@ def _points(x1: Tensor, fx0: Tensor) -> Tensor:
 
 def _lattice_range(entity: Entity, x0, x1, y0, y1, fx0, fy0, under):
     """`bilinear_range` for rectangles spanning at most _K_MAX - 1 texels: the exact range
-    over the lattice. Rectangles are grouped by the lattice they need (most need 2 x 2 or
-    2 x 3 points, a few 3 x 3 or more), each group on a lattice of its own size: the same
-    points as one lattice of the largest size, less the duplicates of x1 and y1."""
+    over the lattice. From _GROUP_FROM rectangles on, they are grouped by the lattice they
+    need (most need 2 x 2 or 2 x 3 points, a few 3 x 3 or more), each group on a lattice of
+    its own size: the same points as one lattice of the largest size, less the copies of x1
+    and y1 that the clamp makes of the points past them."""
     shape = x0.shape
     if not x0.numel():
         return _lattice_group(entity, x0, x1, y0, y1, fx0, fy0, under, 1, 1)
