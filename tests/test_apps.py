@@ -76,6 +76,11 @@ def test_train_resumes_from_a_checkpoint(policy, tmp_path):
     cfg = _cfg("train_app", base + [f"train.resume={ckpt}", "train.total_timesteps=2048"])
     with pytest.raises(AppError, match="the checkpoint has 2048 steps already"):
         train(cfg, tmp_path / "again")
+    # a checkpoint of another image size (its reward statistics, then its policy, refuse)
+    other = base[:1] + ["image_size=8"] + base[2:] + [f"train.resume={ckpt}"]
+    for extra in ([], ["env.ppo.norm_reward=false"]):
+        with pytest.raises(AppError, match="train.resume: .* does not fit this run"):
+            train(_cfg("train_app", other + extra), tmp_path / "other")
 
 
 def test_verify_writes_reach_json_and_png(policy, tmp_path):

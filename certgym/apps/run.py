@@ -278,7 +278,10 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         # a checkpoint's reward statistics, where it has them (see `_vecnormalize_of`)
         stats = _vecnormalize_of(resume) if resume else None
         if stats is not None and stats.is_file():
-            venv = VecNormalize.load(str(stats), venv)
+            try:
+                venv = VecNormalize.load(str(stats), venv)
+            except (ValueError, AssertionError) as err:  # another env or size
+                raise AppError(f"train.resume: {stats} does not fit this run: {err}") from err
         else:
             venv = VecNormalize(
                 venv, norm_obs=False, norm_reward=True, gamma=ppo.get("gamma", 0.99)
@@ -335,7 +338,10 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         # the checkpoint's policy (its architecture with it) and optimizer state; the run
         # goes on to train.total_timesteps in all (not bit for bit an uninterrupted run: the
         # envs restart and the random streams are new)
-        model = PPO.load(resume, env=venv, device=cfg.device, tensorboard_log=tb)
+        try:
+            model = PPO.load(resume, env=venv, device=cfg.device, tensorboard_log=tb)
+        except (ValueError, KeyError, AssertionError) as err:  # another env, size or action
+            raise AppError(f"train.resume: {resume} does not fit this run: {err}") from err
         done = int(model.num_timesteps)
         if done >= total:
             raise AppError(
