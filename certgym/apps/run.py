@@ -169,9 +169,7 @@ def load_reach(run_dir) -> Any:
 def _vecnormalize_of(checkpoint: Path) -> Path:
     """The reward statistics SB3's CheckpointCallback saves beside a checkpoint
     `<prefix>_<steps>_steps.zip`: `<prefix>_vecnormalize_<steps>_steps.pkl`."""
-    stem = checkpoint.stem
-    head, sep, tail = stem.rpartition("_steps")
-    prefix, _, steps = head.rpartition("_")
+    prefix, _, steps = checkpoint.stem.rpartition("_steps")[0].rpartition("_")
     return checkpoint.with_name(f"{prefix}_vecnormalize_{steps}_steps.pkl")
 
 
@@ -335,9 +333,9 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     tb = str(run_dir / "tb") if cfg.train.tensorboard else None
     done = 0
     if resume:
-        # the checkpoint's policy (its architecture with it) and optimizer state; the run
-        # goes on to train.total_timesteps in all (not bit for bit an uninterrupted run: the
-        # envs restart and the random streams are new)
+        # the checkpoint's policy (its architecture with it), optimizer state and PPO
+        # hyper-parameters; the run goes on to train.total_timesteps in all (not bit for bit
+        # an uninterrupted run: the envs restart and the random streams are new)
         try:
             model = PPO.load(resume, env=venv, device=cfg.device, tensorboard_log=tb)
         except (ValueError, KeyError, AssertionError) as err:  # another env, size or action
