@@ -141,15 +141,12 @@ def _lattice_range(entity: Entity, x0, x1, y0, y1, fx0, fy0, under):
         return _lattice_group(entity, x0, x1, y0, y1, fx0, fy0, under, 1, 1)
     kx = _points(x1, fx0).clamp(1, _K_MAX).reshape(-1).long()
     ky = _points(y1, fy0).clamp(1, _K_MAX).reshape(-1).long()
-    if kx.numel() < _GROUP_FROM:  # few rectangles: one lattice for all (fewer calls)
+    groups = None
+    if kx.numel() >= _GROUP_FROM:  # (few rectangles: one lattice for all, fewer calls)
+        key = kx * (_K_MAX + 1) + ky
+        groups, counts = torch.unique(key, return_counts=True)
+    if groups is None or len(groups) == 1:
         return _lattice_group(entity, x0, x1, y0, y1, fx0, fy0, under, int(kx.max()), int(ky.max()))
-    key = kx * (_K_MAX + 1) + ky
-    groups, counts = torch.unique(key, return_counts=True)
-    if len(groups) == 1:
-        g = int(groups[0])
-        return _lattice_group(
-            entity, x0, x1, y0, y1, fx0, fy0, under, g // (_K_MAX + 1), g % (_K_MAX + 1)
-        )
     # sorted by group, each group is one slice
     perm = torch.argsort(key)
     flat = [t.reshape(-1)[perm] for t in (x0, x1, y0, y1, fx0, fy0)]
