@@ -84,7 +84,7 @@ class ReachConfig:
     mode: str = "symbolic"
     max_cells: int = 256
     split_depth: int = 12
-    split_evals: int = 4
+    split_evals: int = 3
     fine_cells: int = 128
     action_tol: float = 1e-3
     partitions: int = 1

@@ -7,7 +7,8 @@ intersected with) and `refine` (property-driven refinement of the initial partit
 One step (DESIGN §3.6, "reach sets as unions of cells"):
 1. the policy is bounded on every cell; a cell whose action is undecided is bisected along the
    variable that most moves the undecided quantity (a logit difference's CROWN coefficient
-   times the cell's width), and its halves are bounded again, recursively, until each part is
+   times the cell's width, plus a share of what the coefficients leave unexplained: see
+   `Bounder.judge`), and its halves are bounded again, recursively, until each part is
    decided, `split_depth` cuts are spent or the cell budget would be exceeded (the most
    variable cells are cut first); a part left undecided but near deciding is bounded once
    more on a finer pixel grid (`ReachConfig.fine_cells`);
@@ -132,8 +133,10 @@ def _decide(stepper: Stepper, cells: Cells, depth_max: int, cap: int):
     todo, inherit, depth, total, cuts = cells, None, 0, 0, 0
     full = stepper.cfg.alpha == "full"
     fine = stepper.cfg.fine_cells if stepper.pol.kind == "discrete" else 0
+    Z = cells.variables_box()
+    ref = Z.hi.amax(0) - Z.lo.amin(0)  # every cut is judged against the step's whole set
     while True:
-        dec = stepper.decide(todo, inherit)
+        dec = stepper.decide(todo, inherit, ref=ref)
         total += todo.batch
         can = dec.undecided & (depth < depth_max)
         room = (cap - total) // 2
@@ -145,9 +148,9 @@ def _decide(stepper: Stepper, cells: Cells, depth_max: int, cap: int):
         # the last tries before a cell goes on with several actions: a finer pixel grid on
         # the near-decided ones, then (alpha="full") full alpha-CROWN on every one left
         if fine > stepper.cfg.cells:
-            dec = _retry(stepper, todo, dec, ~can & (dec.near < FINE_NEAR), grid=fine)
+            dec = _retry(stepper, todo, dec, ~can & (dec.near < FINE_NEAR), grid=fine, ref=ref)
         if full:
-            dec = _retry(stepper, todo, dec, ~can, full_alpha=True)
+            dec = _retry(stepper, todo, dec, ~can, full_alpha=True, ref=ref)
         rounds.append((todo, dec, can))
         if not bool(can.any()):
             break

@@ -192,10 +192,10 @@ class Bounder:
         return LinearBounds.cat([x, w], 1)
 
     def crown(self, job) -> tuple[Decision, float, float]:
-        """job = (cells, full_alpha, grid): the observation bounds (on a pixel grid of `grid`
-        cells per entity) and CROWN on one batch; returns the decision and the seconds of both
-        stages."""
-        cells, full_alpha, grid = job
+        """job = (cells, full_alpha, grid, ref): the observation bounds (on a pixel grid of
+        `grid` cells per entity) and CROWN on one batch, judged with widths `ref` (see `judge`);
+        returns the decision and the seconds of both stages."""
+        cells, full_alpha, grid, ref = job
         t0 = time.perf_counter()
         Z = cells.variables_box()
         img = observation_bounds(
@@ -218,17 +218,35 @@ class Bounder:
             pad_l = m * (1.0 + out.lower().abs())
             pad_u = m * (1.0 + out.upper().abs())
             raw = (out.lA, out.lb - pad_l, out.uA, out.ub + pad_u, out.lo - pad_l, out.hi + pad_u)
-        dec = self.judge(raw, Z)
+        dec = self.judge(raw, Z, ref)
         dec.fresh = torch.ones_like(dec.undecided)
         return dec, t1 - t0, time.perf_counter() - t1
 
-    def judge(self, raw: tuple, Z: Box) -> Decision:
-        """The decision that policy bounds `raw` give over the boxes Z."""
+    def judge(self, raw: tuple, Z: Box, ref: Tensor | None = None) -> Decision:
+        """The decision that policy bounds `raw` give over the boxes Z.
+
+        Where a cell is undecided, the variable to cut is the one that moves its bound most:
+        each variable's coefficient times its width, plus a share of the bound's width that
+        the coefficients leave unexplained (the relaxations' slack, which shrinking any
+        variable that moves the image may cut), shared out in proportion to each variable's
+        width relative to `ref` (d,), the widths of the step's whole set (default: the hull
+        of Z). Without that share, a bound whose coefficients are all 0, as CROWN's often are
+        on a cell with a wide angle, would be cut along variable 0 forever."""
         L = LinearBounds(*raw[:4], Z, raw[4], raw[5])
         raw = (L.lA, L.lb, L.uA, L.ub, L.lo, L.hi)
         B = Z.batch
         width = (Z.hi - Z.lo)[:, None]  # (B, 1, d)
+        if ref is None:
+            ref = Z.hi.amax(0) - Z.lo.amin(0)
+        live = ref > 0
+        rel = torch.where(live, width[:, 0] / torch.where(live, ref, 1.0), 0.0)
+        share = rel / rel.sum(1, keepdim=True).clamp(min=1e-300)  # (B, d)
         low = L.lo
+
+        def pick(var, spread):  # var (B, R, d), spread (B, R): the cut's score per variable
+            slack = (spread - var.sum(-1)).clamp(0.0, 1e300).nan_to_num(1e300)
+            return var + slack[..., None] * share[:, None]
+
         if self.kind == "discrete":
             n = len(self.system.inputs)
             scale = torch.maximum(low[:, :n].abs(), L.hi[:, :n].abs()).amax(1)
@@ -238,9 +256,9 @@ class Bounder:
                 possible[:, j] &= ~(low[:, n + r] > margin)
             possible[~possible.any(1)] = True  # (never happens for a sound bound; stay safe)
             # an undecided pair (i, j): both possible; what moves its lower bound is its
-            # coefficients times the cell's widths
+            # coefficients times the cell's widths, and its share of the rest (`pick`)
             both = torch.stack([possible[:, i] & possible[:, j] for i, j in self.pairs], 1)
-            var = L.lA[:, n:].abs() * width  # (B, R, d)
+            var = pick(L.lA[:, n:].abs() * width, L.hi[:, n:] - low[:, n:])  # (B, R, d)
             var = torch.where(both[..., None], var, 0.0).amax(1)  # (B, d)
             undecided = possible.sum(1) > 1
             # how near each row e_i - e_j is to ruling out a possible j (whatever i's status)
@@ -252,7 +270,7 @@ class Bounder:
             near = torch.where(undecided, near, 0.0)
             return Decision(raw, possible, undecided, var.sum(1), var.argmax(1), near, undecided)
         gap = (L.hi - L.lo).amax(1)
-        var = (torch.maximum(L.lA.abs(), L.uA.abs()) * width).amax(1)  # (B, d)
+        var = pick(torch.maximum(L.lA.abs(), L.uA.abs()) * width, L.hi - L.lo).amax(1)  # (B, d)
         undecided = gap > self.cfg.action_tol
         near = torch.full_like(gap, math.inf)
         return Decision(raw, None, undecided, gap, var.argmax(1), near, undecided)
@@ -348,30 +366,35 @@ class Stepper:
         inherit: Decision | None = None,
         full_alpha: bool = False,
         grid: int | None = None,
+        ref: Tensor | None = None,
     ) -> Decision:
         """The policy bounds on every cell, from pixel bounds on a grid of `grid` cells per
         entity (default `cfg.cells`). With `inherit` (earlier decisions, one row per cell:
         the parents', or the same cells' own), the inherited bounds are tried first over each
         cell's own box, and CROWN runs only where they leave the action undecided; then the
-        tighter of the two counts."""
+        tighter of the two counts. `ref`: the widths the cuts are judged against (see
+        `Bounder.judge`; default: the hull of these cells)."""
         grid = grid or self.cfg.cells
+        if ref is None:
+            Z = cells.variables_box()
+            ref = Z.hi.amax(0) - Z.lo.amin(0)
         if inherit is None:
-            return self._fresh(cells, full_alpha, grid)
-        dec = self.bounder.judge(inherit.out, cells.variables_box())
+            return self._fresh(cells, full_alpha, grid, ref)
+        dec = self.bounder.judge(inherit.out, cells.variables_box(), ref)
         dec.fresh = torch.zeros_like(dec.undecided)
         redo = dec.undecided.nonzero()[:, 0]
         if not len(redo):
             return dec
-        new = self._fresh(cells[redo], full_alpha, grid)
+        new = self._fresh(cells[redo], full_alpha, grid, ref)
         old = tuple(t[redo] for t in dec.out)
         both = new.out[:4] + (torch.maximum(new.out[4], old[4]), torch.minimum(new.out[5], old[5]))
-        new = self.bounder.judge(both, cells[redo].variables_box())
+        new = self.bounder.judge(both, cells[redo].variables_box(), ref)
         new.fresh = torch.ones_like(new.undecided)
         return _replace(dec, redo, new)
 
-    def _fresh(self, cells: Cells, full_alpha: bool, grid: int) -> Decision:
+    def _fresh(self, cells: Cells, full_alpha: bool, grid: int, ref: Tensor) -> Decision:
         """CROWN on every cell, in batches."""
-        jobs = [(cells[s], full_alpha, grid) for s in self._chunks(cells.batch, grid)]
+        jobs = [(cells[s], full_alpha, grid, ref) for s in self._chunks(cells.batch, grid)]
         parts = self._map(self.bounder.crown, jobs)
         self.t_obs += sum(p[1] for p in parts)
         self.t_pol += sum(p[2] for p in parts)

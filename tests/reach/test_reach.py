@@ -412,3 +412,42 @@ def test_finer_grid_try_is_sound_and_never_looser(name, seed):
         y = stepper.bounder.net(torch.as_tensor(obs, dtype=DTYPE))
         n = y.shape[1]
         assert (fine.out[4][c, :n] - 1e-9 <= y).all() and (y <= fine.out[5][c, :n] + 1e-9).all()
+
+
+def test_cut_variable_shares_the_unexplained_slack_by_relative_width():
+    """The variable a cell is cut along: its bound's coefficient times its width, plus a share
+    of the width the coefficients leave unexplained, in proportion to each variable's width
+    relative to the step's set. A bound with all-zero coefficients (CROWN's, on a cell with a
+    wide angle) is cut along the relatively widest variable, not variable 0 (which kept such
+    cells as x slivers with the whole theta range); where a coefficient explains the bound,
+    its variable is cut."""
+    from certgym.bounds import DTYPE, Box
+    from certgym.dynamics import get_system
+    from certgym.reach.step import Deployed, Stepper
+
+    env = make_env("cartpole", image_size=SIZE)
+    stepper = Stepper(
+        Deployed(tiny_policy("cartpole"), None), env.scene, get_system("cartpole"), env, _cfg()
+    )
+    Z = Box(
+        torch.tensor([[0.0, 0.0, -0.05, 0.0]] * 2, dtype=DTYPE),
+        torch.tensor([[0.001, 0.0, 0.05, 0.0]] * 2, dtype=DTYPE),
+    )
+    ref = torch.tensor([0.2, 0.0, 0.1, 0.0], dtype=DTYPE)
+    c, d = stepper.bounder.C.shape[0], 4
+    lA, uA = torch.zeros(2, c, d, dtype=DTYPE), torch.zeros(2, c, d, dtype=DTYPE)
+    lA[1, 2:, 0] = 1e4  # cell 1: x's coefficient times its width explains half the bound
+    lo = torch.full((2, c), -10.0, dtype=DTYPE)
+    hi = torch.full((2, c), 10.0, dtype=DTYPE)
+    raw = (
+        lA,
+        torch.full((2, c), -10.0, dtype=DTYPE),
+        uA,
+        torch.full((2, c), 10.0, dtype=DTYPE),
+        lo,
+        hi,
+    )
+    dec = stepper.bounder.judge(raw, Z, ref)
+    assert dec.undecided.all()
+    assert dec.dim.tolist() == [2, 0]
+    assert (dec.score > 0).all()  # so the budget cuts them too
