@@ -31,7 +31,7 @@ import torch
 from certgym.bounds import DTYPE
 from certgym.reach.cells import Cells, arc_hull, bisect, clip, merge, wrap_angles
 from certgym.reach.config import FINE_NEAR
-from certgym.reach.step import Stepper, _replace
+from certgym.reach.step import Stepper, _replace, hull_widths
 from certgym.utils import progress
 
 
@@ -133,8 +133,7 @@ def _decide(stepper: Stepper, cells: Cells, depth_max: int, cap: int):
     todo, inherit, depth, total, cuts = cells, None, 0, 0, 0
     full = stepper.cfg.alpha == "full"
     fine = stepper.cfg.fine_cells if stepper.pol.kind == "discrete" else 0
-    Z = cells.variables_box()
-    ref = Z.hi.amax(0) - Z.lo.amin(0)  # every cut is judged against the step's whole set
+    ref = hull_widths(cells.variables_box())  # every cut is judged against the step's whole set
     while True:
         dec = stepper.decide(todo, inherit, ref=ref)
         total += todo.batch

@@ -83,8 +83,9 @@ class Decision:
         inherits them: concretised over the half's smaller box they may already decide it.
     possible: (B, n_a) discrete actions that may be taken (None for continuous actions);
     undecided: (B,) more than one action possible, or the action's bound wider than the
-        tolerance; score (B,): how much the undecided quantity varies over the cell; dim (B,):
-        the variable to bisect (root variables, then nuisance).
+        tolerance; score (B,): how much the undecided quantity's bound varies over the cell
+        (the sum of the variables' cut scores, see `Bounder.judge`); dim (B,): the variable
+        to bisect (root variables, then nuisance).
     near: (B,) discrete actions: how far the cell is from ruling out one more action, as a
         fraction of that logit difference's bound width (over the rows e_i - e_j whose j is
         still possible, the least (margin - lower) / (upper - lower)); 0 where decided, inf
@@ -127,6 +128,11 @@ class Decision:
         """Each row twice, in the order `bisect` gives halves (all first halves, then all
         second halves)."""
         return Decision.cat([self, self])
+
+
+def hull_widths(box: Box) -> Tensor:
+    """(d,) the widths of the hull of a batch of boxes: what the cut scores are relative to."""
+    return box.hi.amax(0) - box.lo.amin(0)
 
 
 def _drop_nuisance(A: Tensor, b: Tensor, n: int, w_lo: Tensor, w_hi: Tensor, lower: bool):
@@ -237,7 +243,7 @@ class Bounder:
         B = Z.batch
         width = (Z.hi - Z.lo)[:, None]  # (B, 1, d)
         if ref is None:
-            ref = Z.hi.amax(0) - Z.lo.amin(0)
+            ref = hull_widths(Z)
         live = ref > 0
         rel = torch.where(live, width[:, 0] / torch.where(live, ref, 1.0), 0.0)
         share = rel / rel.sum(1, keepdim=True).clamp(min=1e-300)  # (B, d)
@@ -376,8 +382,7 @@ class Stepper:
         `Bounder.judge`; default: the hull of these cells)."""
         grid = grid or self.cfg.cells
         if ref is None:
-            Z = cells.variables_box()
-            ref = Z.hi.amax(0) - Z.lo.amin(0)
+            ref = hull_widths(cells.variables_box())
         if inherit is None:
             return self._fresh(cells, full_alpha, grid, ref)
         dec = self.bounder.judge(inherit.out, cells.variables_box(), ref)
