@@ -292,3 +292,13 @@ def test_a_model_that_cannot_drive_the_env_stops_before_training():
     cartpole = {"x": (0, 0), "x_dot": (0, 0), "theta": (0, 0), "theta_dot": (0, 0)}
     with pytest.raises(ValueError, match="the model has box actions but 'cartpole' has discrete"):
         model.learn(64, callback=CertCallback("cartpole", 12, cartpole))
+
+
+def test_progress_prints_the_end_once(capsys):
+    """A run whose total is not a whole number of rollouts goes past it: the progress line at
+    the total comes once, not once per step of the last rollout."""
+    env = make_env("pendulum", image_size=10)
+    model = tiny_ppo(env)
+    model.learn(total_timesteps=100, callback=ProgressCallback(100, every=50))
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if "steps/s" in ln]
+    assert [ln.split()[0] for ln in lines] == ["50/100", "100/100"]
