@@ -10,12 +10,12 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 
 class ProgressCallback(BaseCallback):
-    """Print `steps/total  rate  mean return` every `every` environment steps, and once
-    when the run reaches `total` (PPO then finishes its rollout, past `total`, without more lines).
+    """Print `steps/total  rate  mean return` every `every` environment steps, and once when
+    the run reaches `total` (PPO then finishes its rollout past `total`, with no more lines).
 
-        Args:
-            total: total timesteps of the run (for the percentage).
-            every: print interval in environment steps.
+    Args:
+        total: total timesteps of the run (for the percentage).
+        every: print interval in environment steps.
     """
 
     def __init__(self, total: int, every: int = 10_000, verbose: int = 1):

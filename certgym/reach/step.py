@@ -381,11 +381,12 @@ class Stepper:
         tighter of the two counts. `ref`: the widths the cuts are judged against (see
         `Bounder.judge`; default: the hull of these cells)."""
         grid = grid or self.cfg.cells
+        Z = cells.variables_box()
         if ref is None:
-            ref = hull_widths(cells.variables_box())
+            ref = hull_widths(Z)
         if inherit is None:
             return self._fresh(cells, full_alpha, grid, ref)
-        dec = self.bounder.judge(inherit.out, cells.variables_box(), ref)
+        dec = self.bounder.judge(inherit.out, Z, ref)
         dec.fresh = torch.zeros_like(dec.undecided)
         redo = dec.undecided.nonzero()[:, 0]
         if not len(redo):
