@@ -63,15 +63,20 @@ def test_shipped_policy_loads_and_acts_like_the_trained_one(policy):
 
 def test_train_resumes_from_a_checkpoint(policy, tmp_path):
     """train.resume: the fixture's checkpoint at 2048 steps (with its reward statistics:
-    Pendulum normalises rewards) goes on to train.total_timesteps in all."""
+    Pendulum normalises rewards) goes on to train.total_timesteps in all, at
+    train.resume_learning_rate where given (the checkpoint's 1e-3 otherwise)."""
     ckpt = policy.parent / "run" / "checkpoints" / "model_2048_steps.zip"
     assert (ckpt.parent / "model_vecnormalize_2048_steps.pkl").is_file()
     base = ["env=pendulum", "image_size=10", "train=quick", "policy=tiny", "policy.pixel_scale=0.5"]
     # (PPO trains whole rollouts of 4 envs x 1024 steps: 2048 + 4096)
-    cfg = _cfg("train_app", base + [f"train.resume={ckpt}", "train.total_timesteps=6144"])
-    report = train(cfg, tmp_path / "run")
+    assert PPO.load(ckpt, device="cpu").learning_rate == 1e-3
+    more = [f"train.resume={ckpt}", "train.total_timesteps=6144", "train.resume_learning_rate=2e-4"]
+    report = train(_cfg("train_app", base + more), tmp_path / "run")
     assert report["resumed_from"] == {"checkpoint": str(ckpt), "steps": 2048}
-    assert PPO.load(tmp_path / "run" / "model.zip", device="cpu").num_timesteps == 6144
+    resumed = PPO.load(tmp_path / "run" / "model.zip", device="cpu")
+    assert resumed.num_timesteps == 6144 and resumed.learning_rate == 2e-4
+    # the rate the optimizer trained with (SB3 sets it from the schedule at every update)
+    assert [g["lr"] for g in resumed.policy.optimizer.param_groups] == [2e-4]
     # a checkpoint that is already as far as the run would go
     cfg = _cfg("train_app", base + [f"train.resume={ckpt}", "train.total_timesteps=2048"])
     with pytest.raises(AppError, match="the checkpoint has 2048 steps already"):
@@ -264,6 +269,7 @@ def test_a_real_multirun(tmp_path):
         (["train.randomize=true"], "train.randomize=true needs a nuisance box"),
         (["train.checkpoint_every=-1"], "train.checkpoint_every must be an integer >= 0, got -1"),
         (["train.resume=/no/such/model.zip"], "train.resume: no such checkpoint: /no/such/m"),
+        (["train.resume_learning_rate=1e-4"], "train.resume_learning_rate: set train.resume too"),
         (["policy.pixel_scale=0"], "policy.pixel_scale must be a positive number, got 0"),
         (["policy.pixel_scale=inf"], "policy.pixel_scale must be a positive number, got inf"),
         (

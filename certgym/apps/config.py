@@ -78,6 +78,14 @@ def _int(value, name: str, least: int = 1) -> int:
     return value
 
 
+def _positive(value, name: str) -> float:
+    """A finite number > 0, or an AppError naming `name` and the value."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not ok or not math.isfinite(value) or value <= 0:
+        raise AppError(f"{name} must be a finite number > 0, got {value!r}")
+    return float(value)
+
+
 def _plain(node):
     """A config node as plain Python (resolved), anything else unchanged."""
     if isinstance(node, (DictConfig, ListConfig)):

@@ -22,6 +22,7 @@ from certgym.apps.config import (
     _int,
     _load_policy,
     _plain,
+    _positive,
     _properties_from,
     _threads,
     check_verify,
@@ -192,6 +193,13 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         resume = _abs(str(resume))
         if not resume.is_file():
             raise AppError(f"train.resume: no such checkpoint: {resume}")
+    resume_lr = cfg.train.get("resume_learning_rate")
+    if resume_lr is not None:
+        if resume is None:
+            raise AppError(
+                "train.resume_learning_rate: set train.resume too (it is for a resumed run)"
+            )
+        resume_lr = _positive(resume_lr, "train.resume_learning_rate")
     cert = cfg.train.get("cert")
     cert_every = _int(cert.every, "train.cert.every", 0) if cert else 0
     if cert_every:
@@ -334,10 +342,14 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     done = 0
     if resume:
         # the checkpoint's policy (its architecture with it), optimizer state and PPO
-        # hyper-parameters; the run goes on to train.total_timesteps in all (not bit for bit
-        # an uninterrupted run: the envs restart and the random streams are new)
+        # hyper-parameters (its learning rate unless train.resume_learning_rate: SB3 rebuilds
+        # the schedule from it on load); the run goes on to train.total_timesteps in all (not
+        # bit for bit an uninterrupted run: the envs restart and the random streams are new)
+        custom = {} if resume_lr is None else {"learning_rate": resume_lr}
         try:
-            model = PPO.load(resume, env=venv, device=cfg.device, tensorboard_log=tb)
+            model = PPO.load(
+                resume, env=venv, device=cfg.device, tensorboard_log=tb, custom_objects=custom
+            )
         except (ValueError, KeyError, AssertionError) as err:  # another env, size or action
             raise AppError(f"train.resume: {resume} does not fit this run: {err}") from err
         done = int(model.num_timesteps)

@@ -9,6 +9,8 @@ checkpoint_every: 0
 # Go on from such a checkpoint (its .zip; the reward statistics beside it too, where the env
 # normalises rewards) to total_timesteps in all; null = a fresh run.
 resume: null
+# The learning rate of a resumed run (for a gentler fine-tune); null = the checkpoint's.
+resume_learning_rate: null
 tensorboard: false
 randomize: false
 # Verify the policy during training (certgym.callbacks.CertCallback) every `every` steps;
