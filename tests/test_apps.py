@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 from stable_baselines3 import PPO
 
 from certgym.apps import AppError, train, verify
@@ -453,6 +454,21 @@ def test_a_bad_factory_is_named(rail_policy, tmp_path, overrides, message):
     with pytest.raises(AppError, match=message):
         verify(cfg, tmp_path)
     assert not (tmp_path / "reach.json").exists()
+
+
+@pytest.mark.parametrize(
+    "preset", sorted(p.stem for p in (ROOT / "conf" / "verify").glob("*.yaml"))
+)
+def test_every_verify_preset_is_a_valid_reach_config(preset):
+    """Each conf/verify/ preset composes and gives a ReachConfig with its own keys."""
+    from certgym.apps.config import reach_config
+
+    cfg = _cfg("verify_app", [f"verify={preset}"])
+    rc = reach_config(cfg.verify, "verify")
+    own = OmegaConf.load(ROOT / "conf" / "verify" / f"{preset}.yaml")
+    for key, value in own.items():
+        if key != "defaults":
+            assert getattr(rc, key) == value, (preset, key)
 
 
 def test_the_built_in_tables_match_the_library():

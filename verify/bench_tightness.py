@@ -12,7 +12,9 @@ verifier settings run on the same policy:
 - `split K=64/256/1024`: boxes, with per-step splitting of undecided cells and a cell budget K;
 - `symbolic K=256`: splitting up to 12 cuts deep, cells linear in their initial states;
 - `symbolic K=256 fine`: the same, with a last try on a pixel grid of 128 cells for the cells
-  left undecided near deciding (the verifier's default, conf/verify/default.yaml).
+  left undecided near deciding (the verifier's default, conf/verify/default.yaml);
+- `split K=512 unbudgeted`: boxes with K = 512 (conf/verify/thorough.yaml), only for Acrobot
+  at 25 px, whose goal sets no time limit, and without the budget.
 
 Each run's verification time is capped by `--budget` seconds (the run then reports the steps it
 completed). For each: the final step's width ratio per variable (box width over the sampled
@@ -60,7 +62,12 @@ SETTINGS = {
     "symbolic K=256 fine": dict(  # the default
         mode="symbolic", max_cells=256, split_depth=12, cells=32, fine_cells=128
     ),
+    # conf/verify/thorough.yaml, for the one goal that sets no time limit: run only there,
+    # without the budget
+    "split K=512 unbudgeted": dict(mode="tight", max_cells=512, split_depth=8, **_COARSE),
 }
+# settings that run only for these (env, size)s, without --budget
+ONLY = {"split K=512 unbudgeted": {("acrobot", 25)}}
 GOALS = """\
 Goals (issue 11), from the paper's boxes on this 2-core CPU:
 - CartPole 25 and 50 px: |theta| <= 12 deg and |x| <= 2.4 verified for T = 10 in at most
@@ -272,7 +279,12 @@ def main(argv=None) -> None:
             model = PPO.load(path, device="cpu")
             env = make_env(name, image_size=size)
             for horizon in (10, 20) if name == "cartpole" else (10,):
-                todo = [st for st in args.settings if (name, size, horizon, st) not in done]
+                todo = [
+                    st
+                    for st in args.settings
+                    if (name, size, horizon, st) not in done
+                    and (st not in ONLY or (name, size) in ONLY[st])
+                ]
                 if not todo:
                     continue
                 ib = np.array([box[n] for n in system.state_names], dtype=np.float64)
@@ -294,7 +306,7 @@ def main(argv=None) -> None:
                         box,
                         props,
                         setting,
-                        args.budget,
+                        None if setting in ONLY else args.budget,
                         samples,
                         x0,
                     )
@@ -331,7 +343,8 @@ def main(argv=None) -> None:
         "final step's box width over the range of the sampled states, per variable (`-`: the",
         "samples do not spread); verdicts give the first step at which a box left the property",
         "(`@k`); `s` is verification time (sampling excluded), capped at "
-        f"{args.budget:.0f} s per run (then `steps` < T); escapes count the {args.samples}",
+        f"{args.budget:.0f} s per run (then `steps` < T; `unbudgeted`: not capped); escapes "
+        f"count the {args.samples}",
         "sampled trajectories of the real closed loop that leave every cell of some step. The",
         "slackness per step is in tightness.json. `code`: the commit each run was measured on",
         "(`+changes`: with uncommitted changes on top).",
