@@ -228,7 +228,8 @@ def goals(rows) -> list[str]:
     if rs:
         finite = [r for r in rs if r["horizon_done"] == 10 and max(r["max_angle_width"]) < math.pi]
         both = [r for r in finite if status(r, "theta1") == "verified"]
-        best = min(rs, key=lambda r: max(r["max_angle_width"]))
+        full = [r for r in rs if r["horizon_done"] == 10] or rs
+        best = min(full, key=lambda r: max(r["max_angle_width"]))
         out.append(
             f"- Acrobot 25 px: no vacuous box: {_met(finite)}; with |theta1| <= 90 deg verified: "
             f"{_met(both)}. Smallest largest angle width {max(best['max_angle_width']):.3g} rad "
