@@ -7,5 +7,6 @@ is reported at once; the modules that implement each option import its tuple fro
 OBSERVATION_MODES = ("state", "paper", "joint", "ibp")  # certgym.perception.observation_bounds
 REACH_MODES = ("symbolic", "tight", "paper")  # certgym.reach.ReachConfig.mode
 PARTITIONS = ("uniform", "refine")  # ReachConfig.partition
+CUT_ORDERS = ("samples", "score")  # ReachConfig.cut_order
 ALPHA_MODES = ("off", "final", "full")  # ReachConfig.alpha
 WORKERS = ("none", "joblib", "ray")  # ReachConfig.workers

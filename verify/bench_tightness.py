@@ -64,7 +64,9 @@ SETTINGS = {
     ),
     # conf/verify/thorough.yaml, for the one goal that sets no time limit: run only there,
     # without the budget
-    "split K=512 unbudgeted": dict(mode="tight", max_cells=512, split_depth=8, **_COARSE),
+    "split K=512 unbudgeted": dict(
+        mode="tight", max_cells=512, split_depth=8, cut_order="score", **_COARSE
+    ),
 }
 # settings that run only for these (env, size)s, without --budget
 ONLY = {"split K=512 unbudgeted": {("acrobot", 25)}}
@@ -100,9 +102,9 @@ def env_config(name: str):
 
 
 def one_run(model, scene, env, system, horizon, box, props, setting, budget, samples, x0):
-    cfg = ReachConfig(
-        n_samples=1, progress=False, budget_s=budget, **SETTINGS[setting]
-    )  # reach's own check uses the corners only: the shared samples are checked below
+    # reach's own 2000 samples (the verifier's default) guide its cuts (cut_order="samples");
+    # the shared samples are checked below
+    cfg = ReachConfig(progress=False, budget_s=budget, **SETTINGS[setting])
     t0 = time.perf_counter()
     r = reach(model, scene, horizon, box, config=cfg, properties=props, system=system, env=env)
     wall = time.perf_counter() - t0

@@ -9,7 +9,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
-from certgym.options import ALPHA_MODES, OBSERVATION_MODES, PARTITIONS, REACH_MODES, WORKERS
+from certgym.options import (
+    ALPHA_MODES,
+    CUT_ORDERS,
+    OBSERVATION_MODES,
+    PARTITIONS,
+    REACH_MODES,
+    WORKERS,
+)
 
 # `fine_cells` tries the finer grid where a logit difference's lower bound lies within this
 # fraction of its width below deciding. On CartPole's step-1 cells a grid 4 times finer cuts
@@ -38,8 +45,15 @@ class ReachConfig:
             `action_tol`) before it is propagated with every possible action; 0 turns splitting
             off.
         split_evals: the splitting's budget per step: at most split_evals * max_cells cell
-            bounds (the cells whose undecided quantity varies most are cut first; the finer
-            grid's tries come on top).
+            bounds (`cut_order` says which cells are cut first; the finer grid's tries come on
+            top).
+        cut_order: which undecided cells are cut first when the budget cannot cut them all:
+            "samples" (by how far their successors, one per possible action, reach out of the
+            hull of the sampled trajectories' states at the next step, in units of its widths:
+            branches that no trajectory takes, which widen the reach set; plus their score
+            relative to the largest) or "score" (those whose undecided quantity varies most).
+            The samples are the soundness check's (`n_samples`, simulated before the loop).
+            The order only chooses which cells are cut, so soundness never depends on it.
         fine_cells: discrete actions: a finer pixel grid (cells per entity) for one more try
             on each cell the splitting leaves undecided, when one of its logit differences is
             within `FINE_NEAR` of its bound's width from ruling an action out. 0, or a grid no
@@ -85,6 +99,7 @@ class ReachConfig:
     max_cells: int = 256
     split_depth: int = 12
     split_evals: int = 3
+    cut_order: str = "samples"
     fine_cells: int = 128
     action_tol: float = 1e-3
     partitions: int = 1
@@ -126,6 +141,7 @@ class ReachConfig:
             self.alpha = "final" if self.alpha else "off"
         choice("mode", REACH_MODES)
         choice("partition", PARTITIONS)
+        choice("cut_order", CUT_ORDERS)
         choice("alpha", ALPHA_MODES)
         choice("workers", WORKERS)
         choice("observation_mode", OBSERVATION_MODES)

@@ -81,6 +81,7 @@ def run(
     max_cells: int,
     split_depth: int,
     envelope: np.ndarray | None = None,
+    guide: np.ndarray | None = None,
     deadline: float | None = None,
     desc: str = "reach",
     show: bool = True,
@@ -98,7 +99,8 @@ def run(
         t_step = time.perf_counter()
         # DECIDE, splitting undecided cells (within the depth and the evaluation cap)
         cap = cfg.split_evals * max_cells
-        parts, dec, splits, evals = _decide(stepper, cells, split_depth, cap)
+        near = None if guide is None or t >= len(guide) else guide[t]
+        parts, dec, splits, evals = _decide(stepper, cells, split_depth, cap, near)
         if dec.possible is not None:
             trace.possible.append(float(dec.possible.sum(1).double().mean()))
         # SUCCESSORS, wrapped, clipped, re-rooted, merged
@@ -120,15 +122,37 @@ def run(
     return trace
 
 
-def _decide(stepper: Stepper, cells: Cells, depth_max: int, cap: int):
+def _outside(stepper: Stepper, cells: Cells, dec, idx: torch.Tensor, hull: np.ndarray):
+    """(len(idx),) how far the successors of cells idx (one per possible action) reach out of
+    `hull` (n_x, 2), the sampled states' hull at the next step: per successor, the distances
+    out of it summed over the unwrapped variables in units of the hull's widths (of the
+    successors' spread where the hull is flat); per cell, the most over its successors."""
+    nxt = stepper.successors(cells[idx], dec[idx])
+    if stepper.pol.kind == "discrete" and stepper.cfg.mode != "paper":
+        owner = dec.possible[idx].nonzero(as_tuple=True)[0]
+    else:
+        owner = torch.arange(len(idx))
+    h = torch.as_tensor(hull, dtype=DTYPE)
+    spread = nxt.hi.amax(0) - nxt.lo.amin(0)
+    scale = torch.where(h[:, 1] > h[:, 0], h[:, 1] - h[:, 0], spread).clamp(min=1e-300)
+    out = ((nxt.hi - h[:, 1]).clamp(min=0) + (h[:, 0] - nxt.lo).clamp(min=0)) / scale
+    keep = torch.ones(out.shape[1], dtype=torch.bool)
+    keep[list(stepper.system.wrapped_index)] = False
+    res = torch.zeros(len(idx), dtype=DTYPE)
+    return res.scatter_reduce(0, owner, out[:, keep].sum(1), reduce="amax")
+
+
+def _decide(stepper: Stepper, cells: Cells, depth_max: int, cap: int, guide=None):
     """Bound the policy on every cell, bisecting undecided ones (each half first tries its
     parent's bounds over its own box) until decided, `depth_max` cuts deep, or `cap` parts
-    evaluated in all (the most variable cells are cut first). A cell left undecided that is
-    near deciding gets one more try on the finer pixel grid `fine_cells` (and with
-    `alpha="full"`, every one left undecided a try with full alpha-CROWN). Then, for discrete
-    actions, the two halves of a cut that turned out to allow the very same actions are joined
-    back into their parent (sound: every state of the parent lies in one of them). Returns the
-    parts, their decisions, and the numbers of cuts and of parts evaluated."""
+    evaluated in all (which cells are cut first: `ReachConfig.cut_order`, with `guide` the
+    sampled states' hull (n_x, 2) at the next step, or None to rank by score alone). A cell
+    left undecided that is near deciding gets one more try on the finer pixel grid
+    `fine_cells` (and with `alpha="full"`, every one left undecided a try with full
+    alpha-CROWN). Then, for discrete actions, the two halves of a cut that turned out to
+    allow the very same actions are joined back into their parent (sound: every state of the
+    parent lies in one of them). Returns the parts, their decisions, and the numbers of cuts
+    and of parts evaluated."""
     rounds = []  # (cells, decision, cut mask) per depth
     todo, inherit, depth, total, cuts = cells, None, 0, 0, 0
     full = stepper.cfg.alpha == "full"
@@ -140,7 +164,18 @@ def _decide(stepper: Stepper, cells: Cells, depth_max: int, cap: int):
         can = dec.undecided & (depth < depth_max)
         room = (cap - total) // 2
         if int(can.sum()) > room:
-            order = torch.argsort(torch.where(can, dec.score, -math.inf), descending=True)
+            pri = torch.where(can, dec.score, -math.inf)
+            if guide is not None and room > 0:
+                # how far a cell's successors reach out of the sampled states' hull (branches
+                # no trajectory takes, which widen every later box), in hull widths, plus its
+                # score relative to the largest. On the main command and four neighbours of
+                # it, the hull alone lost theta at split_evals 2 and 4 where the score alone
+                # kept it; the sum was as tight as either or tighter on all five
+                idx = can.nonzero()[:, 0]
+                sc = dec.score[idx]
+                out = _outside(stepper, todo, dec, idx, guide)
+                pri[idx] = out + sc / sc.max().clamp(min=1e-300)
+            order = torch.argsort(pri, descending=True)
             keep = torch.zeros_like(can)
             keep[order[: max(room, 0)]] = True
             can = can & keep
@@ -260,6 +295,7 @@ def refine(
     names,
     env_boxes: np.ndarray | None,
     deadline=None,
+    guide: np.ndarray | None = None,
 ) -> tuple[list[Trace], list[tuple[np.ndarray, np.ndarray]], str]:
     """Property-driven refinement: start from the whole box; repeatedly halve the leaf whose
     boxes are farthest from the (undecided) properties, or the widest leaf without
@@ -282,6 +318,7 @@ def refine(
             max_cells=per_leaf,
             split_depth=cfg.split_depth,
             envelope=parent,
+            guide=guide,
             deadline=deadline,
             show=False,
         )

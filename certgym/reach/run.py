@@ -152,8 +152,6 @@ def reach(
     # SET-UP
     stepper = Stepper(pol, scene, system, env, cfg)
     wrapped = system.wrapped_index
-    t_start = time.perf_counter()
-    deadline = None if cfg.budget_s is None else t_start + cfg.budget_s
     lo0 = torch.as_tensor(ib[:, 0], dtype=DTYPE)
     hi0 = torch.as_tensor(ib[:, 1], dtype=DTYPE)
     W_lo, W_hi = stepper.w_lo[None], stepper.w_hi[None]
@@ -176,6 +174,14 @@ def reach(
     )
     rng = np.random.default_rng(cfg.seed)
     x0 = check.initial_samples(ib[:, 0], ib[:, 1], cfg.n_samples, rng)
+    # the real closed loop's trajectories: the soundness check's, and (cut_order="samples")
+    # the guide to which undecided cells are cut first; not part of the verification's time
+    t_s = time.perf_counter()
+    samples = check.simulate(pol, system, env, x0, horizon, rng, show=cfg.progress)
+    t_samples = time.perf_counter() - t_s
+    guide = np.stack([samples.min(1), samples.max(1)], -1) if cfg.cut_order == "samples" else None
+    t_start = time.perf_counter()
+    deadline = None if cfg.budget_s is None else t_start + cfg.budget_s
 
     # RUN (the workers, if any, are closed whatever happens)
     try:
@@ -196,7 +202,9 @@ def _loop_and_check(
     ib,
     props,
     x0,
-    rng,
+    samples,
+    t_samples,
+    guide,
     initial,
     single,
     deadline,
@@ -208,7 +216,8 @@ def _loop_and_check(
     wrapped,
     **_,
 ):
-    """The reach loop from `reach`'s checked inputs, then the sampled check; the result."""
+    """The reach loop from `reach`'s checked inputs, then the check of its cells on the sampled
+    trajectories; the result."""
     env_boxes = None
     if not single:
         env_boxes = envelope(stepper, initial(ib[None, :, 0], ib[None, :, 1]), horizon, deadline)
@@ -216,7 +225,7 @@ def _loop_and_check(
     stopped = ""
     if cfg.partition == "refine" and cfg.partitions > 1:
         traces, leaves, stopped = refine(
-            stepper, lo0, hi0, horizon, cfg.partitions, props, names, env_boxes, deadline
+            stepper, lo0, hi0, horizon, cfg.partitions, props, names, env_boxes, deadline, guide
         )
         steps = min(tr.steps for tr in traces)
         cell_list = [
@@ -247,6 +256,7 @@ def _loop_and_check(
             max_cells=cfg.max_cells,
             split_depth=cfg.split_depth,
             envelope=env_boxes,
+            guide=guide,
             deadline=deadline,
         )
         steps, cell_list = tr.steps, tr.cells
@@ -272,10 +282,10 @@ def _loop_and_check(
         "steps": step_s,
     }
 
-    # CHECK on the real closed loop
-    t_s = time.perf_counter()
-    samples = check.simulate(pol, system, env, x0, steps, rng, show=cfg.progress)
-    timings["sampling"] = time.perf_counter() - t_s
+    # CHECK on the real closed loop (simulated before the loop; the first steps of the
+    # nuisance draws are the same for any horizon)
+    samples = samples[: steps + 1]
+    timings["sampling"] = t_samples
     esc = int(check.escapes(cell_boxes, samples, wrapped).sum())
     slack_u, slack_l, ratio = check.slackness(boxes, samples, wrapped)
     return ReachResult(

@@ -3,6 +3,7 @@ mode: symbolic           # symbolic (cells linear in their initial states) | tig
 max_cells: 256           # the cell budget K per step; above it the cells whose hull grows least merge
 split_depth: 12          # cuts of a cell whose action is undecided, per step (0: no splitting)
 split_evals: 3           # the splitting's budget per step: at most split_evals * max_cells cell bounds
+cut_order: samples       # within that budget, cut first: samples (cells whose successors leave the sampled trajectories' hull) | score
 fine_cells: 128          # a finer pixel grid for one more try on near-decided cells the splitting leaves undecided (0: off)
 action_tol: 1.0e-3       # continuous actions: split cells whose action bound is wider than this
 partitions: 1            # cells the initial box is cut into (exactly this many)

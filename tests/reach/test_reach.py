@@ -316,6 +316,8 @@ def test_bad_input_is_named_before_any_bound():
         reach(model, scene, 1, BOXES["pendulum"], properties={"theta": (1.0, 0.0)})
     with pytest.raises(ValueError, match="partitions=9 exceeds the cell budget max_cells=8"):
         ReachConfig(partitions=9, max_cells=8)
+    with pytest.raises(ValueError, match="cut_order must be one of .*, got 'random'"):
+        ReachConfig(cut_order="random")
 
 
 @pytest.mark.parametrize(
@@ -451,3 +453,44 @@ def test_cut_variable_shares_the_unexplained_slack_by_relative_width():
     assert dec.undecided.all()
     assert dec.dim.tolist() == [2, 0]
     assert (dec.score > 0).all()  # so the budget cuts them too
+
+
+def test_cuts_go_first_to_cells_whose_successors_leave_the_sampled_hull():
+    """cut_order="samples": a cell whose successors (one per possible action) stay inside the
+    sampled states' hull scores 0; one whose successors reach out of it scores how far, in
+    units of the hull's widths (here x, 0.49 beyond a hull 0.0x wide); and the default run,
+    which orders its cuts so, stays sound and never looser than one box, as with "score"."""
+    from certgym.bounds import DTYPE
+    from certgym.dynamics import get_system
+    from certgym.reach.cells import Cells
+    from certgym.reach.loop import _outside
+    from certgym.reach.step import Deployed, Stepper
+
+    env = make_env("cartpole", image_size=SIZE)
+    stepper = Stepper(
+        Deployed(tiny_policy("cartpole"), None), env.scene, get_system("cartpole"), env, _cfg()
+    )
+    lo = torch.tensor([[0.0, 0.0, 0.0, 0.0], [0.5, 0.0, 0.0, 0.0]], dtype=DTYPE)
+    hi = torch.tensor([[0.01, 0.0, 0.01, 0.0], [0.51, 0.0, 0.01, 0.0]], dtype=DTYPE)
+    cells = Cells.boxes(
+        lo,
+        hi,
+        stepper.w_lo[None].expand(2, -1),
+        stepper.w_hi[None].expand(2, -1),
+        torch.zeros(2, dtype=torch.long),
+    )
+    dec = stepper.decide(cells)
+    dec.possible[:] = True  # both actions, as on an undecided cell
+    first = stepper.successors(cells[:1], dec[:1])
+    hull = np.stack([first.lo.amin(0).numpy(), first.hi.amax(0).numpy()], -1)
+    out = _outside(stepper, cells, dec, torch.arange(2), hull)
+    assert out[0] == 0.0
+    width_x = hull[0, 1] - hull[0, 0]
+    assert width_x < 0.02 and out[1] >= (0.5 - 0.02) / width_x
+    name, model, scene = "cartpole", tiny_policy("cartpole", seed=1), make_scene("cartpole", SIZE)
+    single = reach(model, scene, 3, BOXES[name], config=_cfg(n_samples=300, **SINGLE))
+    for order in ("samples", "score"):
+        r = reach(
+            model, scene, 3, BOXES[name], config=_cfg(max_cells=4, split_depth=6, cut_order=order)
+        )
+        assert r.escapes == 0 and _inside(r.boxes, single.boxes)
