@@ -86,7 +86,9 @@ def run(
     desc: str = "reach",
     show: bool = True,
 ) -> Trace:
-    """T steps from `cells0`; stops early at a step boundary past `deadline` (perf_counter)."""
+    """T steps from `cells0`; stops early at a step boundary past `deadline` (perf_counter).
+    `guide` (T + 1, n_x, 2), the sampled states' hull per step, orders the cuts within the
+    splitting's budget (`ReachConfig.cut_order="samples"`; None: by score)."""
     system, cfg = stepper.system, stepper.cfg
     wrapped = system.wrapped_index
     lim_lo, lim_hi = _limits(system)
@@ -99,8 +101,8 @@ def run(
         t_step = time.perf_counter()
         # DECIDE, splitting undecided cells (within the depth and the evaluation cap)
         cap = cfg.split_evals * max_cells
-        near = None if guide is None or t >= len(guide) else guide[t]
-        parts, dec, splits, evals = _decide(stepper, cells, split_depth, cap, near)
+        hull_next = None if guide is None else guide[t]  # the sampled states' at step t
+        parts, dec, splits, evals = _decide(stepper, cells, split_depth, cap, hull_next)
         if dec.possible is not None:
             trace.possible.append(float(dec.possible.sum(1).double().mean()))
         # SUCCESSORS, wrapped, clipped, re-rooted, merged

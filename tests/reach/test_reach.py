@@ -458,8 +458,8 @@ def test_cut_variable_shares_the_unexplained_slack_by_relative_width():
 def test_cuts_go_first_to_cells_whose_successors_leave_the_sampled_hull():
     """cut_order="samples": a cell whose successors (one per possible action) stay inside the
     sampled states' hull scores 0; one whose successors reach out of it scores how far, in
-    units of the hull's widths (here x, 0.49 beyond a hull 0.0x wide); and the default run,
-    which orders its cuts so, stays sound and never looser than one box, as with "score"."""
+    units of the hull's widths (here about 0.49 along x beyond a hull under 0.02 wide in x);
+    and runs with either cut order stay sound and never looser than one box."""
     from certgym.bounds import DTYPE
     from certgym.dynamics import get_system
     from certgym.reach.cells import Cells
