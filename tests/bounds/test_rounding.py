@@ -6,7 +6,7 @@ from __future__ import annotations
 from fractions import Fraction
 
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from certgym.bounds import DTYPE, split_edges
@@ -21,6 +21,7 @@ finite = st.floats(-1e300, 1e300, allow_nan=False, allow_infinity=False)
     w=st.one_of(st.just(0.0), st.floats(0.0, 1e-12), st.floats(0.0, 1e4), finite.map(abs)),
     n=st.integers(1, 64),
 )
+@example(a=0.0, w=2.2250738585e-313, n=12)  # a subnormal width (CI drew it once)
 def test_split_edges_is_exact_at_the_ends_and_monotone(a, w, n):
     lo = torch.tensor([a, -a, a * 1e-300], dtype=DTYPE)
     hi = torch.minimum(lo + w, torch.tensor(1.7e308, dtype=DTYPE))
@@ -31,9 +32,12 @@ def test_split_edges_is_exact_at_the_ends_and_monotone(a, w, n):
     assert bool((e >= lo[:, None]).all()) and bool((e <= hi[:, None]).all())
     # cells [e_k, e_k+1] share end points by construction: every real of [lo, hi] is in one
     if n > 1 and w > 0 and abs(a) < 1e6:
-        # and they are close to the uniform cut
+        # and they are close to the uniform cut (to a relative 1e-12, and a few of the
+        # smallest subnormals' spacing, 2^-1074, which is what relative closeness comes to
+        # for subnormal widths: there both cuts are multiples of it)
         ref = lo[:, None] + (hi - lo)[:, None] * torch.linspace(0, 1, n + 1, dtype=DTYPE)
-        assert torch.allclose(e, ref, rtol=1e-12, atol=1e-12 * (abs(a) + w))
+        tiny = 64 * 2.0**-1074
+        assert torch.allclose(e, ref, rtol=1e-12, atol=1e-12 * (abs(a) + w) + tiny)
 
 
 @settings(max_examples=200, deadline=None)
