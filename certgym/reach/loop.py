@@ -129,11 +129,8 @@ def _outside(stepper: Stepper, cells: Cells, dec, idx: torch.Tensor, hull: np.nd
     `hull` (n_x, 2), the sampled states' hull at the next step: per successor, the distances
     out of it summed over the unwrapped variables in units of the hull's widths (of the
     successors' spread where the hull is flat); per cell, the most over its successors."""
-    nxt = stepper.successors(cells[idx], dec[idx])
-    if stepper.pol.kind == "discrete" and stepper.cfg.mode != "paper":
-        owner = dec.possible[idx].nonzero(as_tuple=True)[0]
-    else:
-        owner = torch.arange(len(idx))
+    sub = dec[idx]
+    nxt, owner = stepper.successors(cells[idx], sub), stepper.owners(sub)
     h = torch.as_tensor(hull, dtype=DTYPE)
     spread = nxt.hi.amax(0) - nxt.lo.amin(0)
     scale = torch.where(h[:, 1] > h[:, 0], h[:, 1] - h[:, 0], spread).clamp(min=1e-300)

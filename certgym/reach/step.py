@@ -407,10 +407,19 @@ class Stepper:
         return Decision.cat([p[0] for p in parts])
 
     # ------------------------------------------------------------------ the dynamics
+    def _per_action(self) -> bool:
+        return self.pol.kind == "discrete" and self.cfg.mode != "paper"
+
+    def owners(self, dec: Decision) -> Tensor:
+        """Which cell each of `successors(cells, dec)`'s cells comes from, in its order."""
+        if self._per_action():
+            return dec.possible.nonzero(as_tuple=True)[0]
+        return torch.arange(dec.undecided.shape[0])
+
     def successors(self, cells: Cells, dec: Decision) -> Cells:
         """The next step's cells: one per (cell, possible action) for discrete actions (one per
         cell in `paper` mode), one per cell for continuous ones; in batches."""
-        if self.pol.kind == "discrete" and self.cfg.mode != "paper":
+        if self._per_action():
             cell, action = dec.possible.nonzero(as_tuple=True)
             inputs = torch.tensor(self.system.inputs, dtype=DTYPE)[action]
             jobs = [(cells[cell[s]], ("const", inputs[s])) for s in self._chunks(len(cell))]
