@@ -8,7 +8,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from helpers import TOL
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -123,10 +122,8 @@ def test_step_bounds_sound(c):
         bounds = system.step(x, u)
         value = system.step(z[0], torch.full((z.shape[1],), u, dtype=DTYPE))
     L, U = bounds.evaluate(z)
-    assert (L[0] - TOL - value).max() <= 0 and (value - U[0] - TOL).max() <= 0
-    assert (bounds.lower() - TOL <= value.amin(0)).all() and (
-        value.amax(0) <= bounds.upper() + TOL
-    ).all()
+    assert (L[0] - value).max() <= 0 and (value - U[0]).max() <= 0
+    assert (bounds.lower() <= value.amin(0)).all() and (value.amax(0) <= bounds.upper()).all()
 
 
 @pytest.mark.parametrize("name", sorted(SYSTEMS))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers import TOL, random_affine, random_box, sample_box, sample_inside
+from helpers import assert_network_sound, random_affine, random_box, sample_box, sample_inside
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch import nn
@@ -53,11 +53,7 @@ def _check_sound(module, x: LinearBounds, box: Box, g, C=None, config=None, n=10
     y = net(v.reshape((B * v.shape[1],) + tuple(x.shape[1:]))).reshape(B, v.shape[1], -1)
     if C is not None:
         y = y @ torch.as_tensor(C, dtype=DTYPE).T
-    lo, hi = out.evaluate(z)
-    assert (lo - TOL - y).max() <= 0 and (y - hi - TOL).max() <= 0, "CROWN bound violated"
-    assert (out.lower()[:, None] - TOL - y).max() <= 0 and (
-        y - out.upper()[:, None] - TOL
-    ).max() <= 0
+    assert_network_sound(module, v, y, out, z, C, "CROWN bound")
     return net, out
 
 
@@ -152,9 +148,9 @@ def test_sparse_observation_input_matches_dense():
     assert torch.allclose(a.uA, b.uA, atol=1e-12) and torch.allclose(a.ub, b.ub, atol=1e-12)
     z = sample_box(box, 500, g)
     dense = sparse.dense()
-    y = net(sample_inside(dense, z, g).reshape(-1, F)).reshape(B, z.shape[1], -1)
-    lo, hi = a.evaluate(z)
-    assert (lo - TOL - y).max() <= 0 and (y - hi - TOL).max() <= 0
+    v = sample_inside(dense, z, g)
+    y = net(v.reshape(-1, F)).reshape(B, z.shape[1], -1)
+    assert_network_sound(module, v, y, a, z, what="CROWN bound (sparse input)")
 
 
 def test_clamp_affine_identity_layers_sound():

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 from gymnasium import spaces
-from helpers import TOL, assert_within, random_affine, random_box, sample_box, sample_inside
+from helpers import assert_network_sound, random_affine, random_box, sample_box, sample_inside
 from stable_baselines3 import PPO
 from torch import nn
 
@@ -153,8 +153,9 @@ def test_crown_on_sb3_policy_with_observation_bounds_is_sound(name):
     L, U = out.evaluate(z)
     # the float32 actor differs from the real-valued one by float32 rounding (~1e-6)
     assert (L[0] - 1e-5 - y).max() <= 0 and (y - U[0] - 1e-5).max() <= 0
-    yd = net(torch.as_tensor(obs, dtype=DTYPE))  # the real-valued (float64) network: tol 1e-9
-    assert (L[0] - 1e-9 - yd).max() <= 0 and (yd - U[0] - 1e-9).max() <= 0
+    # the real-valued network (float64, decided exactly where float64 says out): tolerance 0
+    obs64 = torch.as_tensor(obs, dtype=DTYPE)
+    assert_network_sound(actor, obs64[None], net(obs64)[None], out, z, what="actor output")
 
 
 def test_unsupported_models_are_named():
@@ -197,9 +198,7 @@ def test_crown_on_cnn_policy_actor_is_sound(name):
     y = actor64(v.reshape((B * m,) + shape)).reshape(B, m, -1)
     # the float64 actor is the function CROWN bounds
     assert torch.allclose(y, net(v.reshape((B * m,) + shape)).reshape(B, m, -1), rtol=0, atol=1e-12)
-    lo, hi = out.evaluate(z)
-    assert_within(y, lo, hi, TOL, "actor output")
-    assert_within(y, out.lower()[:, None], out.upper()[:, None], TOL, "actor output")
+    assert_network_sound(actor, v, y, out, z, what="actor output")
     assert (out.upper() > out.lower()).all()  # the inputs really vary
 
 

@@ -11,6 +11,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from helpers import assert_sound, exact_forward
 from stable_baselines3 import PPO
 
 from certgym.envs import make_env
@@ -413,7 +414,14 @@ def test_finer_grid_try_is_sound_and_never_looser(name, seed):
         # the real-valued network on the same observations, within the logit bounds
         y = stepper.bounder.net(torch.as_tensor(obs, dtype=DTYPE))
         n = y.shape[1]
-        assert (fine.out[4][c, :n] - 1e-9 <= y).all() and (y <= fine.out[5][c, :n] + 1e-9).all()
+        lo, hi = fine.out[4][c, :n], fine.out[5][c, :n]
+        x = torch.as_tensor(obs, dtype=DTYPE)
+
+        def exact(idx, x=x, lo=lo, hi=hi):  # the real network where float64 says out
+            i, k = idx
+            return exact_forward(pol.module, x[i])[k], float(lo[k]), float(hi[k])
+
+        assert_sound(y, lo[None], hi[None], exact, f"cell {c}: logits")
 
 
 def test_cut_variable_shares_the_unexplained_slack_by_relative_width():

@@ -140,10 +140,8 @@ def test_pose_maps_run_on_tensors_intervals_and_linear_bounds():
                 assert isinstance(getattr(pi, f), float) and v == getattr(pl, f)
                 continue
             lo, hi = getattr(pl, f).evaluate(samples[None])
-            assert bool((lo[0] - 1e-9 <= v).all() and (v <= hi[0] + 1e-9).all())
-            assert bool(
-                (getattr(pi, f).lo - 1e-9 <= v).all() and (v <= getattr(pi, f).hi + 1e-9).all()
-            )
+            assert bool((lo[0] <= v).all() and (v <= hi[0]).all())
+            assert bool((getattr(pi, f).lo <= v).all() and (v <= getattr(pi, f).hi).all())
 
 
 def test_premultiplied_compositing_is_the_papers_blend():
