@@ -48,10 +48,12 @@ def assert_sound(value, lower, upper, exact, what="value", most=64):
     assert len(out) <= most, f"{what}: {len(out)} entries escape their bounds in float64"
     for idx in out:
         v, lo, hi = exact(tuple(idx))
-        assert _q(lo) <= _q(v) <= _q(hi), f"{what} at {idx}: {float(v)!r} not in [{lo}, {hi}]"
+        assert as_fraction(lo) <= as_fraction(v) <= as_fraction(hi), (
+            f"{what} at {idx}: {float(v)!r} not in [{lo}, {hi}]"
+        )
 
 
-def _q(x) -> Fraction:
+def as_fraction(x) -> Fraction:
     """An mpmath number, a Fraction or a float as an exact rational."""
     if isinstance(x, Fraction):
         return x
@@ -64,7 +66,10 @@ def _q(x) -> Fraction:
 
 def exact_affine(A, b, z) -> Fraction:
     """A . z + b in exact rationals (1-d A and z, scalar b)."""
-    return sum((_q(float(a)) * _q(float(v)) for a, v in zip(A, z, strict=True)), _q(float(b)))
+    return sum(
+        (as_fraction(float(a)) * as_fraction(float(v)) for a, v in zip(A, z, strict=True)),
+        as_fraction(float(b)),
+    )
 
 
 _ACTS = {
@@ -139,13 +144,21 @@ def assert_network_sound(module, inputs, y, out: LinearBounds, z, C=None, what="
 
     def at_point(idx):
         b, i, k = idx
-        lo = max(exact_affine(out.lA[b, k], out.lb[b, k], z[b, i]), _q(float(out.lo[b, k])))
-        hi = min(exact_affine(out.uA[b, k], out.ub[b, k], z[b, i]), _q(float(out.hi[b, k])))
+        lo = max(
+            exact_affine(out.lA[b, k], out.lb[b, k], z[b, i]), as_fraction(float(out.lo[b, k]))
+        )
+        hi = min(
+            exact_affine(out.uA[b, k], out.ub[b, k], z[b, i]), as_fraction(float(out.hi[b, k]))
+        )
         return value(b, i, k), lo, hi
 
     def concrete(idx):
         b, i, k = idx
-        return value(b, i, k), _q(float(out.lower()[b, k])), _q(float(out.upper()[b, k]))
+        return (
+            value(b, i, k),
+            as_fraction(float(out.lower()[b, k])),
+            as_fraction(float(out.upper()[b, k])),
+        )
 
     lo, hi = out.evaluate(z)
     assert_sound(y, lo.reshape(y.shape), hi.reshape(y.shape), at_point, f"{what} (functions)")

@@ -15,6 +15,7 @@ from fractions import Fraction
 import mpmath
 import pytest
 import torch
+from helpers import as_fraction, exact_affine
 
 from certgym.bounds import (
     DTYPE,
@@ -36,13 +37,6 @@ from certgym.scene import make_scene, render
 mpmath.mp.prec = 200
 
 
-def _exact_affine(A, b, z) -> Fraction:
-    """A . z + b in exact rationals (1-d A and z, scalar b)."""
-    return sum(Fraction(float(a)) * Fraction(float(v)) for a, v in zip(A, z, strict=True)) + (
-        Fraction(float(b))
-    )
-
-
 def _check_lines_exact(y: LinearBounds, z: torch.Tensor, exact) -> None:
     """At every point z (B, n, d) the exact value (a function of one point, in Fractions or
     mpf) lies between y's bound functions evaluated exactly, and inside y's interval."""
@@ -52,16 +46,10 @@ def _check_lines_exact(y: LinearBounds, z: torch.Tensor, exact) -> None:
             pt = z[b, i].tolist()
             v = exact(pt)
             for k in range(y.lb.shape[1]):
-                lo = _exact_affine(y.lA[b, k], y.lb[b, k], pt)
-                hi = _exact_affine(y.uA[b, k], y.ub[b, k], pt)
+                lo = exact_affine(y.lA[b, k], y.lb[b, k], pt)
+                hi = exact_affine(y.uA[b, k], y.ub[b, k], pt)
                 assert lo <= v[k] <= hi, (b, i, k, float(lo - v[k]), float(v[k] - hi))
                 assert Fraction(float(y.lo[b, k])) <= v[k] <= Fraction(float(y.hi[b, k]))
-
-
-def _mpf_to_fraction(x) -> Fraction:
-    sign, man, exp, _ = mpmath.mpf(x)._mpf_
-    v = Fraction(int(man)) * Fraction(2) ** int(exp)
-    return -v if sign else v
 
 
 # ------------------------------------------------------------------------------ finding 1
@@ -135,7 +123,7 @@ def test_finding2_sin_of_a_sum_near_1e6():
 
     def exact_sin(p):
         v = mpmath.fsum([mpmath.mpf(x) for x in p])
-        return [_mpf_to_fraction(mpmath.sin(v))]
+        return [as_fraction(mpmath.sin(v))]
 
     _check_lines_exact(ops.sin(s).unsqueeze(1), box.corners(), exact_sin)
 

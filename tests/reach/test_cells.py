@@ -8,6 +8,7 @@ from fractions import Fraction
 import numpy as np
 import pytest
 import torch
+from helpers import exact_affine
 
 from certgym.bounds import DTYPE, Box
 from certgym.reach.cells import (
@@ -127,14 +128,6 @@ def test_merge_reaches_the_budget_with_hulls_within_leaves():
     assert out.batch == 2 and n == 0
 
 
-def _exact(A, b, z) -> Fraction:
-    """A z + b in exact rationals (A, z: sequences of floats, b a float)."""
-    return sum(
-        (Fraction(float(a)) * Fraction(float(v)) for a, v in zip(A, z, strict=True)),
-        Fraction(float(b)),
-    )
-
-
 def _box_points(lo, hi, rng, n):
     """Every corner of the box [lo, hi], then n uniform points inside it."""
     d = len(lo)
@@ -169,8 +162,8 @@ def test_lin_join_lies_beyond_both_functions_on_their_own_boxes(scale, lower):
     for p in range(P):
         for Ax, bx, lo, hi in ((A1, b1, lo1, hi1), (A2, b2, lo2, hi2)):
             for z in _box_points(lo[p], hi[p], rng, 20):
-                joined = _exact(A[p, 0].tolist(), b[p, 0], z)
-                own = _exact(Ax[p, 0].tolist(), bx[p, 0], z)
+                joined = exact_affine(A[p, 0].tolist(), b[p, 0], z)
+                own = exact_affine(Ax[p, 0].tolist(), bx[p, 0], z)
                 assert (joined <= own) if lower else (joined >= own)
 
 
@@ -213,11 +206,11 @@ def test_join_of_symbolic_cells_over_different_roots_holds_both():
     for c in (a, b):
         for z in _box_points(c.root_lo[0].numpy(), c.root_hi[0].numpy(), rng, 50):
             for i in range(n_x):
-                lo_f = _exact(c.lA[0, i].tolist(), c.lb[0, i], z)
-                hi_f = _exact(c.uA[0, i].tolist(), c.ub[0, i], z)
+                lo_f = exact_affine(c.lA[0, i].tolist(), c.lb[0, i], z)
+                hi_f = exact_affine(c.uA[0, i].tolist(), c.ub[0, i], z)
                 for x in (lo_f, hi_f, (lo_f + hi_f) / 2):
-                    assert _exact(j.lA[0, i].tolist(), j.lb[0, i], z) <= x
-                    assert x <= _exact(j.uA[0, i].tolist(), j.ub[0, i], z)
+                    assert exact_affine(j.lA[0, i].tolist(), j.lb[0, i], z) <= x
+                    assert x <= exact_affine(j.uA[0, i].tolist(), j.ub[0, i], z)
                     if Fraction(float(c.lo[0, i])) <= x <= Fraction(float(c.hi[0, i])):
                         assert Fraction(float(j.lo[0, i])) <= x <= Fraction(float(j.hi[0, i]))
 
