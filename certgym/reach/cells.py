@@ -2,6 +2,7 @@
 
 Holds `Cells` (a batch of cells of one step), `partition_box` (an exact number of equal cells
 of a box, cut by `certgym.bounds.split_edges`: exact, shared end points), `bisect`,
+`halfspace_box` and `with_root` (a cell cut down to where a linear condition holds),
 `wrap_angles` (periodic angles as arcs), `clip` (intersection with limits or an enveloping
 box), `merge` (down to a cell budget), and the arc helpers `arc_hull` and `arc_frame` that
 reports and checks use.
@@ -198,6 +199,46 @@ def bisect(cells: Cells, dim: Tensor) -> Cells:
     if bool(empty.any()):
         out.lA[empty], out.uA[empty] = 0.0, 0.0
         out.lb[empty], out.ub[empty] = out.lo[empty], out.hi[empty]
+    return out
+
+
+def halfspace_box(lo: Tensor, hi: Tensor, a: Tensor, c: Tensor, dims: int) -> tuple[Tensor, Tensor]:
+    """The box [lo, hi] (B, d) cut down, in its first `dims` variables, to a box holding every
+    point z of it with a . z <= c (a: (B, d), c: (B,)); the other variables stay free. Per
+    variable k in turn: a_k z_k <= c - min over the box of the other terms, so z_k is bounded
+    by that over a_k (rounded outward: the sum's rounding within 2 (d + 2) EPS of its
+    magnitude, the quotient's within 2 EPS). Where a variable's bound is not finite, or would
+    leave it empty, it is left as it was. Returns new (lo, hi) tensors."""
+    lo, hi = lo.clone(), hi.clone()
+    d = lo.shape[1]
+    mag = c.abs() + (a.abs() * torch.maximum(lo.abs(), hi.abs())).sum(1)
+    slack = 2.0 * (d + 2) * _EPS * mag + 1e-300
+    for k in range(dims):
+        least = torch.minimum(a * lo, a * hi)
+        room = c - (least.sum(1) - least[:, k]) + slack  # a_k z_k <= room
+        ak = a[:, k]
+        q = room / torch.where(ak != 0, ak, 1.0)
+        pad = 2.0 * _EPS * q.abs() + 1e-300
+        nh = torch.where(ak > 0, torch.minimum(hi[:, k], q + pad), hi[:, k])
+        nl = torch.where(ak < 0, torch.maximum(lo[:, k], q - pad), lo[:, k])
+        ok = (nl <= nh) & torch.isfinite(q) & torch.isfinite(room)
+        hi[:, k] = torch.where(ok, nh, hi[:, k])
+        lo[:, k] = torch.where(ok, nl, lo[:, k])
+    return lo, hi
+
+
+def with_root(cells: Cells, root_lo: Tensor, root_hi: Tensor) -> Cells:
+    """The cells over smaller roots (inside their own): the state box concretised over the new
+    root, inside the old box; a cell whose functions miss its old box over the new root in
+    some variable (its box was clipped, and none of its states lie there) keeps its old root."""
+    out = Cells(**{f.name: getattr(cells, f.name) for f in fields(cells)})
+    box = Box(root_lo, root_hi)
+    lo, hi = concrete(cells.lA, cells.lb, box)[0], concrete(cells.uA, cells.ub, box)[1]
+    nlo, nhi = torch.maximum(cells.lo, lo), torch.minimum(cells.hi, hi)
+    keep = (nlo > nhi).any(1)[:, None]
+    out.root_lo = torch.where(keep, cells.root_lo, root_lo)
+    out.root_hi = torch.where(keep, cells.root_hi, root_hi)
+    out.lo, out.hi = torch.where(keep, cells.lo, nlo), torch.where(keep, cells.hi, nhi)
     return out
 
 

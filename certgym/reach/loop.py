@@ -13,7 +13,8 @@ One step (DESIGN §3.6, "reach sets as unions of cells"):
    variable cells are cut first); a part left undecided but near deciding is bounded once
    more on a finer pixel grid (`ReachConfig.fine_cells`);
 2. every part goes through the dynamics with each of its possible actions, each pair a
-   successor cell (decided parts: one);
+   successor cell (decided parts: one), from the part's states where the policy bounds allow
+   that action (`Stepper.where_possible`);
 3. successors are wrapped (periodic angles as arcs), clipped to the state's limits and to the
    enveloping single-box run, and re-rooted to boxes except in the symbolic mode;
 4. above the budget K, the pairs whose hull grows least are merged.

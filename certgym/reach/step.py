@@ -17,7 +17,8 @@ nuisance):
    pixel by pixel);
 3. a discrete action is impossible on a cell when another logit is provably larger (logit
    differences are bounded directly); the dynamics then run once per (cell, possible action)
-   pair, all pairs in one batch, each pair a successor cell of its own (the `paper` mode joins
+   pair, all pairs in one batch, each pair a successor cell of its own, from the part of the
+   cell where the bounds' linear functions still allow that action (the `paper` mode joins
    the possible inputs into one interval instead). A continuous action stays linear in z
    (`paper`: concretised first);
 4. the nuisance variables of the step are eliminated from the next state's linear bounds (the
@@ -34,10 +35,10 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from certgym.bounds import DTYPE, Box, LinearBounds
+from certgym.bounds import DTYPE, Box, LinearBounds, rounding
 from certgym.perception import flat_observation, observation_bounds
 from certgym.policy import CrownConfig, Network, action_kind, crown, extract_actor
-from certgym.reach.cells import Cells
+from certgym.reach.cells import Cells, halfspace_box, with_root
 from certgym.reach.config import ReachConfig
 
 _EPS = 2.0**-52
@@ -422,7 +423,8 @@ class Stepper:
         if self._per_action():
             cell, action = dec.possible.nonzero(as_tuple=True)
             inputs = torch.tensor(self.system.inputs, dtype=DTYPE)[action]
-            jobs = [(cells[cell[s]], ("const", inputs[s])) for s in self._chunks(len(cell))]
+            pairs = self.where_possible(cells[cell], dec[cell], action)
+            jobs = [(pairs[s], ("const", inputs[s])) for s in self._chunks(len(cell))]
         else:
             jobs = [(cells[s], self._input_of(dec[s])) for s in self._chunks(cells.batch)]
         if not jobs:
@@ -430,6 +432,31 @@ class Stepper:
         parts = self._map(self.bounder.advance, jobs)
         self.t_dyn += sum(p[1] for p in parts)
         return Cells.cat([p[0] for p in parts])
+
+    def where_possible(self, cells: Cells, dec: Decision, action: Tensor) -> Cells:
+        """Each cell cut down to where its `action` (B,) may be taken by the policy bounds
+        `dec` (one row per cell). `judge` rules action j out on a whole cell when a row
+        e_i - e_j has its lower bound above the float32 margin; the same test holds point by
+        point, so j is taken only where every such row's lower function a . z + b is at most
+        the margin: the root is cut to the bounding box of that set (`halfspace_box`), and
+        the state box follows (`with_root`). No bound is computed; a successor only shrinks."""
+        lA, lb, _, _, low, high = dec.out
+        n_a = len(self.system.inputs)
+        scale = torch.maximum(low[:, :n_a].abs(), high[:, :n_a].abs()).amax(1)
+        c_all = self.cfg.float32_margin * (1.0 + scale)
+        Z = cells.variables_box()
+        lo, hi = Z.lo, Z.hi
+        for r, (_, j) in enumerate(self.bounder.pairs):
+            on = action == j
+            if not bool(on.any()):
+                continue
+            # margin - b, rounded up: the set only grows
+            c = rounding.up(c_all[on] - lb[on, n_a + r])
+            l2, h2 = halfspace_box(lo[on], hi[on], lA[on, n_a + r], c, cells.root_lo.shape[1])
+            lo, hi = lo.clone(), hi.clone()
+            lo[on], hi[on] = l2, h2
+        n = cells.root_lo.shape[1]
+        return with_root(cells, lo[:, :n], hi[:, :n])
 
     def _input_of(self, dec: Decision) -> tuple:
         """The dynamics input of each cell, as data for `Bounder.advance`."""

@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 import torch
 from helpers import exact_affine
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from certgym.bounds import DTYPE, Box
 from certgym.reach.cells import (
@@ -19,8 +21,10 @@ from certgym.reach.cells import (
     arc_hull,
     bisect,
     clip,
+    halfspace_box,
     merge,
     partition_box,
+    with_root,
     wrap_angles,
 )
 
@@ -249,3 +253,83 @@ def test_bisect_half_beyond_a_clipped_box_stays_a_valid_cell():
     assert (x.lower() <= x.upper()).all()
     nxt = get_system("cartpole").step(x, torch.tensor([10.0, 10.0], dtype=DTYPE))
     assert (nxt.lower() <= nxt.upper()).all()
+
+
+# ------------------------------------------------------------------------------ half-spaces
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    d=st.integers(1, 5),
+    free=st.integers(0, 2),
+    width=st.sampled_from([0.0, 1e-9, 0.3, 2.5, 40.0]),
+    centre=st.sampled_from([0.0, 3.0, 1e3, -1e5, 1e8]),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_halfspace_box_holds_every_point_of_the_half_space(d, free, width, centre, seed):
+    """Every point of the box with a . z <= c (decided in exact rationals) lies in the cut
+    box: the corners, uniform points and points on the plane itself (one coordinate solved
+    for, where rounding decides); the cut box lies inside the box, and the variables past
+    `dims` are left as they were."""
+    rng = np.random.default_rng(seed)
+    n = d + free
+    c0 = centre + rng.normal(size=(1, n))
+    w = width * rng.random((1, n)) * (rng.random((1, n)) < 0.8)
+    lo, hi = torch.tensor(c0 - w / 2, dtype=DTYPE), torch.tensor(c0 + w / 2, dtype=DTYPE)
+    hi = torch.maximum(lo, hi)
+    a = torch.tensor(rng.normal(size=(1, n)) * (rng.random((1, n)) < 0.8), dtype=DTYPE)
+    z0 = lo + torch.rand(1, n, dtype=DTYPE) * (hi - lo)
+    c = (a * z0).sum(1) + torch.tensor(rng.normal(size=1) * 1e-3 * (1 + width), dtype=DTYPE)
+    nlo, nhi = halfspace_box(lo, hi, a, c, d)
+    assert (nlo >= lo).all() and (nhi <= hi).all() and (nlo <= nhi).all()
+    assert torch.equal(nlo[:, d:], lo[:, d:]) and torch.equal(nhi[:, d:], hi[:, d:])
+    pts = _box_points(lo[0].numpy(), hi[0].numpy(), rng, 200)
+    # on the plane: coordinate k solved for (then a few ulps either side), the others random or
+    # at the corner that minimises their terms (where the cut box's bound is attained)
+    least = torch.where(a[0] > 0, lo[0], hi[0])
+    for k in range(n):
+        if float(a[0, k]) == 0.0:
+            continue
+        for trial in range(21):
+            p = least.clone() if trial == 0 else (lo + torch.rand(1, n, dtype=DTYPE) * (hi - lo))[0]
+            rest = float((a[0] * p).sum() - a[0, k] * p[k])
+            v = (float(c[0]) - rest) / float(a[0, k])
+            for _ in range(3):
+                for u in (v, math.nextafter(v, math.inf), math.nextafter(v, -math.inf)):
+                    if lo[0, k] <= u <= hi[0, k]:
+                        p[k] = u
+                        pts.append(p.tolist())
+                v = math.nextafter(v, math.inf if float(a[0, k]) < 0 else -math.inf)
+    pts.append(z0[0].tolist())
+    cq = Fraction(float(c[0]))
+    inside = 0
+    for p in pts:
+        if exact_affine(a[0].tolist(), 0.0, p) <= cq:
+            inside += 1
+            for k in range(n):
+                assert float(nlo[0, k]) <= p[k] <= float(nhi[0, k]), (k, p, nlo, nhi)
+    if exact_affine(a[0].tolist(), 0.0, z0[0].tolist()) <= cq:
+        assert inside
+
+
+def test_halfspace_box_cuts_and_with_root_follows():
+    """x + 0 y <= 0.5 on [0, 1]^2 cuts x to [0, 0.5] (to rounding); a box cell over that root
+    has that box; a cell whose functions would miss its box keeps its old root."""
+    lo, hi = torch.zeros(1, 2, dtype=DTYPE), torch.ones(1, 2, dtype=DTYPE)
+    a = torch.tensor([[1.0, 0.0]], dtype=DTYPE)
+    nlo, nhi = halfspace_box(lo, hi, a, torch.tensor([0.5], dtype=DTYPE), 2)
+    assert float(nhi[0, 0]) >= 0.5 and float(nhi[0, 0]) - 0.5 < 1e-12
+    assert float(nlo[0, 0]) == 0.0 and float(nhi[0, 1]) == 1.0
+    cell = Cells.boxes(
+        lo,
+        hi,
+        torch.zeros(1, 0, dtype=DTYPE),
+        torch.zeros(1, 0, dtype=DTYPE),
+        torch.zeros(1, dtype=torch.long),
+    )
+    cut = with_root(cell, nlo, nhi)
+    assert (cut.lo <= nlo).all() and (cut.hi >= nhi).all()  # concretised, rounded outward
+    assert float((cut.hi - nhi).abs().max()) < 1e-12 and float(cut.hi[0, 0]) < 0.6
+    clipped = cell.with_box(torch.tensor([[0.8, 0.0]], dtype=DTYPE), hi)  # states at x >= 0.8
+    same = with_root(clipped, nlo, nhi)
+    assert torch.equal(same.root_hi, clipped.root_hi) and torch.equal(same.lo, clipped.lo)

@@ -424,6 +424,36 @@ def test_finer_grid_try_is_sound_and_never_looser(name, seed):
         assert_sound(y, lo[None], hi[None], exact, f"cell {c}: logits")
 
 
+@pytest.mark.parametrize("name, seed", [("cartpole", 1), ("acrobot", 2)])
+def test_successors_start_where_their_action_is_possible(name, seed):
+    """`Stepper.where_possible`: every sampled state of a cell (the corners included) that the
+    deployed actor (`predict`) sends to action a lies in the cell cut down for a, which lies
+    in the cell; on some cells the cut removes something."""
+    from certgym.bounds import DTYPE, Box
+    from certgym.dynamics import get_system
+    from certgym.reach.cells import Cells, partition_box
+    from certgym.reach.step import Deployed, Stepper
+
+    model, env = tiny_policy(name, seed=seed), make_env(name, image_size=SIZE)
+    stepper = Stepper(Deployed(model, None), env.scene, get_system(name), env, _cfg())
+    box = np.array(BOXES[name])
+    clo, chi = partition_box(box[:, 0], box[:, 1], 12)
+    lo, hi = torch.as_tensor(clo, dtype=DTYPE), torch.as_tensor(chi, dtype=DTYPE)
+    none = torch.zeros(12, 0, dtype=DTYPE)
+    cells = Cells.boxes(lo, hi, none, none, torch.arange(12))
+    dec = stepper.decide(cells)
+    cell, action = dec.possible.nonzero(as_tuple=True)
+    cut = stepper.where_possible(cells[cell], dec[cell], action)
+    assert (cut.lo >= lo[cell]).all() and (cut.hi <= hi[cell]).all()
+    assert ((cut.hi - cut.lo) < (hi[cell] - lo[cell])).any()
+    z = Box(lo, hi).sample(300, generator=torch.Generator().manual_seed(0), corners=True)
+    for p in range(len(cell)):
+        c, a = int(cell[p]), int(action[p])
+        taken = model.predict(env.observe(z[c].numpy()), deterministic=True)[0]
+        pts = z[c][torch.as_tensor(taken == a)]
+        assert ((pts >= cut.lo[p]) & (pts <= cut.hi[p])).all(), f"cell {c}, action {a}"
+
+
 def test_cut_variable_shares_the_unexplained_slack_by_relative_width():
     """The variable a cell is cut along: its bound's coefficient times its width, plus a share
     of the width the coefficients leave unexplained, in proportion to each variable's width
