@@ -12,7 +12,9 @@ verifier settings run on the same policy:
 - `split K=64/256/1024`: boxes, with per-step splitting of undecided cells and a cell budget K;
 - `symbolic K=256`: splitting up to 12 cuts deep, cells linear in their initial states;
 - `symbolic K=256 fine`: the same, with a last try on a pixel grid of 128 cells for the cells
-  left undecided near deciding (the verifier's default, conf/verify/default.yaml);
+  left undecided near deciding (the verifier's default until 6859580);
+- `tight K=256 fine`: the same with box cells (the verifier's default,
+  conf/verify/default.yaml);
 - `split K=512 unbudgeted`: boxes with K = 512 (conf/verify/thorough.yaml), only for Acrobot
   at 25 px, whose goal sets no time limit, and without the budget.
 
@@ -59,8 +61,11 @@ SETTINGS = {
     "split K=256": dict(mode="tight", max_cells=256, split_depth=8, **_COARSE),
     "split K=1024": dict(mode="tight", max_cells=1024, split_depth=8, **_COARSE),
     "symbolic K=256": dict(mode="symbolic", max_cells=256, split_depth=12, **_COARSE),
-    "symbolic K=256 fine": dict(  # the default
+    "symbolic K=256 fine": dict(  # the default until 6859580
         mode="symbolic", max_cells=256, split_depth=12, cells=32, fine_cells=128
+    ),
+    "tight K=256 fine": dict(  # the default (conf/verify/default.yaml)
+        mode="tight", max_cells=256, split_depth=12, cells=32, fine_cells=128
     ),
     # conf/verify/thorough.yaml, for the one goal that sets no time limit: run only there,
     # without the budget

@@ -32,11 +32,12 @@ class ReachConfig:
     """Options of `certgym.reach.reach`.
 
     How a step's reachable set is represented and propagated:
-        mode: "symbolic" (each cell's state stays linear in that cell's initial variables across
-            steps, and is concretised to a box only for the pixel-bound grid and for reports),
-            "tight" (each cell is a box at every step; actions stay linear in the state through
-            the dynamics) or "paper" (a box per cell, actions concretised to an interval first,
-            as in the paper).
+        mode: "tight" (each cell is a box at every step; actions stay linear in the state
+            through the dynamics), "symbolic" (each cell's state stays linear in that cell's
+            initial variables across steps, and is concretised to a box only for the pixel-bound
+            grid and for reports) or "paper" (a box per cell, actions concretised to an interval
+            first, as in the paper). With splitting, "tight" proves more on the shipped
+            CartPole and Acrobot policies (README, "What to expect").
         max_cells: the cell budget K: at most this many cells per step. Above it, the pairs of
             cells whose hull grows least are merged (`certgym.reach.cells.merge`; in the
             symbolic mode a merged cell stays linear in its initial states).
@@ -95,7 +96,7 @@ class ReachConfig:
         progress: progress bars on stderr.
     """
 
-    mode: str = "symbolic"
+    mode: str = "tight"
     max_cells: int = 256
     split_depth: int = 12
     split_evals: int = 3

@@ -1,5 +1,5 @@
 # How the verifier works (see certgym.reach.ReachConfig).
-mode: symbolic           # symbolic (cells linear in their initial states) | tight (boxes, actions linear in the state) | paper (boxes, actions as intervals)
+mode: tight              # tight (box cells, actions linear in the state) | symbolic (cells linear in their initial states) | paper (boxes, actions as intervals)
 max_cells: 256           # the cell budget K per step; above it the cells whose hull grows least merge
 split_depth: 12          # cuts of a cell whose action is undecided, per step (0: no splitting)
 split_evals: 3           # the splitting's budget per step: at most split_evals * max_cells cell bounds
