@@ -184,22 +184,7 @@ def bisect(cells: Cells, dim: Tensor) -> Cells:
                 c.w_lo[r, j] = mid
         halves.append(c)
     out = Cells.cat(halves)
-    # each half's state box: the linear functions concretised over the half's root, inside the
-    # parent's box. Where they miss it in some variable (the parent's box was clipped to limits
-    # or to the envelope, and this half's states all lie beyond), the half holds no reachable
-    # state: it keeps the parent's box, with constant functions spanning it (conservative, and
-    # a valid cell whose functions and box agree, as the steps after need).
-    box = Box(out.root_lo, out.root_hi)
-    lo, _ = concrete(out.lA, out.lb, box)
-    _, hi = concrete(out.uA, out.ub, box)
-    nlo, nhi = torch.maximum(out.lo, lo), torch.minimum(out.hi, hi)
-    empty = (nlo > nhi).any(1)
-    out.lo = torch.where(empty[:, None], out.lo, nlo)
-    out.hi = torch.where(empty[:, None], out.hi, nhi)
-    if bool(empty.any()):
-        out.lA[empty], out.uA[empty] = 0.0, 0.0
-        out.lb[empty], out.ub[empty] = out.lo[empty], out.hi[empty]
-    return out
+    return with_root(out, out.root_lo, out.root_hi)
 
 
 def halfspace_box(lo: Tensor, hi: Tensor, a: Tensor, c: Tensor, dims: int) -> tuple[Tensor, Tensor]:
@@ -228,17 +213,24 @@ def halfspace_box(lo: Tensor, hi: Tensor, a: Tensor, c: Tensor, dims: int) -> tu
 
 
 def with_root(cells: Cells, root_lo: Tensor, root_hi: Tensor) -> Cells:
-    """The cells over smaller roots (inside their own): the state box concretised over the new
-    root, inside the old box; a cell whose functions miss its old box over the new root in
-    some variable (its box was clipped, and none of its states lie there) keeps its old root."""
-    out = Cells(**{f.name: getattr(cells, f.name) for f in fields(cells)})
+    """The cells over new roots inside their own (a half of a cut, or the part where an action
+    is possible): the state box is the linear functions concretised over the new root, inside
+    the old box. Where they miss it in some variable (the old box was clipped to limits or to
+    the envelope, and the new root's states all lie beyond), the cell holds no reachable state:
+    it keeps the old box, with constant functions spanning it (conservative, and a valid cell
+    whose functions and box agree, as the steps after need)."""
+    out = Cells(**{f.name: getattr(cells, f.name).clone() for f in fields(cells)})
+    out.root_lo, out.root_hi = root_lo, root_hi
     box = Box(root_lo, root_hi)
-    lo, hi = concrete(cells.lA, cells.lb, box)[0], concrete(cells.uA, cells.ub, box)[1]
-    nlo, nhi = torch.maximum(cells.lo, lo), torch.minimum(cells.hi, hi)
-    keep = (nlo > nhi).any(1)[:, None]
-    out.root_lo = torch.where(keep, cells.root_lo, root_lo)
-    out.root_hi = torch.where(keep, cells.root_hi, root_hi)
-    out.lo, out.hi = torch.where(keep, cells.lo, nlo), torch.where(keep, cells.hi, nhi)
+    lo, _ = concrete(out.lA, out.lb, box)
+    _, hi = concrete(out.uA, out.ub, box)
+    nlo, nhi = torch.maximum(out.lo, lo), torch.minimum(out.hi, hi)
+    empty = (nlo > nhi).any(1)
+    out.lo = torch.where(empty[:, None], out.lo, nlo)
+    out.hi = torch.where(empty[:, None], out.hi, nhi)
+    if bool(empty.any()):
+        out.lA[empty], out.uA[empty] = 0.0, 0.0
+        out.lb[empty], out.ub[empty] = out.lo[empty], out.hi[empty]
     return out
 
 

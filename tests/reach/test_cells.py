@@ -314,7 +314,8 @@ def test_halfspace_box_holds_every_point_of_the_half_space(d, free, width, centr
 
 def test_halfspace_box_cuts_and_with_root_follows():
     """x + 0 y <= 0.5 on [0, 1]^2 cuts x to [0, 0.5] (to rounding); a box cell over that root
-    has that box; a cell whose functions would miss its box keeps its old root."""
+    has that box; a cell whose functions would miss its box there keeps its box, with constant
+    functions."""
     lo, hi = torch.zeros(1, 2, dtype=DTYPE), torch.ones(1, 2, dtype=DTYPE)
     a = torch.tensor([[1.0, 0.0]], dtype=DTYPE)
     nlo, nhi = halfspace_box(lo, hi, a, torch.tensor([0.5], dtype=DTYPE), 2)
@@ -331,5 +332,6 @@ def test_halfspace_box_cuts_and_with_root_follows():
     assert (cut.lo <= nlo).all() and (cut.hi >= nhi).all()  # concretised, rounded outward
     assert float((cut.hi - nhi).abs().max()) < 1e-12 and float(cut.hi[0, 0]) < 0.6
     clipped = cell.with_box(torch.tensor([[0.8, 0.0]], dtype=DTYPE), hi)  # states at x >= 0.8
-    same = with_root(clipped, nlo, nhi)
-    assert torch.equal(same.root_hi, clipped.root_hi) and torch.equal(same.lo, clipped.lo)
+    empty = with_root(clipped, nlo, nhi)  # none over x <= 0.5: the old box, constant functions
+    assert torch.equal(empty.lo, clipped.lo) and torch.equal(empty.hi, clipped.hi)
+    assert (empty.lA == 0).all() and torch.equal(empty.lb, clipped.lo)
