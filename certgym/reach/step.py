@@ -439,7 +439,8 @@ class Stepper:
         e_i - e_j has its lower bound above the float32 margin; the same test holds point by
         point, so j is taken only where every such row's lower function a . z + b is at most
         the margin: the root is cut to the bounding box of that set (`halfspace_box`), and
-        the state box follows (`with_root`). No bound is computed; a successor only shrinks."""
+        the state box follows (`with_root`). No bound is computed; each pair's cell lies inside
+        its cell's box (where the cut leaves no state, it is that whole box: `with_root`)."""
         lA, lb, _, _, low, high = dec.out
         n_a = len(self.system.inputs)
         scale = torch.maximum(low[:, :n_a].abs(), high[:, :n_a].abs()).amax(1)
