@@ -454,6 +454,66 @@ def test_successors_start_where_their_action_is_possible(name, seed):
         assert ((pts >= cut.lo[p]) & (pts <= cut.hi[p])).all(), f"cell {c}, action {a}"
 
 
+def test_successors_of_symbolic_cells_start_where_their_action_is_possible():
+    """The same one step later, on symbolic cells (linear in their initial states) with a
+    nuisance box: every sampled trajectory inside a cell at step 1 (its initial state in the
+    root, its state between the functions and in the box, its nuisance draw in the box) that
+    the deployed actor sends to action a has its initial state in the cut root (tolerance 0)
+    and its state in the cut box (Gymnasium's float64 state: within `CHECK_TOL`)."""
+    from certgym.bounds import DTYPE
+    from certgym.dynamics import get_system
+    from certgym.reach import check
+    from certgym.reach.cells import Cells, partition_box
+    from certgym.reach.loop import _decide
+    from certgym.reach.step import Deployed, Stepper
+
+    name = "cartpole"
+    model = tiny_policy(name, seed=2)  # (a seed on which some symbolic cells are cut)
+    env = make_env(name, image_size=SIZE, nuisance={"camera_dx": (-0.5, 0.5)})
+    system, pol = get_system(name), Deployed(model, None)
+    stepper = Stepper(pol, env.scene, system, env, _cfg(mode="symbolic", split_depth=3))
+    box = np.array(BOXES[name])
+    clo, chi = partition_box(box[:, 0], box[:, 1], 6)
+    W = stepper.w_lo.shape[0]
+    cells = Cells.boxes(
+        torch.as_tensor(clo, dtype=DTYPE),
+        torch.as_tensor(chi, dtype=DTYPE),
+        stepper.w_lo.expand(6, W),
+        stepper.w_hi.expand(6, W),
+        torch.arange(6),
+    )
+    parts, dec, _, _ = _decide(stepper, cells, 3, 10**6)
+    cells = stepper.successors(parts, dec)  # step 1: linear in the initial states
+    rng = np.random.default_rng(0)
+    z0 = check.initial_samples(box[:, 0], box[:, 1], 1500, rng)
+    xs = check.simulate(pol, system, env, z0, 1, np.random.default_rng(1))
+    w = np.random.default_rng(2).uniform(-0.5, 0.5, (len(z0), 1))
+    taken = model.predict(env.observe(xs[1], w), deterministic=True)[0]
+    parts, dec, _, _ = _decide(stepper, cells, 3, 10**6)
+    cell, action = dec.possible.nonzero(as_tuple=True)
+    cut = stepper.where_possible(parts[cell], dec[cell], action)
+    assert ((cut.root_hi - cut.root_lo) < (parts.root_hi[cell] - parts.root_lo[cell])).any()
+    z, x, wt = (torch.as_tensor(v, dtype=DTYPE) for v in (z0, xs[1], w))
+    tol = check.CHECK_TOL
+    in_root = ((z[:, None] >= parts.root_lo) & (z[:, None] <= parts.root_hi)).all(2)
+    fl = torch.einsum("pij,nj->npi", parts.lA, z) + parts.lb
+    fu = torch.einsum("pij,nj->npi", parts.uA, z) + parts.ub
+    in_x = (
+        (x[:, None] >= torch.maximum(fl, parts.lo) - tol)
+        & (x[:, None] <= torch.minimum(fu, parts.hi) + tol)
+    ).all(2)
+    in_w = ((wt[:, None] >= parts.w_lo) & (wt[:, None] <= parts.w_hi)).all(2)
+    member = in_root & in_x & in_w
+    checked = 0
+    for q in range(len(cell)):
+        p, a = int(cell[q]), int(action[q])
+        sel = member[:, p] & torch.as_tensor(taken == a)
+        assert ((z[sel] >= cut.root_lo[q]) & (z[sel] <= cut.root_hi[q])).all(), (p, a)
+        assert ((x[sel] >= cut.lo[q] - tol) & (x[sel] <= cut.hi[q] + tol)).all(), (p, a)
+        checked += int(sel.sum())
+    assert checked > 0
+
+
 def test_cut_variable_shares_the_unexplained_slack_by_relative_width():
     """The variable a cell is cut along: its bound's coefficient times its width, plus a share
     of the width the coefficients leave unexplained, in proportion to each variable's width
