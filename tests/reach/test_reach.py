@@ -378,6 +378,23 @@ def test_sampled_check_is_the_real_closed_loop_state_by_state(name, nuisance, th
         assert np.abs(got - want).max() <= 1e-6 and not np.array_equal(got[0], got[-1])
 
 
+def _twelve_cells(name, seed):
+    """A tiny sharpened policy at SIZE px, its `Stepper`, and 12 box cells over BOXES[name]
+    (no nuisance)."""
+    from certgym.bounds import DTYPE
+    from certgym.dynamics import get_system
+    from certgym.reach.cells import Cells, partition_box
+    from certgym.reach.step import Deployed, Stepper
+
+    model, env = tiny_policy(name, seed=seed), make_env(name, image_size=SIZE)
+    stepper = Stepper(Deployed(model, None), env.scene, get_system(name), env, _cfg())
+    box = np.array(BOXES[name])
+    clo, chi = partition_box(box[:, 0], box[:, 1], 12)
+    lo, hi = torch.as_tensor(clo, dtype=DTYPE), torch.as_tensor(chi, dtype=DTYPE)
+    none = torch.zeros(12, 0, dtype=DTYPE)
+    return model, env, stepper, Cells.boxes(lo, hi, none, none, torch.arange(12))
+
+
 @pytest.mark.parametrize("name, seed", [("cartpole", 1), ("acrobot", 2)])
 def test_finer_grid_try_is_sound_and_never_looser(name, seed):
     """`fine_cells`: a cell's decision on a finer pixel grid, inheriting its coarse one, keeps
@@ -386,18 +403,9 @@ def test_finer_grid_try_is_sound_and_never_looser(name, seed):
     bounds inside the coarse ones, and decides more cells. `near` is 0 exactly on the decided
     cells."""
     from certgym.bounds import DTYPE, Box
-    from certgym.dynamics import get_system
-    from certgym.reach.cells import Cells, partition_box
-    from certgym.reach.step import Deployed, Stepper
 
-    model, env = tiny_policy(name, seed=seed), make_env(name, image_size=SIZE)
-    pol = Deployed(model, None)
-    stepper = Stepper(pol, env.scene, get_system(name), env, _cfg())
-    box = np.array(BOXES[name])
-    clo, chi = partition_box(box[:, 0], box[:, 1], 12)
-    lo, hi = torch.as_tensor(clo, dtype=DTYPE), torch.as_tensor(chi, dtype=DTYPE)
-    none = torch.zeros(12, 0, dtype=DTYPE)
-    cells = Cells.boxes(lo, hi, none, none, torch.arange(12))
+    model, env, stepper, cells = _twelve_cells(name, seed)
+    pol, lo, hi = stepper.pol, cells.lo, cells.hi
     coarse = stepper.decide(cells)
     fine = stepper.decide(cells, coarse, grid=4 * stepper.cfg.cells)
     assert not (fine.possible & ~coarse.possible).any()
@@ -429,18 +437,10 @@ def test_successors_start_where_their_action_is_possible(name, seed):
     """`Stepper.where_possible`: every sampled state of a cell (the corners included) that the
     deployed actor (`predict`) sends to action a lies in the cell cut down for a, which lies
     in the cell; on some cells the cut removes something."""
-    from certgym.bounds import DTYPE, Box
-    from certgym.dynamics import get_system
-    from certgym.reach.cells import Cells, partition_box
-    from certgym.reach.step import Deployed, Stepper
+    from certgym.bounds import Box
 
-    model, env = tiny_policy(name, seed=seed), make_env(name, image_size=SIZE)
-    stepper = Stepper(Deployed(model, None), env.scene, get_system(name), env, _cfg())
-    box = np.array(BOXES[name])
-    clo, chi = partition_box(box[:, 0], box[:, 1], 12)
-    lo, hi = torch.as_tensor(clo, dtype=DTYPE), torch.as_tensor(chi, dtype=DTYPE)
-    none = torch.zeros(12, 0, dtype=DTYPE)
-    cells = Cells.boxes(lo, hi, none, none, torch.arange(12))
+    model, env, stepper, cells = _twelve_cells(name, seed)
+    lo, hi = cells.lo, cells.hi
     dec = stepper.decide(cells)
     cell, action = dec.possible.nonzero(as_tuple=True)
     cut = stepper.where_possible(cells[cell], dec[cell], action)
