@@ -227,15 +227,8 @@ def test_the_readme_verify_command(policy, tmp_path):
     assert last.startswith("wrote ")
     for f in ("reach.json", "reach.png", "samples.npz", "verify.log"):
         assert str(run / f) in last
-    bad = subprocess.run(
-        cmd[:5] + ["policy.path=/missing.zip", f"hydra.run.dir={tmp_path / 'bad'}"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert bad.returncode == 2 and "error: policy file not found: /missing.zip" in bad.stderr
-    assert not (tmp_path / "bad" / "reach.json").exists()
+    # (a missing policy file: exit 2 with one error line, in
+    # test_configuration_errors_are_reported_before_torch_is_imported)
 
 
 def test_a_real_multirun(tmp_path):

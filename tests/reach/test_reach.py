@@ -160,7 +160,10 @@ def test_partitions_exact_count_and_refine_by_properties(case):
             scene,
             2,
             BOXES[name],
-            config=_cfg(partitions=k, partition=partition, max_cells=8, split_depth=2),
+            # (the 2000-sample soundness runs are test_every_mode_sound...'s)
+            config=_cfg(
+                partitions=k, partition=partition, max_cells=8, split_depth=2, n_samples=300
+            ),
         )
         assert r.escapes == 0
         assert r.partitions == k == r.cells_initial.shape[0]
