@@ -1,12 +1,13 @@
 """Step functions of CartPole-v1, Pendulum-v1 and Acrobot-v1, written once (DESIGN §3.5).
 
-Holds `cartpole_step`, `pendulum_step`, `acrobot_step`, the `System` of each environment
-(`SYSTEMS`: state names, action kind, how a discrete action maps to the dynamics' input, which
-angles Gymnasium wraps, the velocity limits) and `get_system`. Every step function uses only
-`certgym.bounds.ops` and arithmetic, so the same code steps tensors (simulation, the tests
-against Gymnasium) and LinearBounds (verification). States are (B, n_x) and inputs (B,);
-angles are not wrapped (images and dynamics are 2 pi periodic in them), so compare with
-Gymnasium after unwrapping.
+Holds `cartpole_step`, `pendulum_step`, `acrobot_step`, the first two's `*_step_batch`
+(Gymnasium's own step code on many states at once, for the sampled check), the `System` of
+each environment (`SYSTEMS`: state names, action kind, how a discrete action maps to the
+dynamics' input, which angles Gymnasium wraps, the velocity limits) and `get_system`. Every
+step function uses only `certgym.bounds.ops` and arithmetic, so the same code steps tensors
+(simulation, the tests against Gymnasium) and LinearBounds (verification). States are
+(B, n_x) and inputs (B,); angles are not wrapped (images and dynamics are 2 pi periodic in
+them), so compare with Gymnasium after unwrapping.
 
 Each function mirrors Gymnasium 1.x's `step` (constants, integrator, clips). Two places are
 rearranged algebraically, exactly, for tighter bounds; the tests check the match to 1e-9:
@@ -98,6 +99,30 @@ def pendulum_step(x, u):
     return ops.stack([newth, newthdot], -1)
 
 
+def pendulum_step_batch(states, actions):
+    """Gymnasium's own `PendulumEnv.step` for N states at once: (N, 2) states, (N, 1) or (N,)
+    actions -> (N, 2). Its code is elementwise NumPy (unpack the state, clip, `np.sin`, clip),
+    so it runs unchanged on a (2, N) state and a (1, N) action, and gives every state what one
+    call per state gives, bit for bit (tests/dynamics)."""
+    import numpy as np
+    from gymnasium.envs.classic_control.pendulum import PendulumEnv
+
+    states = np.asarray(states, dtype=np.float64)
+    n = states.shape[0]
+    env = _PENDULUM.get("env")
+    if env is None:
+        env = _PENDULUM["env"] = PendulumEnv()
+        env.reset(seed=0)
+    env.state = states.T.copy()
+    # one row of N actions, in the policy's dtype (float32): `np.clip(u, ...)[0]` is then
+    # the N torques, as it is the one torque of a (1,) action
+    env.step(np.asarray(actions).reshape(n, -1).T)
+    return np.asarray(env.state, dtype=np.float64).T.copy()
+
+
+_PENDULUM: dict = {}
+
+
 # ---------------------------------------------------------------------------- Acrobot-v1
 AC_DT = 0.2
 AC_L1 = 1.0
@@ -175,6 +200,7 @@ SYSTEMS = {
         step=pendulum_step,
         action="box",
         limits={"theta_dot": (-PD_MAX_SPEED, PD_MAX_SPEED)},
+        step_batch=pendulum_step_batch,
     ),
     "acrobot": System(
         name="acrobot",

@@ -159,3 +159,24 @@ def test_cartpole_batch_step_is_gymnasiums_step():
         system.set_state(env, x[i])
         env.step(int(a[i]))
         assert np.abs(np.asarray(env.state) - batch[i]).max() <= 1e-12
+
+
+def test_pendulum_batch_step_is_gymnasiums_step():
+    """The sampled check steps Pendulum through Gymnasium's own `PendulumEnv.step` on all
+    states at once: bit for bit what one call per state gives, on random states (past the
+    velocity clip and beyond one turn) and float32 actions (past the torque clip)."""
+    from certgym.dynamics.classic import pendulum_step_batch
+
+    system = SYSTEMS["pendulum"]
+    assert system.step_batch is pendulum_step_batch
+    env = gym.make("Pendulum-v1").unwrapped
+    env.reset(seed=0)
+    rng = np.random.default_rng(4)
+    x = np.column_stack([rng.uniform(-12.0, 12.0, 2000), rng.uniform(-9.0, 9.0, 2000)])
+    u = rng.uniform(-3.0, 3.0, (2000, 1)).astype(np.float32)
+    batch = pendulum_step_batch(x, u)
+    for i in range(2000):
+        system.set_state(env, x[i])
+        env.step(u[i])
+        assert (np.asarray(env.state) == batch[i]).all(), i
+    assert (pendulum_step_batch(x, u[:, 0]) == batch).all()  # (N,) actions too
