@@ -311,17 +311,19 @@ class Renderer:
         entity's footprint, where the samples are exactly 0 and compositing changes
         nothing."""
         samples = self._sample_together(i, coefs[live], top, H, W)
-        flat, steps = _flat(out)
-        at = (
-            (live * steps[0])[:, None, None, None]
-            + (np.arange(3) * steps[1])[None, :, None, None]
-            + ((top[:, 0, None] + np.arange(H)) * steps[2])[:, None, :, None]
-            + ((top[:, 1, None] + np.arange(W)) * steps[3])[:, None, None, :]
+        # every H x W window of every image as a (strided, writable) view, so that the V
+        # windows are one advanced index (image, top row, left column) with the channels and
+        # the window's rows and columns copied as blocks; windows of different images never
+        # share memory, so writing through the view is writing each window once
+        n, st = self.size, out.strides
+        windows = np.lib.stride_tricks.as_strided(
+            out, (out.shape[0], 3, n - H + 1, n - W + 1, H, W), st + st[2:]
         )
-        new = flat[at].astype(np.float64)
+        at = (live, slice(None), top[:, 0], top[:, 1])
+        new = windows[at].astype(np.float64)  # (V, 3, H, W)
         new *= 1.0 - samples[:, 3:4]
         new += samples[:, :3]
-        flat[at] = new
+        windows[at] = new
 
     # ------------------------------------------------------------------ images
     def render(self, states, nuisance=None, out: np.ndarray | None = None) -> np.ndarray:
@@ -370,16 +372,6 @@ class Renderer:
             np.clip(tonal, 0.0, 1.0, out=tonal)
             out[:] = tonal
         return out
-
-
-def _flat(out: np.ndarray):
-    """A 1-D view of the memory `out` spans, and out's strides in elements, so that
-    out[b, c, y, x] is flat[b * s0 + c * s1 + y * s2 + x * s3]: one-dimensional indexing is
-    numpy's fast path. `out` may be a strided view (the image part of the wrapper's
-    observation rows); its strides are positive."""
-    steps = tuple(st // out.itemsize for st in out.strides)
-    span = 1 + sum((d - 1) * st for d, st in zip(out.shape, steps, strict=True))
-    return np.lib.stride_tricks.as_strided(out, (span,), (out.itemsize,)), steps
 
 
 def _composite(img: np.ndarray, rect, samples: np.ndarray) -> None:
