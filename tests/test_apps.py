@@ -242,6 +242,7 @@ def test_a_real_multirun(tmp_path):
         "train=quick",
         "policy=tiny",
         "train.eval_episodes=0",
+        "env.ppo.n_steps=32",  # (Pendulum's own 1024 x 4 envs would be one 9 s rollout)
         f"hydra.sweep.dir={sweep}",
         "hydra/launcher=serial",
     ]
