@@ -90,7 +90,9 @@ class ReachConfig:
             CROWN's bounds do not depend on how the cells are batched, up to float64
             rounding (alpha-CROWN's stopping rule does: it looks at the batch's summed bound);
             the reach loop's discrete choices (cuts, merges) can turn such a rounding
-            difference into slightly different boxes.
+            difference into other boxes, not always slightly: on the main command,
+            batch_cells=128 gave a step-10 theta box 10.7 degrees wide, against 9.7 at 64
+            (both verified, 0 escapes). Compare settings at the same batch_cells.
         workers, n_workers: "none" (this process), "joblib" (local processes) or "ray" (Ray
             tasks) for the cells of a step, in batches of `batch_cells`.
         progress: progress bars on stderr.

@@ -15,7 +15,7 @@ alpha_steps: 30          # iterations of alpha-CROWN
 n_samples: 2000          # sampled closed-loop trajectories (corners first) for the soundness check
 float32_margin: 1.0e-4   # widening of the policy outputs for its float32 evaluation
 budget_s: null           # stop at the first step boundary after this many seconds
-batch_cells: 64          # at most this many cells per batched bound computation (fewer at large images and grids: memory)
+batch_cells: 64          # at most this many cells per batched bound computation (fewer at large images and grids: memory); it can change the boxes too (ReachConfig)
 seed: 0
 workers: none            # none | joblib | ray: where the batches of a step's cells are bounded
 n_workers: 2             # worker processes (joblib) or CPUs of a local Ray cluster
