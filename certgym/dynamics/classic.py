@@ -56,23 +56,36 @@ def cartpole_step(x, force):
     )
 
 
-def cartpole_step_batch(states, actions):
-    """Gymnasium's own vectorised CartPole-v1 step (`CartPoleVectorEnv`, the same formulas as
-    `CartPoleEnv.step`) for N states at once: (N, 4) states, (N,) actions -> (N, 4)."""
-    import numpy as np
-    from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
+# CartPoleEnv's physical constants, which CartPoleVectorEnv's step reads under the same names
+_CARTPOLE_CONSTANTS = (
+    "gravity", "masscart", "masspole", "total_mass", "length", "polemass_length",
+    "force_mag", "tau", "kinematics_integrator", "theta_threshold_radians", "x_threshold",
+)  # fmt: skip
 
+
+def cartpole_step_batch(env, states, actions):
+    """Gymnasium's own vectorised CartPole-v1 step (`CartPoleVectorEnv`, the same formulas as
+    `CartPoleEnv.step`) for N states at once: (N, 4) states, (N,) actions -> (N, 4), with the
+    physical constants of `env` (the sampled check's copy of the wrapper's inner env). None
+    when `env` is not a `CartPoleEnv` itself (a subclass may step otherwise)."""
+    import numpy as np
+    from gymnasium.envs.classic_control.cartpole import CartPoleEnv, CartPoleVectorEnv
+
+    if type(env) is not CartPoleEnv:
+        return None
     states = np.asarray(states, dtype=np.float64)
     n = states.shape[0]
-    env = _CARTPOLE_VEC.get(n)
-    if env is None:
-        env = _CARTPOLE_VEC[n] = CartPoleVectorEnv(num_envs=n)
-        env.reset(seed=0)
-    env.state = states.T.copy()
-    env.steps[:] = 0
-    env.prev_done[:] = False  # no autoreset: every state is stepped
-    env.step(np.asarray(actions, dtype=np.int64).reshape(n))
-    return np.asarray(env.state, dtype=np.float64).T.copy()
+    vec = _CARTPOLE_VEC.get(n)
+    if vec is None:
+        vec = _CARTPOLE_VEC[n] = CartPoleVectorEnv(num_envs=n)
+        vec.reset(seed=0)
+    for name in _CARTPOLE_CONSTANTS:
+        setattr(vec, name, getattr(env, name))
+    vec.state = states.T.copy()
+    vec.steps[:] = 0
+    vec.prev_done[:] = False  # no autoreset: every state is stepped
+    vec.step(np.asarray(actions, dtype=np.int64).reshape(n))
+    return np.asarray(vec.state, dtype=np.float64).T.copy()
 
 
 _CARTPOLE_VEC: dict = {}
@@ -99,28 +112,25 @@ def pendulum_step(x, u):
     return ops.stack([newth, newthdot], -1)
 
 
-def pendulum_step_batch(states, actions):
-    """Gymnasium's own `PendulumEnv.step` for N states at once: (N, 2) states, (N, 1) or (N,)
-    actions -> (N, 2). Its code is elementwise NumPy (unpack the state, clip, `np.sin`, clip),
-    so it runs unchanged on a (2, N) state and a (1, N) action, and gives every state what one
-    call per state gives, bit for bit (tests/dynamics)."""
+def pendulum_step_batch(env, states, actions):
+    """Gymnasium's own `PendulumEnv.step`, of `env` (the sampled check's copy of the wrapper's
+    inner env, with its own constants), for N states at once: (N, 2) states, (N, 1) actions
+    -> (N, 2). Its code is elementwise NumPy (unpack the state, clip, `np.sin`, clip), so it
+    runs unchanged on a (2, N) state and a (1, N) action, and gives every state what one call
+    per state gives, bit for bit (tests/dynamics). None when `env` is not a `PendulumEnv`
+    itself (a subclass may step otherwise)."""
     import numpy as np
     from gymnasium.envs.classic_control.pendulum import PendulumEnv
 
+    if type(env) is not PendulumEnv:
+        return None
     states = np.asarray(states, dtype=np.float64)
     n = states.shape[0]
-    env = _PENDULUM.get("env")
-    if env is None:
-        env = _PENDULUM["env"] = PendulumEnv()
-        env.reset(seed=0)
     env.state = states.T.copy()
     # one row of N actions, in the policy's dtype (float32): `np.clip(u, ...)[0]` is then
     # the N torques, as it is the one torque of a (1,) action
     env.step(np.asarray(actions).reshape(n, -1).T)
     return np.asarray(env.state, dtype=np.float64).T.copy()
-
-
-_PENDULUM: dict = {}
 
 
 # ---------------------------------------------------------------------------- Acrobot-v1

@@ -56,10 +56,11 @@ class System:
             clips, for example); reach boxes are intersected with them.
         get_state: `get_state(env) -> vector`; default `env.unwrapped.state`.
         set_state: `set_state(env, vector)`; default sets `env.unwrapped.state`.
-        step_batch: optional `step_batch(states (N, n_x), actions (N,)) -> states (N, n_x)`:
-            the environment's own step code for many states at once (Gymnasium's vectorised
-            CartPole, for instance); the sampled check uses it instead of stepping one state
-            at a time.
+        step_batch: optional `step_batch(env, states (N, n_x), actions (N, ...)) -> states
+            (N, n_x)`: `env`'s own step code for many states at once (Gymnasium's vectorised
+            CartPole, for instance), or None where it cannot reproduce `env`. `env` is the
+            sampled check's copy of the wrapper's inner env; without a batch step the check
+            steps it one state at a time.
         gym_id: the Gymnasium id, when there is one (reports only; nothing is looked up).
 
     Example:

@@ -66,7 +66,7 @@ def simulate(
     nuisance draws at every step), the policy (`Deployed.act`, SB3's predict), and the
     environment's own `step`, set to each state with `system.set_state` and read with
     `system.get_state` (or all states at once with `system.step_batch` where the system has
-    one). Returns the states (T + 1, N, n_x) in the environment's coordinates.
+    one and it takes this env). Returns the states (T + 1, N, n_x) in the environment's coordinates.
 
     A step's images and actions go in chunks of at most `SIM_CHUNK` states, whose arrays stay
     in the caches. Every state's image, action and next state are what one call on the whole
@@ -93,8 +93,9 @@ def simulate(
         for s in chunks:
             wrapper.observe(x[s], None if nuis is None else nuis[t, s], out=obs[s])
         actions = np.concatenate([pol.act(obs[s]) for s in chunks])
-        if system.step_batch is not None:
-            xs.append(np.asarray(system.step_batch(x, actions), dtype=np.float64))
+        nxt = None if system.step_batch is None else system.step_batch(env, x, actions)
+        if nxt is not None:
+            xs.append(np.asarray(nxt, dtype=np.float64))
             continue
         nxt = np.empty_like(x)
         for i in range(N):

@@ -144,39 +144,63 @@ def test_step_bounds_tight_on_small_boxes(name):
 
 def test_cartpole_batch_step_is_gymnasiums_step():
     """The sampled check steps CartPole through Gymnasium's vectorised env: the same states as
-    CartPoleEnv.step, one by one, on random states and actions (terminal ones included)."""
+    CartPoleEnv.step, one by one, on random states and actions (terminal ones included), also
+    with constants of the user's env (here a heavier pole and stronger gravity)."""
     from certgym.dynamics.classic import cartpole_step_batch
 
     system = SYSTEMS["cartpole"]
-    env = gym.make("CartPole-v1").unwrapped
-    env.reset(seed=0)
+    assert system.step_batch is cartpole_step_batch
     rng = np.random.default_rng(3)
     lo, hi = RANGES["cartpole"]
     x = rng.uniform(np.array(lo) * 1.5, np.array(hi) * 1.5, (2000, 4))
     a = rng.integers(0, 2, 2000)
-    batch = cartpole_step_batch(x, a)
-    for i in range(2000):
-        system.set_state(env, x[i])
-        env.step(int(a[i]))
-        assert np.abs(np.asarray(env.state) - batch[i]).max() <= 1e-12
+    for changed in ({}, {"gravity": 11.0, "masspole": 0.3}):
+        env = gym.make("CartPole-v1").unwrapped
+        env.reset(seed=0)
+        for k, v in changed.items():
+            setattr(env, k, v)
+        env.total_mass = env.masspole + env.masscart
+        env.polemass_length = env.masspole * env.length
+        batch = cartpole_step_batch(env, x, a)
+        for i in range(2000):
+            system.set_state(env, x[i])
+            env.step(int(a[i]))
+            assert np.abs(np.asarray(env.state) - batch[i]).max() <= 1e-12, (changed, i)
 
 
 def test_pendulum_batch_step_is_gymnasiums_step():
     """The sampled check steps Pendulum through Gymnasium's own `PendulumEnv.step` on all
     states at once: bit for bit what one call per state gives, on random states (past the
-    velocity clip and beyond one turn) and float32 actions (past the torque clip)."""
+    velocity clip and beyond one turn) and float32 actions (past the torque clip), also for
+    an env made with another gravity."""
     from certgym.dynamics.classic import pendulum_step_batch
 
     system = SYSTEMS["pendulum"]
     assert system.step_batch is pendulum_step_batch
-    env = gym.make("Pendulum-v1").unwrapped
-    env.reset(seed=0)
     rng = np.random.default_rng(4)
     x = np.column_stack([rng.uniform(-12.0, 12.0, 2000), rng.uniform(-9.0, 9.0, 2000)])
     u = rng.uniform(-3.0, 3.0, (2000, 1)).astype(np.float32)
-    batch = pendulum_step_batch(x, u)
-    for i in range(2000):
-        system.set_state(env, x[i])
-        env.step(u[i])
-        assert (np.asarray(env.state) == batch[i]).all(), i
-    assert (pendulum_step_batch(x, u[:, 0]) == batch).all()  # (N,) actions too
+    for kwargs in ({}, {"g": 9.81}):
+        batch = pendulum_step_batch(gym.make("Pendulum-v1", **kwargs).unwrapped, x, u)
+        env = gym.make("Pendulum-v1", **kwargs).unwrapped
+        env.reset(seed=0)
+        for i in range(2000):
+            system.set_state(env, x[i])
+            env.step(u[i])
+            assert (np.asarray(env.state) == batch[i]).all(), (kwargs, i)
+
+
+def test_batch_steps_decline_envs_they_do_not_reproduce():
+    """A subclass may step otherwise: the batch steps return None for it, and the sampled
+    check then steps it one state at a time."""
+    from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+    from gymnasium.envs.classic_control.pendulum import PendulumEnv
+
+    class Cart(CartPoleEnv):
+        pass
+
+    class Pend(PendulumEnv):
+        pass
+
+    assert SYSTEMS["cartpole"].step_batch(Cart(), np.zeros((3, 4)), np.zeros(3, int)) is None
+    assert SYSTEMS["pendulum"].step_batch(Pend(), np.zeros((3, 2)), np.zeros((3, 1))) is None

@@ -381,6 +381,38 @@ def test_sampled_check_is_the_real_closed_loop_state_by_state(name, nuisance, th
         assert np.abs(got - want).max() <= 1e-6 and not np.array_equal(got[0], got[-1])
 
 
+@pytest.mark.parametrize("name, kwargs", [("pendulum", {"g": 9.81}), ("cartpole", {})])
+def test_sampled_check_steps_the_users_env(name, kwargs):
+    """The sampled check's batch step runs the wrapper's own inner env (here one made with
+    another gravity, or given a heavier pole): the same states as stepping that env one state
+    at a time, which is what the check does for an env the batch step declines."""
+    import dataclasses
+
+    import gymnasium as gym
+
+    from certgym.dynamics import get_system
+    from certgym.reach import check
+    from certgym.reach.step import Deployed
+    from certgym.wrappers import EntityLayerObservation
+
+    system = get_system(name)
+    inner = gym.make(system.gym_id, **kwargs)
+    if name == "cartpole":
+        u = inner.unwrapped
+        u.masspole = 0.3
+        u.total_mass, u.polemass_length = u.masspole + u.masscart, u.masspole * u.length
+    velocities = ("theta_dot",) if name == "pendulum" else ("x_dot", "theta_dot")
+    env = EntityLayerObservation(inner, make_scene(name, SIZE), velocities=velocities)
+    pol = Deployed(tiny_policy(name), None)
+    box = np.array(BOXES[name])
+    x0 = box[:, 0] + np.random.default_rng(0).random((40, box.shape[0])) * (box[:, 1] - box[:, 0])
+    got = check.simulate(pol, system, env, x0, 4, np.random.default_rng(1))
+    one = dataclasses.replace(system, step_batch=None)
+    want = check.simulate(pol, one, env, x0, 4, np.random.default_rng(1))
+    tol = 0.0 if name == "pendulum" else 1e-12  # (CartPole: Gymnasium's vectorised env)
+    assert np.abs(got - want).max() <= tol
+
+
 def _twelve_cells(name, seed):
     """A tiny sharpened policy at SIZE px, its `Stepper`, and 12 box cells over BOXES[name]
     (no nuisance)."""
