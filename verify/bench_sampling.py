@@ -1,9 +1,11 @@
 """The sampled soundness check's speed: this checkout against a base commit, in one run.
 
     python verify/bench_sampling.py [--base 55cca63]      # writes results/sampling_speed.md
+    python verify/bench_sampling.py --env pendulum        # results/sampling_speed_pendulum.md
 
 The main command's sampled check (`python verify/verify.py env=cartpole`: the shipped CartPole
-25 px policy, 2000 trajectories, T = 10, from the paper's box) rolls the real closed loop: the
+25 px policy, 2000 trajectories, T = 10, from the paper's box; `--env` takes another built-in
+env's shipped 25 px policy and paper's box, from conf/env) rolls the real closed loop: the
 wrapper's renderer, the SB3 policy and Gymnasium's step. This script times exactly that stage
 (`simulate`) with this checkout's code and with the base commit's (its tree extracted with `git
 archive` into a temporary folder), each in its own subprocess, alternating, best of `--repeat`.
@@ -37,11 +39,12 @@ except ImportError:  # the base commit: certgym/reach.py
     from certgym.reach import simulate, _Policy as Pol
     from certgym.dynamics import get_system
 model = PPO.load(sys.argv[1], device="cpu")
-env = make_env("cartpole", image_size=25)
-system = get_system("cartpole")
+name, lo, hi = json.loads(sys.argv[3])
+env = make_env(name, image_size=25)
+system = get_system(name)
 rng = np.random.default_rng(0)
-lo = np.array([-0.1, 0.0, -0.05235987755982988, 0.0]); hi = -lo
-x0 = np.concatenate([lo + rng.random((2000, 4)) * (hi - lo)])
+lo, hi = np.array(lo), np.array(hi)
+x0 = lo + rng.random((2000, lo.size)) * (hi - lo)
 pol = Pol(model, None)
 simulate(pol, system, env, x0[:50], 2, np.random.default_rng(1))  # warm-up
 t = time.perf_counter()
@@ -51,10 +54,10 @@ print(json.dumps({"seconds": dt, "final": out[-1].tolist()}))
 """
 
 
-def run(tree: Path, policy: str, threads: int) -> dict:
+def run(tree: Path, policy: str, threads: int, case: str) -> dict:
     env = {"PYTHONPATH": str(tree), "PATH": "/usr/bin:/bin", "OMP_NUM_THREADS": str(threads)}
     out = subprocess.run(
-        [sys.executable, "-c", WORKER, policy, str(threads)],
+        [sys.executable, "-c", WORKER, policy, str(threads), case],
         cwd=tree,
         env=env,
         capture_output=True,
@@ -78,13 +81,19 @@ def main(argv=None) -> None:
         help="torch thread counts to time at (default: 1 and the cores, which is what the "
         "main command uses: threads=auto)",
     )
+    parser.add_argument("--env", default="cartpole", choices=("cartpole", "pendulum", "acrobot"))
     parser.add_argument("--out", default="results")
     args = parser.parse_args(argv)
     import numpy as np
+    from omegaconf import OmegaConf
 
     from certgym.utils import machine_info
 
-    policy = str(ROOT / "results" / "policies" / "cartpole_25px.zip")
+    policy = str(ROOT / "results" / "policies" / f"{args.env}_25px.zip")
+    box = OmegaConf.load(ROOT / "conf" / "env" / f"{args.env}.yaml").initial_box
+    case = json.dumps(
+        [args.env, [float(v[0]) for v in box.values()], [float(v[1]) for v in box.values()]]
+    )
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(tmp) / "base"
         base.mkdir()
@@ -98,7 +107,7 @@ def main(argv=None) -> None:
             finals = {}
             for _ in range(args.repeat):
                 for side, tree in (("base", base), ("this", ROOT)):
-                    r = run(tree, policy, threads)
+                    r = run(tree, policy, threads, case)
                     times[side].append(r["seconds"])
                     finals[side] = np.asarray(r["final"])
             same = max(same, float(np.abs(finals["base"] - finals["this"]).max()))
@@ -106,7 +115,8 @@ def main(argv=None) -> None:
     lines = [
         "# The sampled soundness check: seconds",
         "",
-        "The main command's sampled check (CartPole 25 px, the shipped policy, 2000 trajectories,",
+        f"The sampled check of `python verify/verify.py env={args.env}` ({args.env} 25 px, the "
+        "shipped policy, the paper's box, 2000 trajectories,",
         "T = 10: the wrapper's renderer, SB3's predict, Gymnasium's step), timed with the base",
         f"commit's code and this checkout's, alternating in one run, best of {args.repeat}, at "
         "each torch thread count (the main command uses `threads=auto`: here, every core).",
@@ -126,19 +136,30 @@ def main(argv=None) -> None:
         )
     lines += [
         "",
-        f"Goal: at least 5x. The final states of both agree to {same:.1e}.",
+        (
+            "Goal: at least 5x. "
+            if args.env == "cartpole"
+            else "(Issue 13's 5x goal is the "
+            "main command's, CartPole's: results/sampling_speed.md.) "
+        )
+        + f"The final states of both agree to {same:.1e}.",
         "",
         "Where the time went: the base rendered each batch with `certgym.scene.render` and "
         "stepped Gymnasium one state at a time. This checkout renders with the compiled "
         "`Renderer`, steps CartPole through Gymnasium's own vectorised `CartPoleVectorEnv` "
-        "(`System.step_batch`), and renders and runs SB3's predict in chunks of "
+        "and Pendulum through its own `PendulumEnv.step` on all states at once "
+        "(`System.step_batch`; Acrobot one state at a time), and renders and runs SB3's "
+        "predict in chunks of "
         "`certgym.reach.check.SIM_CHUNK` states, whose arrays stay in the caches.",
         "",
-        f"Reproduce: `python verify/bench_sampling.py --base {args.base}`.",
+        f"Reproduce: `python verify/bench_sampling.py --base {args.base}"
+        + ("" if args.env == "cartpole" else f" --env {args.env}")
+        + "`.",
     ]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "sampling_speed.md").write_text("\n".join(lines) + "\n")
+    name = "sampling_speed.md" if args.env == "cartpole" else f"sampling_speed_{args.env}.md"
+    (out / name).write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
