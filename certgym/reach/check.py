@@ -66,7 +66,8 @@ def simulate(
     nuisance draws at every step), the policy (`Deployed.act`, SB3's predict), and the
     environment's own `step`, set to each state with `system.set_state` and read with
     `system.get_state` (or all states at once with `system.step_batch` where the system has
-    one and it takes this env). Returns the states (T + 1, N, n_x) in the environment's coordinates.
+    one and it takes this env). Returns the states (T + 1, N, n_x) in the environment's
+    coordinates.
 
     A step's images and actions go in chunks of at most `SIM_CHUNK` states, whose arrays stay
     in the caches. Every state's image, action and next state are what one call on the whole
