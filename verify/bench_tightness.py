@@ -16,7 +16,10 @@ verifier settings run on the same policy:
 - `tight K=256 fine`: the same with box cells (the verifier's default,
   conf/verify/default.yaml);
 - `split K=512 unbudgeted`: boxes with K = 512 (conf/verify/thorough.yaml), only for Acrobot
-  at 25 px, whose goal sets no time limit, and without the budget.
+  at 25 px, whose goal sets no time limit, and without the budget;
+- `tight K=512 fine unbudgeted`: the verifier's default with K = 512 (`verify.max_cells=512`),
+  only for CartPole at 25 px and T = 10, without the budget: how far more cells go on the
+  width-ratio goal when time is not counted.
 
 Each run's verification time is capped by `--budget` seconds (the run then reports the steps it
 completed). For each: the final step's width ratio per variable (box width over the sampled
@@ -72,9 +75,15 @@ SETTINGS = {
     "split K=512 unbudgeted": dict(
         mode="tight", max_cells=512, split_depth=8, cut_order="score", **_COARSE
     ),
+    "tight K=512 fine unbudgeted": dict(  # the default with verify.max_cells=512
+        mode="tight", max_cells=512, split_depth=12, cells=32, fine_cells=128
+    ),
 }
-# settings that run only for these (env, size)s, without --budget
-ONLY = {"split K=512 unbudgeted": {("acrobot", 25)}}
+# settings that run only for these (env, size, horizon)s, without --budget
+ONLY = {
+    "split K=512 unbudgeted": {("acrobot", 25, 10)},
+    "tight K=512 fine unbudgeted": {("cartpole", 25, 10)},
+}
 GOALS = """\
 Goals (issue 11), from the paper's boxes on this 2-core CPU:
 - CartPole 25 and 50 px: |theta| <= 12 deg and |x| <= 2.4 verified for T = 10 in at most
@@ -221,11 +230,22 @@ def goals(rows) -> list[str]:
             and r["seconds"] <= 60
         ]
         tight = [r for r in ok if ratio(r, 0) <= 3 and ratio(r, 2) <= 3]
+        untimed = [
+            r
+            for r in rs
+            if r["horizon_done"] == 10
+            and status(r, "theta") == "verified"
+            and status(r, "x") == "verified"
+            and ratio(r, 0) <= 3
+            and ratio(r, 2) <= 3
+        ]
         full = [r for r in rs if r["horizon_done"] == 10] or rs
         best = min(full, key=lambda r: ratio(r, 2))
         out.append(
             f"- CartPole {size} px: both properties verified in <= 60 s: {_met(ok)}; with width "
-            f"ratio <= 3 for x and theta: {_met(tight)}. Best theta ratio at step "
+            f"ratio <= 3 for x and theta: {_met(tight)} (without the 60 s: {_met(untimed)}"
+            + (f", {untimed[0]['seconds']:.0f} s" if untimed else "")
+            + "). Best theta ratio at step "
             f"{best['horizon_done']}: {ratio(best, 2):.3g} ({best['setting']}: theta "
             f"{status(best, 'theta')}, {best['seconds']:.0f} s); "
             f"{sum(r['horizon_done'] < 10 for r in rs)} of {len(rs)} settings stopped at the "
@@ -291,7 +311,7 @@ def main(argv=None) -> None:
                     st
                     for st in args.settings
                     if (name, size, horizon, st) not in done
-                    and (st not in ONLY or (name, size) in ONLY[st])
+                    and (st not in ONLY or (name, size, horizon) in ONLY[st])
                 ]
                 if not todo:
                     continue
