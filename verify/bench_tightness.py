@@ -197,6 +197,20 @@ def figure(rows, names, out: Path):
         plt.close(fig)
 
 
+# where the rows without a `machine` field were measured (the sessions before c4bd4a3)
+_XEON = "Intel(R) Xeon(R) Processor; 2 cores, torch 2.13.0+cpu with 2 threads; Python 3.11.7"
+
+
+def _machines(rows) -> dict:
+    """{machine: the codes of its rows}, in the order of the rows."""
+    out: dict = {}
+    for r in rows:
+        codes = out.setdefault(r.get("machine", _XEON), [])
+        if r.get("code", "up to 88d892b") not in codes:
+            codes.append(r.get("code", "up to 88d892b"))
+    return out
+
+
 def _met(rs) -> str:
     return f"MET ({rs[0]['setting']})" if rs else "NOT met"
 
@@ -342,6 +356,7 @@ def main(argv=None) -> None:
                         env=name,
                         size=size,
                         code=code,
+                        machine=machine_info(),
                         policy="shipped" if trained else "untrained",
                         sampling_s=t_samples,
                         sampled_range=spread,
@@ -377,7 +392,12 @@ def main(argv=None) -> None:
         "slackness per step is in tightness.json. `code`: the commit each run was measured on",
         "(`+changes`: with uncommitted changes on top).",
         "",
-        f"Machine: {machine_info()}",
+        "Machine, per row (`machine` in tightness.json; the rows before c4bd4a3 do not say, and"
+        f" ran on {_XEON}):",
+        *(
+            f"- {m}" + ("" if m == _XEON else f": the rows of code {', '.join(c)}")
+            for m, c in _machines(rows).items()
+        ),
         "",
         "| env | px | policy | T | setting | code | s | steps | escapes | "
         "width ratio (final step) | properties | cells (final) | merges |",
