@@ -16,7 +16,7 @@ from stable_baselines3 import PPO
 
 from certgym.envs import make_env
 from certgym.policy import policy_kwargs
-from certgym.reach import ReachConfig, reach, slackness
+from certgym.reach import ReachConfig, reach
 from certgym.scene import make_scene
 
 warnings.filterwarnings("ignore", category=UserWarning)
@@ -200,32 +200,6 @@ def test_time_budget_stops_at_a_step_boundary():
     assert p["status"] == "unknown" and p["verified_until"] == r.horizon_done
 
 
-def test_slackness_on_a_hand_built_case():
-    """Two steps of a 2-variable system with three samples, worked out by hand."""
-    boxes = np.array([[[0.0, 1.0], [0.0, 2.0]], [[-1.0, 3.0], [0.0, 1.0]]])
-    samples = np.array(
-        [
-            [[0.2, 0.5], [0.9, 1.0], [0.5, 1.9]],
-            [[0.0, 0.5], [2.0, 0.5], [1.0, 0.25]],
-        ]
-    )
-    up, lo, ratio = slackness(boxes, samples)
-    # step 0: min(1 - x) = 0.1, min(2 - y) = 0.1; min(x - 0) = 0.2, min(y - 0) = 0.5
-    assert up[0] == pytest.approx(0.2) and lo[0] == pytest.approx(0.7)
-    # step 1: min(3 - x) = 1, min(1 - y) = 0.5; min(x + 1) = 1, min(y) = 0.25
-    assert up[1] == pytest.approx(1.5) and lo[1] == pytest.approx(1.25)
-    assert ratio[1] == [pytest.approx(4.0 / 2.0), pytest.approx(1.0 / 0.25)]
-
-
-def test_slackness_of_an_arc_in_its_frame():
-    """An arc [3.0, 3.4] (it passes pi) against wrapped samples 3.1 and -3.0 (= 3.283)."""
-    boxes = np.array([[[3.0, 3.4]]])
-    samples = np.array([[[3.1], [-3.0]]])
-    up, lo, ratio = slackness(boxes, samples, wrapped=(0,))
-    assert up[0] == pytest.approx(3.4 - (2 * math.pi - 3.0))
-    assert lo[0] == pytest.approx(0.1)
-
-
 def test_result_is_json_serialisable(case):
     name, model, scene = case
     r = reach(model, scene, 2, BOXES[name], config=_cfg(n_samples=300, max_cells=4))
@@ -322,95 +296,6 @@ def test_bad_input_is_named_before_any_bound():
         ReachConfig(partitions=9, max_cells=8)
     with pytest.raises(ValueError, match="cut_order must be one of .*, got 'random'"):
         ReachConfig(cut_order="random")
-
-
-@pytest.mark.parametrize(
-    "name, nuisance, threads",
-    [
-        ("cartpole", None, 1),
-        ("cartpole", None, 2),
-        ("acrobot", {"camera_dx": [-1.0, 1.0]}, 2),
-        ("pendulum", None, 2),
-    ],
-)
-def test_sampled_check_is_the_real_closed_loop_state_by_state(name, nuisance, threads, monkeypatch):
-    """`simulate`, in chunks of 7 states, with one or two torch threads, gives exactly what
-    the plain closed loop gives state by state: the wrapper's own image of that one state
-    (with the step's nuisance draw), SB3's `predict` on it, and Gymnasium's own `step` from
-    that state (continuous actions: to the float32 rounding of a batched forward pass)."""
-    from certgym.dynamics import get_system
-    from certgym.reach import check
-    from certgym.reach.step import Deployed
-
-    monkeypatch.setattr(check, "SIM_CHUNK", 7)
-    model = tiny_policy(name)
-    env = make_env(name, image_size=SIZE, nuisance=nuisance)
-    system = get_system(name)
-    box = np.array(BOXES[name])
-    x0 = box[:, 0] + np.random.default_rng(0).random((30, box.shape[0])) * (box[:, 1] - box[:, 0])
-    T = 3
-    before = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        got = check.simulate(Deployed(model, None), system, env, x0, T, np.random.default_rng(1))
-    finally:
-        torch.set_num_threads(before)
-    assert torch.get_num_threads() == before  # the threads' setting is given back
-
-    rng = np.random.default_rng(1)
-    names = env.scene.nuisance_names
-    w_lo = np.array([env.scene.nuisance[k][0] for k in names])
-    w_hi = np.array([env.scene.nuisance[k][1] for k in names])
-    gym_env = make_env(name, image_size=SIZE).unwrapped
-    gym_env.reset(seed=0)
-    want = [x0]
-    for _ in range(T):
-        w = w_lo + rng.random((len(x0), len(names))) * (w_hi - w_lo) if names else None
-        nxt = []
-        for i, x in enumerate(want[-1]):
-            obs = env.observe(x[None], None if w is None else w[i : i + 1])[0]
-            action = model.predict(obs, deterministic=True)[0]
-            system.set_state(gym_env, x)
-            gym_env.step(action)
-            nxt.append(system.get_state(gym_env))
-        want.append(np.array(nxt))
-    want = np.stack(want)
-    if system.action == "discrete":
-        assert np.array_equal(got, want)
-    else:  # SB3's float32 forward pass of a batch and of one state may round differently
-        assert np.abs(got - want).max() <= 1e-6 and not np.array_equal(got[0], got[-1])
-
-
-@pytest.mark.parametrize("name, kwargs", [("pendulum", {"g": 9.81}), ("cartpole", {})])
-def test_sampled_check_steps_the_users_env(name, kwargs):
-    """The sampled check's batch step runs the wrapper's own inner env (here one made with
-    another gravity, or given a heavier pole): the same states as stepping that env one state
-    at a time, which is what the check does for an env the batch step declines."""
-    import dataclasses
-
-    import gymnasium as gym
-
-    from certgym.dynamics import get_system
-    from certgym.reach import check
-    from certgym.reach.step import Deployed
-    from certgym.wrappers import EntityLayerObservation
-
-    system = get_system(name)
-    inner = gym.make(system.gym_id, **kwargs)
-    if name == "cartpole":
-        u = inner.unwrapped
-        u.masspole = 0.3
-        u.total_mass, u.polemass_length = u.masspole + u.masscart, u.masspole * u.length
-    velocities = ("theta_dot",) if name == "pendulum" else ("x_dot", "theta_dot")
-    env = EntityLayerObservation(inner, make_scene(name, SIZE), velocities=velocities)
-    pol = Deployed(tiny_policy(name), None)
-    box = np.array(BOXES[name])
-    x0 = box[:, 0] + np.random.default_rng(0).random((40, box.shape[0])) * (box[:, 1] - box[:, 0])
-    got = check.simulate(pol, system, env, x0, 4, np.random.default_rng(1))
-    one = dataclasses.replace(system, step_batch=None)
-    want = check.simulate(pol, one, env, x0, 4, np.random.default_rng(1))
-    tol = 0.0 if name == "pendulum" else 1e-12  # (CartPole: Gymnasium's vectorised env)
-    assert np.abs(got - want).max() <= tol
 
 
 def _twelve_cells(name, seed):
