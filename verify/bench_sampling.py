@@ -90,10 +90,11 @@ def main(argv=None) -> None:
     from certgym.utils import machine_info
 
     policy = str(ROOT / "results" / "policies" / f"{args.env}_25px.zip")
+    from certgym.dynamics import get_system
+
     box = OmegaConf.load(ROOT / "conf" / "env" / f"{args.env}.yaml").initial_box
-    case = json.dumps(
-        [args.env, [float(v[0]) for v in box.values()], [float(v[1]) for v in box.values()]]
-    )
+    names = get_system(args.env).state_names  # the box in the state vector's order
+    case = json.dumps([args.env, [float(box[n][0]) for n in names], [float(box[n][1]) for n in names]])
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(tmp) / "base"
         base.mkdir()
