@@ -94,7 +94,8 @@ def main(argv=None) -> None:
 
     box = OmegaConf.load(ROOT / "conf" / "env" / f"{args.env}.yaml").initial_box
     names = get_system(args.env).state_names  # the box in the state vector's order
-    case = json.dumps([args.env, [float(box[n][0]) for n in names], [float(box[n][1]) for n in names]])
+    lo, hi = ([float(box[n][k]) for n in names] for k in (0, 1))
+    case = json.dumps([args.env, lo, hi])
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(tmp) / "base"
         base.mkdir()
