@@ -9,7 +9,9 @@ of a footprint.
 Within a texel square the interpolant is bilinear, so over a rectangle its extremes lie on a
 small lattice: the rectangle's corners, where its edges cross texel-centre lines, and the
 texel centres inside it. The lattice is evaluated with `grid_sample`, the renderer's own
-arithmetic, and the range padded for that arithmetic's rounding (`_VALUE_PAD`).
+arithmetic, and the range padded for that arithmetic's rounding (`_VALUE_PAD`). A rectangle
+whose texels all hold one value (the zeros around a sprite, its solid interior: most of them
+for the built-in sprites) skips the lattice: the interpolant is that value (`_uniform`).
 """
 
 from __future__ import annotations
@@ -59,8 +61,9 @@ def bilinear_range(entity: Entity, x0: Tensor, x1: Tensor, y0: Tensor, y1: Tenso
     [x0, x1] x [y0, y1]; returns two tensors of shape (*x0.shape, 4).
 
     Within a texel square the interpolant is bilinear, so over a rectangle its extremes lie on
-    the lattice {x0, texel-centre lines crossing (x0, x1), x1} x {the same in y}. Rectangles
-    spanning more than _K_MAX - 1 texels get the sprite's global range instead (sound, loose).
+    the lattice {x0, texel-centre lines crossing (x0, x1), x1} x {the same in y}. A rectangle
+    whose texels hold one value gets that value, at any width; the others spanning more than
+    _K_MAX - 1 texels get the sprite's global range instead (sound, loose).
 
     With `under` (*x0.shape, 3), the exact range of the layer composited over that constant
     colour, `under (1 - alpha) + C`, is returned too (a linear combination of the channels, so
@@ -98,6 +101,68 @@ def bilinear_range(entity: Entity, x0: Tensor, x1: Tensor, y0: Tensor, y1: Tenso
 def _bilinear_range(entity: Entity, x0, x1, y0, y1, under):
     fx0 = torch.floor(x0)
     fy0 = torch.floor(y0)
+    flat, val = _uniform(entity, fx0, torch.ceil(x1), fy0, torch.ceil(y1))
+    if bool(flat.all()):
+        return _constant_range(val, under)
+    if not bool(flat.any()):
+        return _varying_range(entity, x0, x1, y0, y1, fx0, fy0, under)
+    # Only the rectangles over texels of more than one value pay for the lattice (at 25 px,
+    # CartPole's cart had 59% of its rectangles over one value, its pole 82%: the zeros around
+    # a sprite and its solid interior).
+    rest = ~flat
+    part = [t[rest] for t in (x0, x1, y0, y1, fx0, fy0)]
+    got = _varying_range(entity, *part, None if under is None else under[rest])
+    out = _constant_range(val, under)
+    for o, g in zip(out, got, strict=True):
+        o[rest] = g
+    return out
+
+
+def _uniform(entity: Entity, fx0: Tensor, cx1: Tensor, fy0: Tensor, cy1: Tensor):
+    """Which rectangles see one RGBA value only, and that value: (*shape) booleans and
+    (*shape, 4) values. Over [x0, x1] the interpolant mixes the texel columns floor(x0) ..
+    ceil(x1) (at an integer x1 the next column has weight 0), and rows likewise; when every
+    texel of that block, the zero texels beyond the sprite included, has one value c, the
+    interpolant is c on the whole rectangle (its weights sum to 1), which is its exact range.
+
+    The block holds one value when no two neighbours in it differ: summed-area tables of the
+    horizontal and the vertical differences give each block's count in four lookups each.
+    The sprite is padded with one ring of zero texels; clamping a block's columns and rows
+    into the padded sprite keeps its set of values, since every texel beyond the ring is 0
+    as well."""
+    s = entity.sprite.to(fx0.device)
+    H, W = entity.height, entity.width
+    p = torch.nn.functional.pad(s, (1, 1, 1, 1))  # (4, H + 2, W + 2)
+    dh = (p[:, :, 1:] != p[:, :, :-1]).any(0)  # (H + 2, W + 1): texel (r, c) vs (r, c + 1)
+    dv = (p[:, 1:] != p[:, :-1]).any(0)  # (H + 1, W + 2): texel (r, c) vs (r + 1, c)
+    sh = torch.nn.functional.pad(dh.long().cumsum(0).cumsum(1), (1, 0, 1, 0))  # (H+3, W+2)
+    sv = torch.nn.functional.pad(dv.long().cumsum(0).cumsum(1), (1, 0, 1, 0))  # (H+2, W+3)
+    # the block's first and last column and row in the padded sprite
+    c0, c1 = ((t + 1.0).clamp_(0.0, W + 1.0).long() for t in (fx0, cx1))
+    r0, r1 = ((t + 1.0).clamp_(0.0, H + 1.0).long() for t in (fy0, cy1))
+    # horizontal differences in rows r0..r1, columns c0..c1-1 (entry [i, j] of sh sums dh
+    # over rows < i and columns < j); vertical ones in rows r0..r1-1, columns c0..c1
+    fh, fv = sh.view(-1), sv.view(-1)
+    nh = W + 2
+    nv = W + 3
+    count = fh[(r1 + 1) * nh + c1] - fh[r0 * nh + c1] - fh[(r1 + 1) * nh + c0] + fh[r0 * nh + c0]
+    count += fv[r1 * nv + c1 + 1] - fv[r0 * nv + c1 + 1] - fv[r1 * nv + c0] + fv[r0 * nv + c0]
+    val = p.reshape(4, -1).t()[r0 * (W + 2) + c0]  # (*shape, 4)
+    return count == 0, val
+
+
+def _constant_range(val: Tensor, under):
+    """`_bilinear_range` of rectangles whose interpolant is the constant `val` (*shape, 4),
+    and of its composite over `under`, by the lattice's own arithmetic."""
+    if under is None:
+        return val, val.clone()
+    comp = (under * (1.0 - val[..., 3:4])).add_(val[..., :3])
+    return val, val.clone(), comp, comp.clone()
+
+
+def _varying_range(entity: Entity, x0, x1, y0, y1, fx0, fy0, under):
+    """`_bilinear_range` on the lattice, or the sprite's global range where a rectangle
+    spans more than _K_MAX - 1 texels."""
     wide = (_points(x1, fx0) > _K_MAX) | (_points(y1, fy0) > _K_MAX)
     if not bool(wide.any()):
         return _lattice_range(entity, x0, x1, y0, y1, fx0, fy0, under)

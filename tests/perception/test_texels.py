@@ -115,13 +115,110 @@ def test_bilinear_range_is_exact_on_narrow_rectangles_and_global_on_wide_ones():
     v = bilinear(e, X, Y).flatten(2)
     assert torch.allclose(v.amin(-1).T[narrow], lo[narrow], atol=1e-12)
     assert torch.allclose(v.amax(-1).T[narrow], hi[narrow], atol=1e-12)
-    # wide: the sprite's global range (with 0 for the transparent surroundings)
+    # wide: the sprite's global range (with 0 for the transparent surroundings), or, where a
+    # rectangle lies wholly in those surroundings, 0 (test_rectangles_over_one_value_...)
     glo = torch.minimum(e.sprite.amin((1, 2)), torch.zeros(4, dtype=DTYPE))
-    k = int((~narrow).sum())
-    assert bool((~narrow).any())
-    assert bool((lo[~narrow] <= glo).all()) and torch.allclose(lo[~narrow], glo.expand(k, 4))
     ghi = e.sprite.amax((1, 2))
-    assert bool((hi[~narrow] >= ghi).all()) and torch.allclose(hi[~narrow], ghi.expand(k, 4))
+    outside = (x0.ceil() > e.width) | (y0.ceil() > e.height) | (x1 < -1.0) | (y1 < -1.0)
+    wide = ~narrow & ~outside
+    k = int(wide.sum())
+    assert k and bool((~narrow & outside).any())
+    assert bool((lo[wide] <= glo).all()) and torch.allclose(lo[wide], glo.expand(k, 4))
+    assert bool((hi[wide] >= ghi).all()) and torch.allclose(hi[wide], ghi.expand(k, 4))
+    far = ~narrow & outside
+    assert bool((lo[far] <= 0).all() & (hi[far] >= 0).all() & (hi[far] - lo[far] < 1e-12).all())
+
+
+def _plateaus() -> Entity:
+    """A sprite like the built-in ones: solid blocks of one colour (a transparent hole, an
+    opaque core, a translucent band), an antialiased edge of random texels, zeros around."""
+    g = torch.Generator().manual_seed(7)
+    s = torch.zeros(4, 12, 16, dtype=DTYPE)
+    s[:, 1:11, 1:15] = torch.tensor([0.3, 0.2, 0.1, 1.0], dtype=DTYPE)[:, None, None]
+    s[:, 4:7, 5:9] = 0.0  # a hole
+    s[:, 8:10, 2:14] = torch.tensor([0.1, 0.1, 0.2, 0.4], dtype=DTYPE)[:, None, None]
+    a = torch.rand(1, 12, 16, generator=g, dtype=DTYPE)
+    edge = torch.ones(12, 16, dtype=torch.bool)
+    edge[1:11, 1:15] = False
+    s[3:4, edge] = a[0, edge]
+    s[:3, edge] = torch.rand(3, 12, 16, generator=g, dtype=DTYPE)[:, edge] * a[0, edge]
+    return Entity("plateaus", s, (0.0, 0.0), lambda: Pose())
+
+
+def _block_values(e: Entity, x0, x1, y0, y1):
+    """The distinct RGBA values of each rectangle's texel block (columns floor(x0) ..
+    ceil(x1), rows likewise, zero texels beyond the sprite), after `bilinear_range`'s own
+    widening by `coordinate_error`: a count per rectangle, and the first texel's value."""
+    ex, ey = texels.coordinate_error(x0, x1, e.width), texels.coordinate_error(y0, y1, e.height)
+    counts, first = [], []
+    for a0, a1, b0, b1 in zip(x0 - ex, x1 + ex, y0 - ey, y1 + ey, strict=True):
+        # (columns and rows beyond the first ring of zeros add only more zeros)
+        c0, c1 = (min(max(int(v), -1), e.width) for v in (a0.floor(), a1.ceil()))
+        r0, r1 = (min(max(int(v), -1), e.height) for v in (b0.floor(), b1.ceil()))
+        cols, rows = range(c0, c1 + 1), range(r0, r1 + 1)
+        vals = [
+            tuple(e.sprite[:, r, c].tolist()) if 0 <= r < e.height and 0 <= c < e.width
+            else (0.0,) * 4
+            for r in rows for c in cols
+        ]  # fmt: skip
+        counts.append(len(set(vals)))
+        first.append(vals[0])
+    return torch.tensor(counts), torch.tensor(first, dtype=DTYPE)
+
+
+@pytest.mark.parametrize("with_under", [False, True])
+def test_rectangles_over_one_value_get_it_exactly(with_under, monkeypatch):
+    """A rectangle whose texels (the zeros around the sprite included) hold one value gets
+    that value, padded as the lattice's, at any width and far outside the sprite; the others
+    get the lattice's ranges bit for bit. Sampled values lie inside at tolerance 0."""
+    e = _plateaus()
+    g = torch.Generator().manual_seed(11)
+    n = 600
+    x0 = torch.rand(n, generator=g, dtype=DTYPE) * 22.0 - 3.0
+    y0 = torch.rand(n, generator=g, dtype=DTYPE) * 18.0 - 3.0
+    scale = torch.tensor([0.0, 0.4, 1.5, 4.0, 40.0], dtype=DTYPE)[torch.arange(n) % 5]
+    x1 = x0 + torch.rand(n, generator=g, dtype=DTYPE) * scale
+    y1 = y0 + torch.rand(n, generator=g, dtype=DTYPE) * scale
+    x0[::9], x1[::9] = x0[::9].floor(), x1[::9].ceil()  # edges on texel-centre lines
+    x0[5::37] += 1e12  # large magnitudes, far outside
+    x1[5::37] += 1e12
+    y0[6::41], y1[6::41] = -1e9, 1e9  # spanning the sprite and far beyond
+    under = torch.rand(n, 3, generator=g, dtype=DTYPE) if with_under else None
+    got = bilinear_range(e, x0, x1, y0, y1, under)
+    count, first = _block_values(e, x0, x1, y0, y1)
+    one = count == 1
+    assert 100 < int(one.sum()) < n - 100  # both kinds, many of each
+    # the one-value rectangles: the value, padded (for the coordinate's rounding, which grows
+    # with its magnitude, and the weighted sum's); far less than the global range
+    pad = texels.coordinate_error(x0, x1, e.width) + texels.coordinate_error(y0, y1, e.height)
+    pad = (2.0 * pad + 1e-12)[one, None]
+    for t in got[:2]:
+        assert bool(((t[one] - first[one]).abs() <= pad).all())
+    if with_under:
+        comp = under * (1.0 - first[:, 3:]) + first[:, :3]
+        for t in got[2:]:
+            assert bool(((t[one] - comp[one]).abs() <= pad).all())
+    # the others: the lattice's (or the global) ranges, bit for bit
+    monkeypatch.setattr(
+        texels, "_uniform", lambda ent, a, *_: (torch.zeros_like(a, dtype=torch.bool), None)
+    )
+    lattice = bilinear_range(e, x0, x1, y0, y1, under)
+    assert all(torch.equal(a[~one], b[~one]) for a, b in zip(got, lattice, strict=True))
+    # containment, at tolerance 0: corners, texel-centre lines and random points
+    t = torch.rand(2, n, 300, generator=g, dtype=DTYPE)
+    t[:, :, :4] = torch.tensor([[0.0, 1.0, 0.0, 1.0], [0.0, 0.0, 1.0, 1.0]], dtype=DTYPE)[:, None]
+    X = x0[:, None] + t[0] * (x1 - x0)[:, None]
+    Y = y0[:, None] + t[1] * (y1 - y0)[:, None]
+    X[:, 4:12] = torch.minimum(
+        torch.maximum(x0.floor()[:, None] + torch.arange(8), x0[:, None]), x1[:, None]
+    )
+    v = bilinear(e, X, Y)  # (4, n, 300)
+    lo, hi = got[0].movedim(-1, 0)[..., None], got[1].movedim(-1, 0)[..., None]
+    assert bool((v >= lo).all()) and bool((v <= hi).all())
+    if with_under:
+        comp = under.T[..., None] * (1.0 - v[3:4]) + v[:3]
+        clo, chi = got[2].movedim(-1, 0)[..., None], got[3].movedim(-1, 0)[..., None]
+        assert bool((comp >= clo).all()) and bool((comp <= chi).all())
 
 
 @pytest.mark.parametrize("with_under", [False, True])
