@@ -109,12 +109,12 @@ def _bilinear_range(entity: Entity, x0, x1, y0, y1, under):
     # Only the rectangles over texels of more than one value pay for the lattice (at 25 px,
     # CartPole's cart had 59% of its rectangles over one value, its pole 82%: the zeros around
     # a sprite and its solid interior).
-    rest = ~flat
-    part = [t[rest] for t in (x0, x1, y0, y1, fx0, fy0)]
-    got = _varying_range(entity, *part, None if under is None else under[rest])
+    rest = (~flat).reshape(-1).nonzero()[:, 0]  # (one index for all the tensors below)
+    part = [t.reshape(-1)[rest] for t in (x0, x1, y0, y1, fx0, fy0)]
+    got = _varying_range(entity, *part, None if under is None else under.reshape(-1, 3)[rest])
     out = _constant_range(val, under)
     for o, g in zip(out, got, strict=True):
-        o[rest] = g
+        o.view(-1, o.shape[-1])[rest] = g
     return out
 
 
