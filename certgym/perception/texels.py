@@ -147,7 +147,7 @@ def _uniform(entity: Entity, fx0: Tensor, cx1: Tensor, fy0: Tensor, cy1: Tensor)
     nv = W + 3
     count = fh[(r1 + 1) * nh + c1] - fh[r0 * nh + c1] - fh[(r1 + 1) * nh + c0] + fh[r0 * nh + c0]
     count += fv[r1 * nv + c1 + 1] - fv[r0 * nv + c1 + 1] - fv[r1 * nv + c0] + fv[r0 * nv + c0]
-    val = p.reshape(4, -1).t()[r0 * (W + 2) + c0]  # (*shape, 4)
+    val = p.reshape(4, -1).t()[r0 * nh + c0]  # (*shape, 4)
     return count == 0, val
 
 
