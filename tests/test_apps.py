@@ -4,13 +4,13 @@ as a subprocess, bad input that writes nothing, and one real multirun."""
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
+from background import Command
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from stable_baselines3 import PPO
@@ -204,19 +204,27 @@ def test_wrong_file_is_named(tmp_path):
         verify(cfg, tmp_path)
 
 
-def test_the_readme_verify_command(policy, tmp_path):
-    run = tmp_path / "run"
-    cmd = [
+README_VERIFY = Command(
+    "readme-verify",
+    lambda d: [
         sys.executable,
         "verify/verify.py",
         "env=pendulum",
-        "image_size=10",
+        "image_size=25",
         "horizon=2",
-        f"policy.path={policy}",
-        f"hydra.run.dir={run}",
+        "policy.path=results/policies/pendulum_25px.zip",
+        f"hydra.run.dir={d / 'run'}",
         "verify.n_samples=100",
-    ]
-    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    ],
+)
+
+
+@README_VERIFY.test
+def test_the_readme_verify_command():
+    """The README's `verify/verify.py env=pendulum image_size=25 ... policy.path=PATH.zip
+    hydra.run.dir=DIR`, on the shipped 25 px policy (a short horizon to stay quick)."""
+    out, d = README_VERIFY.result()
+    run = d / "run"
     assert out.returncode == 0, out.stderr[-2000:]
     assert "escapes: 0 of 100" in out.stdout
     assert (run / "reach.json").exists() and (run / "reach.png").exists()
@@ -231,9 +239,9 @@ def test_the_readme_verify_command(policy, tmp_path):
     # test_configuration_errors_are_reported_before_torch_is_imported)
 
 
-def test_a_real_multirun(tmp_path):
-    sweep = tmp_path / "sweep"
-    cmd = [
+MULTIRUN = Command(
+    "multirun",
+    lambda d: [
         sys.executable,
         "train/train.py",
         "-m",
@@ -243,10 +251,17 @@ def test_a_real_multirun(tmp_path):
         "policy=tiny",
         "train.eval_episodes=0",
         "env.ppo.n_steps=32",  # (Pendulum's own 1024 x 4 envs would be one 9 s rollout)
-        f"hydra.sweep.dir={sweep}",
+        f"hydra.sweep.dir={d / 'sweep'}",
         "hydra/launcher=serial",
-    ]
-    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    ],
+    timeout=900,
+)
+
+
+@MULTIRUN.test
+def test_a_real_multirun():
+    out, d = MULTIRUN.result()
+    sweep = d / "sweep"
     assert out.returncode == 0, out.stderr[-2000:]
     reports = sorted(json.loads(p.read_text())["env"] for p in sweep.glob("*/train.json"))
     assert reports == ["cartpole", "pendulum"]
@@ -333,15 +348,22 @@ CONFIG_ERRORS = [
 ]
 
 
-def test_configuration_errors_are_reported_before_torch_is_imported(tmp_path):
-    cases = [["env=pendulum", *args] for args, _ in CONFIG_ERRORS]
-    out = subprocess.run(
-        [sys.executable, "-c", TORCH_FREE, json.dumps(cases), str(tmp_path / "run")],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+CONFIG_RUN = Command(
+    "config-errors",
+    lambda d: [
+        sys.executable,
+        "-c",
+        TORCH_FREE,
+        json.dumps([["env=pendulum", *args] for args, _ in CONFIG_ERRORS]),
+        str(d / "run"),
+    ],
+    timeout=300,
+)
+
+
+@CONFIG_RUN.test
+def test_configuration_errors_are_reported_before_torch_is_imported():
+    out, d = CONFIG_RUN.result()
     assert out.returncode == 0, out.stderr[-2000:]
     results = json.loads(out.stdout.strip().splitlines()[-1])
     for (args, message), r in zip(CONFIG_ERRORS, results, strict=True):
@@ -350,7 +372,7 @@ def test_configuration_errors_are_reported_before_torch_is_imported(tmp_path):
         assert len(lines) == 1 and lines[0].startswith("error: "), (args, r["stderr"])
         assert __import__("re").search(message, lines[0]), (args, lines[0])
         assert not r["torch"], f"{args}: torch was imported before the error"
-    assert not (tmp_path / "run" / "reach.json").exists()
+    assert not (d / "run" / "reach.json").exists()
 
 
 # ------------------------------------------------------------------- a user's env (factory)
@@ -480,12 +502,21 @@ def test_the_built_in_tables_match_the_library():
         assert REWARD_THRESHOLD[name] == threshold
 
 
-def test_import_certgym_does_not_import_torch():
-    code = (
+IMPORT = Command(
+    "import-certgym",
+    lambda d: [
+        sys.executable,
+        "-c",
         "import sys, certgym, gymnasium; assert 'certgym/Acrobot-v1' in gymnasium.registry; "
-        "print('torch' in sys.modules); certgym.Pose; print('torch' in sys.modules)"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+        "print('torch' in sys.modules); certgym.Pose; print('torch' in sys.modules)",
+    ],
+    timeout=120,
+)
+
+
+@IMPORT.test
+def test_import_certgym_does_not_import_torch():
+    out, _ = IMPORT.result()
     assert out.stdout.split() == ["False", "True"], out.stderr[-1000:]
 
 

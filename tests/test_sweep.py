@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from background import Command
 
 from certgym.benchmark import PAPER_OBS_SECONDS, collect
 from certgym.sweep import _parse_launcher, concurrency, read_records, summary_table, write_summary
@@ -103,15 +104,28 @@ def _run(args, timeout=900):
     )
 
 
-def test_a_multirun_with_failed_jobs_writes_the_summary_and_exits_2(tmp_path):
+FAILED = Command(
+    "failed-multirun",
+    lambda d: [
+        sys.executable,
+        "verify/verify.py",
+        "-m",
+        "env=pendulum",
+        "horizon=0,-1",
+        f"hydra.sweep.dir={d / 'sweep'}",
+    ],
+    env={"CERTGYM_PROGRESS": "0"},
+    timeout=900,
+)
+
+
+@FAILED.test
+def test_a_multirun_with_failed_jobs_writes_the_summary_and_exits_2():
     """Both jobs fail at the configuration checks (before torch): the sweep goes on, the
     summary names each error, and the process exits with 2."""
-    sweep = tmp_path / "sweep"
-    out = _run(
-        ["verify/verify.py", "-m", "env=pendulum", "horizon=0,-1", f"hydra.sweep.dir={sweep}"]
-    )
+    out, d = FAILED.result()
     assert out.returncode == 2, out.stderr[-2000:]
-    md = (sweep / "summary.md").read_text()
+    md = (d / "sweep" / "summary.md").read_text()
     assert "2 jobs, 2 failed" in md
     assert "error: horizon must be an integer >= 1, got 0" in md
     assert "error: horizon must be an integer >= 1, got -1" in md

@@ -1,0 +1,26 @@
+"""The test session's set-up: one torch thread, and the command-line tests' child processes
+started in the background (`background.py`) once collection has chosen the tests.
+
+One thread because the suite's tensors are tiny: on this project's 2-core machine, OpenMP's
+second thread cost more than it gained (the default run took 180 s with one thread against
+207 s with two, in one window), and it leaves the other core to the child processes. The
+variables are set before torch is imported, so the children inherit them. A test that needs
+more threads sets them itself (tests/reach/test_check.py).
+"""
+
+from __future__ import annotations
+
+import background
+
+from certgym.utils import limit_threads
+
+limit_threads(1)
+
+
+def pytest_collection_finish(session):
+    if not session.config.option.collectonly:
+        background.start(session.items)
+
+
+def pytest_unconfigure(config):
+    background.stop()
