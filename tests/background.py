@@ -11,8 +11,9 @@ that runs a command declares it with `Command`, at module level:
         assert out.returncode == 0
 
 Once collection has chosen the tests, `start` runs the commands of the chosen ones one after
-another in a background thread, each in a fresh folder `d` of its own, with the suite's
-environment (one OpenMP thread). `result()` waits for that run (or runs the command itself if
+another in a background thread, each in a fresh folder `d` of its own (under pytest's basetemp),
+with the suite's environment (one OpenMP thread), in a process group of its own that `stop`
+kills when the session ends early. `result()` waits for that run (or runs the command itself if
 nothing started it, e.g. under `--collect-only`), and returns the `CompletedProcess` and `d`.
 A test's assertions are the same as if it had run the command itself; only when it runs moves.
 """
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import subprocess
 import tempfile
 import threading
@@ -29,14 +31,26 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 _COMMANDS: dict[str, Command] = {}
-_ROOT_DIR: list[Path] = []  # the session's scratch folder, made on first use
+# the session's scratch folder: under pytest's basetemp (kept like tmp_path, so a failed
+# command's output can be read), else a temporary folder removed by `stop`
+_ROOT_DIR: list[tuple[Path, bool]] = []
 _RUNNING: list[subprocess.Popen] = []
+_STOPPED = threading.Event()
+_LOCK = threading.Lock()  # orders a command's start against stop()
+_THREADS: list[threading.Thread] = []
+
+
+def _kill(proc: subprocess.Popen) -> None:
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)  # the command and any processes it started
+    except ProcessLookupError:
+        pass
 
 
 def _scratch() -> Path:
     if not _ROOT_DIR:
-        _ROOT_DIR.append(Path(tempfile.mkdtemp(prefix="certgym-tests-")))
-    return _ROOT_DIR[0]
+        _ROOT_DIR.append((Path(tempfile.mkdtemp(prefix="certgym-tests-")), True))
+    return _ROOT_DIR[0][0]
 
 
 class Command:
@@ -64,26 +78,31 @@ class Command:
         return fn
 
     def _run(self) -> None:
-        d = _scratch() / self.name
-        d.mkdir()
         try:
-            proc = subprocess.Popen(
-                self.argv(d),
-                cwd=ROOT,
-                stdout=subprocess.PIPE,
-                stderr=subprocess.PIPE,
-                text=True,
-                env={**os.environ, **self.env},
-            )
-            _RUNNING.append(proc)
+            with _LOCK:
+                if _STOPPED.is_set():
+                    raise RuntimeError(f"{self.name}: the session ended before it ran")
+                d = _scratch() / self.name
+                d.mkdir()
+                proc = subprocess.Popen(
+                    self.argv(d),
+                    cwd=ROOT,
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.PIPE,
+                    text=True,
+                    env={**os.environ, **self.env},
+                    start_new_session=True,
+                )
+                _RUNNING.append(proc)
             try:
                 stdout, stderr = proc.communicate(timeout=self.timeout)
             except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.communicate()
+                _kill(proc)
+                proc.wait()
                 raise
             finally:
-                _RUNNING.remove(proc)
+                with _LOCK:
+                    _RUNNING.remove(proc)
             self._out = (subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr), d)
         except BaseException as err:  # noqa: BLE001 (re-raised in the test that waits)
             self._out = err
@@ -100,9 +119,11 @@ class Command:
         return self._out
 
 
-def start(items) -> None:
+def start(items, root: Path | None = None) -> None:
     """Run, one after another in a background thread, the commands of the chosen tests (in
-    the tests' order)."""
+    the tests' order), each in a folder under `root`."""
+    if root is not None and not _ROOT_DIR:
+        _ROOT_DIR.append((root, False))
     todo = []
     for item in items:
         cmd = getattr(getattr(item, "function", None), "_background", None)
@@ -110,15 +131,23 @@ def start(items) -> None:
             cmd._started = True
             todo.append(cmd)
     if todo:
-        threading.Thread(target=lambda: [c._run() for c in todo], daemon=True).start()
+        t = threading.Thread(target=lambda: [c._run() for c in todo], daemon=True)
+        _THREADS.append(t)
+        t.start()
 
 
 def stop() -> None:
-    """Kill a command still running (an interrupted session) and remove the scratch folder."""
-    for proc in list(_RUNNING):
-        proc.kill()
-    if _ROOT_DIR:
-        shutil.rmtree(_ROOT_DIR[0], ignore_errors=True)
+    """Kill a command still running (an interrupted session), with any process it started, and
+    remove a temporary scratch folder."""
+    _STOPPED.set()
+    with _LOCK:
+        procs = list(_RUNNING)
+    for proc in procs:
+        _kill(proc)
+    for t in _THREADS:
+        t.join(timeout=60)
+    if _ROOT_DIR and _ROOT_DIR[0][1]:
+        shutil.rmtree(_ROOT_DIR[0][0], ignore_errors=True)
 
 
 __all__ = ["Command", "start", "stop"]

@@ -18,8 +18,12 @@ limit_threads(1)
 
 
 def pytest_collection_finish(session):
-    if not session.config.option.collectonly:
-        background.start(session.items)
+    opt = session.config.option
+    if not any(
+        getattr(opt, k, False) for k in ("collectonly", "setupplan", "setuponly", "showfixtures")
+    ):
+        # pytest's own tmp_path_factory (the one behind the `tmp_path_factory` fixture)
+        background.start(session.items, session.config._tmp_path_factory.mktemp("background"))
 
 
 def pytest_unconfigure(config):

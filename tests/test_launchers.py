@@ -17,6 +17,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from certgym.sweep import read_records
+from certgym.utils import THREAD_VARS
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = str(ROOT / "conf")
@@ -95,7 +96,10 @@ def _tiny_sweep(launcher: str, sweep: Path, extra=(), env=None):
         f"hydra.sweep.dir={sweep}",
         *extra,
     ]
-    run_env = {**os.environ, "CERTGYM_PROGRESS": "0"} if env is None else env
+    if env is None:  # the jobs' threads come from the launcher, not from the suite's own cap
+        env = {k: v for k, v in os.environ.items() if k not in THREAD_VARS}
+        env["CERTGYM_PROGRESS"] = "0"
+    run_env = env
     out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900, env=run_env)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
     recs = [r for r in read_records(sweep) if r.get("app") == "benchmark"]

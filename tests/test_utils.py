@@ -51,8 +51,11 @@ def test_limit_threads(monkeypatch):
     import torch
 
     before = torch.get_num_threads()
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        monkeypatch.delenv(var, raising=False)  # conftest set them: start from none
+    torch.set_num_threads(2)
     try:
-        assert limit_threads(None) is None
+        assert limit_threads(None) is None and torch.get_num_threads() == 2
         assert limit_threads(1) == 1 and torch.get_num_threads() == 1
         import os
 
