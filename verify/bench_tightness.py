@@ -18,8 +18,8 @@ verifier settings run on the same policy:
 - `split K=512 unbudgeted`: boxes with K = 512 (conf/verify/thorough.yaml), only for Acrobot
   at 25 px, whose goal sets no time limit, and without the budget;
 - `tight K=512 fine unbudgeted`: the verifier's default with K = 512 (`verify.max_cells=512`),
-  only for CartPole at 25 px and T = 10, without the budget: how far more cells go on the
-  width-ratio goal when time is not counted.
+  only for CartPole at 25 and 50 px and T = 10, without the budget: how far more cells go on
+  the goals when time is not counted.
 
 Each run's verification time is capped by `--budget` seconds (the run then reports the steps it
 completed). For each: the final step's width ratio per variable (box width over the sampled
@@ -82,7 +82,7 @@ SETTINGS = {
 # settings that run only for these (env, size, horizon)s, without --budget
 ONLY = {
     "split K=512 unbudgeted": {("acrobot", 25, 10)},
-    "tight K=512 fine unbudgeted": {("cartpole", 25, 10)},
+    "tight K=512 fine unbudgeted": {("cartpole", 25, 10), ("cartpole", 50, 10)},
 }
 GOALS = """\
 Goals (issue 11), from the paper's boxes on this 2-core CPU:
