@@ -127,7 +127,7 @@ def start(items, root: Path | None = None) -> None:
     todo = []
     for item in items:
         cmd = getattr(getattr(item, "function", None), "_background", None)
-        if cmd is not None and not cmd._started and cmd not in todo:
+        if cmd is not None and not cmd._started:  # (set below: each command once)
             cmd._started = True
             todo.append(cmd)
     if todo:

@@ -99,8 +99,7 @@ def _tiny_sweep(launcher: str, sweep: Path, extra=(), env=None):
     if env is None:  # the jobs' threads come from the launcher, not from the suite's own cap
         env = {k: v for k, v in os.environ.items() if k not in THREAD_VARS}
         env["CERTGYM_PROGRESS"] = "0"
-    run_env = env
-    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900, env=run_env)
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900, env=env)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
     recs = [r for r in read_records(sweep) if r.get("app") == "benchmark"]
     assert sorted(r["px"] for r in recs) == [8, 10] and all(r["status"] == "ok" for r in recs)
