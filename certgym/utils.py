@@ -4,17 +4,20 @@ Holds `progress` (a `tqdm` bar on a terminal, the library SB3's `progress_bar=Tr
 log, one line when the stage ends), `stage` (a context manager that reports one stage of work,
 such as loading a policy, in the same two styles), `guess_angles` (the state variables that
 reports show in degrees), `limit_threads` (cap torch's and the BLAS libraries' threads, so
-parallel jobs do not oversubscribe the cores), `timed` (best-of timing of a callable) and
-`machine_info` (what benchmark tables print beside their figures).
+parallel jobs do not oversubscribe the cores), `kept_heap` (freed memory kept in the process
+while a reach run allocates), `timed` (best-of timing of a callable) and `machine_info` (what
+benchmark tables print beside their figures).
 Nothing here imports torch until it is needed.
 """
 
 from __future__ import annotations
 
+import ctypes
 import os
 import platform
 import re
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
@@ -148,6 +151,63 @@ def limit_threads(n: int | None) -> int | None:
 
         torch.set_num_threads(n)
     return n
+
+
+# glibc's mallopt parameters, and the thresholds its own adjustment never goes beyond
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MMAP_MAX, _TRIM_MAX = 32 << 20, 64 << 20
+_HEAP = {"depth": 0, "libc": False, "set": False}
+_HEAP_LOCK = threading.Lock()
+
+
+def _glibc():
+    """The C library when it is glibc (with mallopt and malloc_trim), else None."""
+    if _HEAP["libc"] is False:
+        lib = None
+        try:
+            c = ctypes.CDLL(None)
+            if all(hasattr(c, f) for f in ("gnu_get_libc_version", "mallopt", "malloc_trim")):
+                lib = c
+        except OSError:
+            pass
+        _HEAP["libc"] = lib
+    return _HEAP["libc"]
+
+
+@contextmanager
+def kept_heap():
+    """Keep freed memory in the process while the block runs; hand it back at the end.
+
+    A reach run allocates and frees tensors of 1 to 50 MB thousands of times. glibc serves
+    blocks above its mmap threshold with fresh pages from the kernel and gives the free top
+    of its heap back above its trim threshold; either way the next tensor faults its pages in
+    again, zeroed by the kernel: 5 to 7 s of system time in a 60 s run (CartPole 25 px, 384
+    cells; about 1 s with this). Inside the block (nested blocks count once) both thresholds
+    are out of reach. At its end they are set to 32 and 64 MiB, the ceilings of glibc's own
+    adjustment (which setting them turns off for the process), and `malloc_trim` returns the
+    free memory. Outside glibc, nothing changes."""
+    libc = _glibc()
+    if libc is None:
+        yield
+        return
+    with _HEAP_LOCK:
+        _HEAP["depth"] += 1
+        # the mmap threshold first: a trim threshold set alone would fix it at 128 KiB
+        if _HEAP["depth"] == 1:
+            _HEAP["set"] = any(
+                libc.mallopt(_M_MMAP_THRESHOLD, ctypes.c_int(v)) for v in (2**31 - 1, _MMAP_MAX)
+            )
+            if _HEAP["set"]:
+                libc.mallopt(_M_TRIM_THRESHOLD, ctypes.c_int(2**31 - 1))
+    try:
+        yield
+    finally:
+        with _HEAP_LOCK:
+            _HEAP["depth"] -= 1
+            if _HEAP["depth"] == 0 and _HEAP["set"]:
+                libc.mallopt(_M_MMAP_THRESHOLD, ctypes.c_int(_MMAP_MAX))
+                libc.mallopt(_M_TRIM_THRESHOLD, ctypes.c_int(_TRIM_MAX))
+                libc.malloc_trim(ctypes.c_size_t(0))
 
 
 def timed(fn: Callable[[], object], repeat: int = 3, warmup: int = 1) -> float:

@@ -64,3 +64,66 @@ def test_limit_threads(monkeypatch):
         torch.set_num_threads(before)
     with pytest.raises(ValueError, match="limit_threads: threads must be an integer >= 1"):
         limit_threads(0)
+
+
+class _FakeLibc:
+    """Records mallopt and malloc_trim calls; `accept` says which mmap thresholds glibc takes."""
+
+    def __init__(self, accept=lambda v: True):
+        self.calls, self.accept = [], accept
+
+    def mallopt(self, param, value):
+        self.calls.append(("mallopt", param, value.value))
+        return int(param != -3 or self.accept(value.value))
+
+    def malloc_trim(self, pad):
+        self.calls.append(("trim", pad.value))
+        return 1
+
+
+def test_kept_heap_raises_the_thresholds_once_and_restores_them(monkeypatch):
+    """The outermost block raises the mmap threshold, then the trim one; nested blocks change
+    nothing; the end (after an error too) sets glibc's ceilings and trims."""
+    from certgym import utils
+
+    fake = _FakeLibc()
+    monkeypatch.setitem(utils._HEAP, "libc", fake)
+    with pytest.raises(RuntimeError):
+        with utils.kept_heap():
+            with utils.kept_heap():
+                assert fake.calls == [("mallopt", -3, 2**31 - 1), ("mallopt", -1, 2**31 - 1)]
+            assert len(fake.calls) == 2
+            raise RuntimeError("inside")
+    assert fake.calls[2:] == [
+        ("mallopt", -3, 32 << 20),
+        ("mallopt", -1, 64 << 20),
+        ("trim", 0),
+    ]
+    assert utils._HEAP["depth"] == 0
+
+
+def test_kept_heap_leaves_a_libc_alone_that_refuses_the_mmap_threshold(monkeypatch):
+    """Setting the trim threshold alone would pin the mmap one at 128 KiB: when glibc refuses
+    every mmap threshold offered, nothing is set, and nothing is restored."""
+    from certgym import utils
+
+    fake = _FakeLibc(accept=lambda v: v <= 32 << 20)
+    monkeypatch.setitem(utils._HEAP, "libc", fake)
+    with utils.kept_heap():
+        pass
+    assert [c[:2] for c in fake.calls[:3]] == [("mallopt", -3), ("mallopt", -3), ("mallopt", -1)]
+    fake = _FakeLibc(accept=lambda v: False)
+    monkeypatch.setitem(utils._HEAP, "libc", fake)
+    with utils.kept_heap():
+        pass
+    assert fake.calls == [("mallopt", -3, 2**31 - 1), ("mallopt", -3, 32 << 20)]
+
+
+def test_kept_heap_finds_glibc_here_or_does_nothing():
+    from certgym import utils
+
+    lib = utils._glibc()
+    assert lib is None or hasattr(lib, "malloc_trim")
+    with utils.kept_heap():
+        x = bytearray(100 << 20)  # above glibc's mmap ceiling
+    assert len(x) == 100 << 20

@@ -125,30 +125,69 @@ def _uniform(entity: Entity, fx0: Tensor, cx1: Tensor, fy0: Tensor, cy1: Tensor)
     texel of that block, the zero texels beyond the sprite included, has one value c, the
     interpolant is c on the whole rectangle (its weights sum to 1), which is its exact range.
 
-    The block holds one value when no two neighbours in it differ: summed-area tables of the
-    horizontal and the vertical differences give each block's count in four lookups each.
     The sprite is padded with one ring of zero texels; clamping a block's columns and rows
     into the padded sprite keeps its set of values, since every texel beyond the ring is 0
-    as well."""
-    s = entity.sprite.to(fx0.device)
+    as well. Which blocks of the padded sprite hold one value is tabulated once per sprite
+    (`_block_table`), so a rectangle costs one lookup."""
     H, W = entity.height, entity.width
-    p = torch.nn.functional.pad(s, (1, 1, 1, 1))  # (4, H + 2, W + 2)
-    dh = (p[:, :, 1:] != p[:, :, :-1]).any(0)  # (H + 2, W + 1): texel (r, c) vs (r, c + 1)
-    dv = (p[:, 1:] != p[:, :-1]).any(0)  # (H + 1, W + 2): texel (r, c) vs (r + 1, c)
-    sh = torch.nn.functional.pad(dh.long().cumsum(0).cumsum(1), (1, 0, 1, 0))  # (H+3, W+2)
-    sv = torch.nn.functional.pad(dv.long().cumsum(0).cumsum(1), (1, 0, 1, 0))  # (H+2, W+3)
+    table, values = _block_table(entity, fx0.device)
     # the block's first and last column and row in the padded sprite
     c0, c1 = ((t + 1.0).clamp_(0.0, W + 1.0).long() for t in (fx0, cx1))
     r0, r1 = ((t + 1.0).clamp_(0.0, H + 1.0).long() for t in (fy0, cy1))
+    if table is None:  # a large sprite: the counts from summed-area tables, 8 lookups
+        return _uniform_counts(entity, values, c0, c1, r0, r1)
+    h, w = H + 2, W + 2
+    flat = table[((r0 * h + r1) * w + c0) * w + c1]
+    return flat, values[r0 * w + c0]  # (*shape, 4)
+
+
+# Sprites whose table of blocks (rows r0 <= r1 by columns c0 <= c1 of the padded sprite, all
+# pairs stored) has at most this many entries get one; larger ones count per rectangle.
+_TABLE_MAX = 1 << 22
+
+
+def _block_table(entity: Entity, device):
+    """For the sprite padded with a ring of zeros, (H + 2, W + 2): a flat boolean table over
+    (r0, r1, c0, c1) of whether the block rows r0..r1 x columns c0..c1 holds one value (None
+    for a sprite too large to tabulate), and the padded texels (pixel-major, (.., 4)). Cached
+    on the entity for its current sprite."""
+    got = getattr(entity, "_block_cache", None)
+    if got is not None and got[0] is entity.sprite and got[1] == device:
+        return got[2], got[3]
+    p = torch.nn.functional.pad(entity.sprite.to(device), (1, 1, 1, 1))  # (4, H + 2, W + 2)
+    h, w = p.shape[1:]
+    values = p.reshape(4, -1).t().contiguous()
+    table = None
+    if h * h * w * w <= _TABLE_MAX:
+        r = torch.arange(h, device=device)
+        c = torch.arange(w, device=device)
+        r0, r1, c0, c1 = torch.meshgrid(r, r, c, c, indexing="ij")
+        table = (_block_counts(p, c0, c1, r0, r1) == 0).reshape(-1)
+    entity._block_cache = (entity.sprite, device, table, values)
+    return table, values
+
+
+def _uniform_counts(entity: Entity, values: Tensor, c0, c1, r0, r1):
+    p = torch.nn.functional.pad(entity.sprite.to(c0.device), (1, 1, 1, 1))
+    return _block_counts(p, c0, c1, r0, r1) == 0, values[r0 * p.shape[2] + c0]
+
+
+def _block_counts(p: Tensor, c0, c1, r0, r1) -> Tensor:
+    """How many pairs of neighbouring texels differ within the blocks rows r0..r1 x columns
+    c0..c1 of the padded sprite p (4, h, w): summed-area tables of the horizontal and the
+    vertical differences give each block's count in four lookups each."""
+    dh = (p[:, :, 1:] != p[:, :, :-1]).any(0)  # (h, w - 1): texel (r, c) vs (r, c + 1)
+    dv = (p[:, 1:] != p[:, :-1]).any(0)  # (h - 1, w): texel (r, c) vs (r + 1, c)
+    sh = torch.nn.functional.pad(dh.long().cumsum(0).cumsum(1), (1, 0, 1, 0))  # (h + 1, w)
+    sv = torch.nn.functional.pad(dv.long().cumsum(0).cumsum(1), (1, 0, 1, 0))  # (h, w + 1)
     # horizontal differences in rows r0..r1, columns c0..c1-1 (entry [i, j] of sh sums dh
     # over rows < i and columns < j); vertical ones in rows r0..r1-1, columns c0..c1
     fh, fv = sh.view(-1), sv.view(-1)
-    nh = W + 2
-    nv = W + 3
+    nh = p.shape[2]
+    nv = nh + 1
     count = fh[(r1 + 1) * nh + c1] - fh[r0 * nh + c1] - fh[(r1 + 1) * nh + c0] + fh[r0 * nh + c0]
     count += fv[r1 * nv + c1 + 1] - fv[r0 * nv + c1 + 1] - fv[r1 * nv + c0] + fv[r0 * nv + c0]
-    val = p.reshape(4, -1).t()[r0 * nh + c0]  # (*shape, 4)
-    return count == 0, val
+    return count
 
 
 def _constant_range(val: Tensor, under):

@@ -17,6 +17,7 @@ from certgym.reach.config import ReachConfig
 from certgym.reach.loop import envelope, refine, run
 from certgym.reach.result import ReachResult
 from certgym.reach.step import Deployed, Stepper
+from certgym.utils import kept_heap
 
 
 def _pair(v, what: str) -> tuple[float, float]:
@@ -149,7 +150,15 @@ def reach(
     if env.scene.nuisance != scene.nuisance:
         env = _rewrapped(env, scene)
 
-    # SET-UP
+    # SET-UP and RUN, with freed memory kept in the process (see `kept_heap`)
+    with kept_heap():
+        return _set_up_and_run(pol, scene, system, env, cfg, ib, props, horizon, policy_path)
+
+
+def _set_up_and_run(pol, scene, system, env, cfg, ib, props, horizon, policy_path):
+    """`reach` once its inputs are checked: the cells' set-up, the sampled trajectories, the
+    loop and its check."""
+    names = scene.state_names
     stepper = Stepper(pol, scene, system, env, cfg)
     wrapped = system.wrapped_index
     lo0 = torch.as_tensor(ib[:, 0], dtype=DTYPE)

@@ -166,12 +166,18 @@ def _block_values(e: Entity, x0, x1, y0, y1):
     return torch.tensor(counts), torch.tensor(first, dtype=DTYPE)
 
 
+@pytest.mark.parametrize("table", [True, False])
 @pytest.mark.parametrize("with_under", [False, True])
-def test_rectangles_over_one_value_get_it_exactly(with_under, monkeypatch):
+def test_rectangles_over_one_value_get_it_exactly(with_under, table, monkeypatch):
     """A rectangle whose texels (the zeros around the sprite included) hold one value gets
     that value, padded as the lattice's, at any width and far outside the sprite; the others
-    get the lattice's ranges bit for bit. Sampled values lie inside at tolerance 0."""
+    get the lattice's ranges bit for bit. Sampled values lie inside at tolerance 0. Both ways
+    of finding the one-value blocks: the sprite's table of blocks, and the per-rectangle
+    counts that sprites too large for a table use."""
+    if not table:
+        monkeypatch.setattr(texels, "_TABLE_MAX", 0)
     e = _plateaus()
+    assert (texels._block_table(e, torch.device("cpu"))[0] is None) is not table
     g = torch.Generator().manual_seed(11)
     n = 600
     x0 = torch.rand(n, generator=g, dtype=DTYPE) * 22.0 - 3.0
