@@ -355,6 +355,15 @@ def footprint_intervals(
     return CellIntervals(fp.index, lo, hi, grid)
 
 
+def _dot_last(a: Tensor, w: Tensor) -> Tensor:
+    """sum_j a[..., j] w[..., j] over a short last axis, as elementwise products (a reduction
+    over a few entries per row costs more than the products)."""
+    out = a[..., 0] * w[..., 0]
+    for j in range(1, a.shape[-1]):
+        out = out + a[..., j] * w[..., j]
+    return out
+
+
 def fit_lines(cells: CellIntervals, d: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Sound affine bounds in the box variables from per-cell intervals.
 
@@ -362,32 +371,40 @@ def fit_lines(cells: CellIntervals, d: int) -> tuple[Tensor, Tensor, Tensor, Ten
     lA @ z + lb <= m_q <= value <= M_q <= uA @ z + ub.
     """
     grid = cells.grid
-    m, M = cells.lo, cells.hi  # (B, P, Q, C)
-    B, P, Q, C = m.shape
+    B, P, Q, C = cells.lo.shape
     dims = list(grid.dims)
     if not dims:
-        z = torch.zeros(B, P, C, d, dtype=DTYPE, device=m.device)
-        return z, m.amin(2), z.clone(), M.amax(2)
+        z = torch.zeros(B, P, C, d, dtype=DTYPE, device=cells.lo.device)
+        return z, cells.lo.amin(2), z.clone(), cells.hi.amax(2)
+    # the cells last: every product and reduction over them runs along contiguous rows
+    m = cells.lo.transpose(2, 3).contiguous()  # (B, P, C, Q)
+    M = cells.hi.transpose(2, 3).contiguous()
     c = grid.centres  # (B, Q, k)
     r = grid.radius  # (B, k)
+    k = c.shape[-1]
     cbox = c.mean(1)  # (B, k): the box centre
     X = torch.cat([c - cbox[:, None], torch.ones(B, Q, 1, dtype=DTYPE, device=m.device)], -1)
-    pinv = torch.linalg.pinv(X)  # (B, k + 1, Q)
+    # (B, Q, k), and a zero column for k = 1: a product with one column is a matrix-vector
+    # one, whose rounding differs between a batch and its boxes alone
+    pinv = torch.linalg.pinv(X)[:, : max(k, 2)].transpose(1, 2)
+    if k == 1:
+        pinv = torch.cat([pinv[..., :1], torch.zeros_like(pinv[..., :1])], -1)
+    cT = c.transpose(1, 2)  # (B, k, Q)
 
     def slope(y):  # least-squares slopes through the cells, (B, P, C, k)
-        return torch.einsum("bjq,bpqc->bpcj", pinv[:, :-1], y)
+        return (y.reshape(B, P * C, Q) @ pinv)[..., :k].reshape(B, P, C, k)
 
-    mid = 0.5 * (m + M)
-    s_mid, s_m, s_M = slope(mid), slope(m), slope(M)
-    zero = torch.zeros(B, P, C, len(dims), dtype=DTYPE, device=m.device)
+    s_mid, s_m, s_M = slope(0.5 * (m + M)), slope(m), slope(M)
+    zero = torch.zeros(B, P, C, k, dtype=DTYPE, device=m.device)
     cmag = (c.abs().amax(1) + r)[:, None, None]
 
     def terms(a):  # a.c_q, the reach of a over a cell, and its rounding pad (None: a = 0)
         if a is None:
             return None, None, 8 * 2.0**-52
-        az = torch.einsum("bpcj,bqj->bpqc", a, c)
-        reach = (a.abs() * r[:, None, None]).sum(-1)  # max over a cell of |a.(z - c_q)|
-        return az, reach, 8 * 2.0**-52 * (1.0 + (a.abs() * cmag).sum(-1))
+        az = (a.reshape(B, P * C, k) @ cT).reshape(B, P, C, Q)
+        aa = a.abs()
+        reach = _dot_last(aa, r[:, None, None])  # max over a cell of |a.(z - c_q)|
+        return az, reach, 8 * 2.0**-52 * (1.0 + _dot_last(aa, cmag))
 
     t_mid = terms(s_mid)  # (shared by both sides)
 
@@ -395,16 +412,16 @@ def fit_lines(cells: CellIntervals, d: int) -> tuple[Tensor, Tensor, Tensor, Ten
         # b = min_q (m_q - max_{z in q} a.z)  (lower)   or   max_q (M_q - min_{z in q} a.z)
         az, reach, pad = t
         if az is None:  # a = 0: nothing to take off but the pad
-            return vals.amin(2) - pad if lower else vals.amax(2) + pad
+            return vals.amin(-1) - pad if lower else vals.amax(-1) + pad
         if lower:
-            return (vals - az).amin(2) - reach - pad
-        return (vals - az).amax(2) + reach + pad
+            return (vals - az).amin(-1) - reach - pad
+        return (vals - az).amax(-1) + reach + pad
 
     def best(cands, vals, lower):
         out_a, out_b, out_v = None, None, None
         for a, t in cands:
             b = offset(a, t, vals, lower)
-            v = (a * cbox[:, None, None]).sum(-1) + b  # mean over the box
+            v = _dot_last(a, cbox[:, None, None]) + b  # mean over the box
             if out_a is None:
                 out_a, out_b, out_v = a, b, v
                 continue
