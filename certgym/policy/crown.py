@@ -112,6 +112,11 @@ def _mag(lo: Tensor, hi: Tensor) -> Tensor:
     return torch.maximum(lo.abs(), hi.abs())
 
 
+# features narrower than this enter the fused input's substitution by their interval (the
+# float32 pads of a pixel no sprite edge crosses leave it 4.8e-7 wide at two entities)
+_FLAT = 1e-6
+
+
 def _absdot(lam: Tensor, v: Tensor) -> Tensor:
     """sum over the trailing dims of |lam| * v for lam (B, c, *S) and v (B, *S): (B, c)."""
     B, c = lam.shape[:2]
@@ -215,7 +220,11 @@ class _Input:
             base.abs() @ Wabs.t() + op.W.abs() @ t.abs() + (0.0 if op.b is None else op.b.abs())
         )
         self.xb = x.bounds  # LinearBounds (B, K)
-        self._stack(self.xb)
+        # Features narrower than _FLAT (pixels a cell's sprite never moves across: their
+        # value up to the float32 pads, three quarters of a CartPole cell's) enter by their
+        # interval; see `substitute`
+        flat = (self.xb.hi - self.xb.lo) <= _FLAT
+        self._stack(self.xb, flat)
         mx = _mag(self.xb.lo, self.xb.hi)  # (B, K)
         self.h = op.W.shape[0]
         Wabs = self.Wa.abs()
@@ -234,12 +243,30 @@ class _Input:
         self.lam_err = (
             self.lam_err + gamma(self.h + self.K + 3) * (Wabs @ self.vin[..., None])[..., 0]
         )
+        # lam_k = lam Wa, the one product per pass that is as wide as the input, is taken on
+        # each cell's other features only (`Wv`, `radv`: as many columns as the cell with most
+        # has; the rest of that cell's columns are flat ones, exact there too). A flat
+        # feature's rad is (0, r_k), and sum_k |lam_k| r_k <= |lam| (|Wa| r) over the flat
+        # ones left out (`flat_rad`, (B, h)): at most some 1e-4 looser, on bounds about 1 wide
+        order = torch.argsort(flat.to(torch.int8), dim=1, stable=True)
+        nv = int((~flat).sum(1).max()) if self.K else 0
+        sel = order[:, :nv]
+        self.Wv = self.Wa.gather(2, sel[:, None].expand(-1, self.h, -1))  # (B, h, nv)
+        self.radv = self.rad.gather(1, sel[..., None].expand(-1, -1, self.rad.shape[-1]))
+        rest = torch.ones_like(flat).scatter_(1, sel, False)
+        self.flat_rad = (Wabs @ torch.where(rest, self.rad[..., -1], 0.0)[..., None])[..., 0]
 
-    def _stack(self, xb: LinearBounds) -> None:
+    def _stack(self, xb: LinearBounds, flat: Tensor | None = None) -> None:
         """[A | b] of each side, (B, K, d + 1), so one product gives a bound's A and b, and
-        the interval (the input of op 0 when nothing is fused)."""
+        the interval (the input of op 0 when nothing is fused). Features where `flat` (B, K)
+        holds get their interval instead, [0 | lo] and [0 | hi] (sound: lo <= x <= hi)."""
         self.low = torch.cat([xb.lA, xb.lb[..., None]], -1)
         self.up = torch.cat([xb.uA, xb.ub[..., None]], -1)
+        if flat is not None:
+            f = flat[..., None]
+            zero = torch.zeros_like(xb.lA)
+            self.low = torch.where(f, torch.cat([zero, xb.lo[..., None]], -1), self.low)
+            self.up = torch.where(f, torch.cat([zero, xb.hi[..., None]], -1), self.up)
         self.interval = (xb.lo, xb.hi)
         self.K = self.low.shape[1]
         self.mid = 0.5 * self.low + 0.5 * self.up
@@ -280,10 +307,15 @@ class _Input:
         # lam+ low + lam- up = lam mid - |lam| rad, mid and rad the half sum and half
         # difference of the two sides' [A | b] (their rounding is within the `vin` term)
         if self.fused:
-            lam_k = lam @ self.Wa  # (B, c, K)
+            lam_k = lam @ self.Wv  # (B, c, nv): the features that are not flat, and a few
             off = (lam @ self.wb[..., None])[..., 0]
             err = torch.zeros_like(off) if folded else _absdot(lam, self.lam_err)
-            Ab = lam @ self.Wmid - lam_k.abs() @ self.rad  # (B, c, d + 1)
+            Ab = lam @ self.Wmid - lam_k.abs() @ self.radv  # (B, c, d + 1)
+            # the flat features left out: sum_k |lam_k| r_k <= |lam| flat_rad, whose own
+            # rounding (h + K terms) goes to err; the subtraction's, to b's 4 U |b| below
+            t = _absdot(lam, self.flat_rad)
+            Ab[..., -1] -= t
+            err = err + gamma(self.h + self.K + 4) * t
         else:
             lam_k = lam.reshape(lam.shape[:2] + (-1,))
             off = torch.zeros(lam.shape[:2], dtype=DTYPE, device=lam.device)

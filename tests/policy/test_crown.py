@@ -153,6 +153,64 @@ def test_sparse_observation_input_matches_dense():
     assert_network_sound(module, v, y, a, z, what="CROWN bound (sparse input)")
 
 
+def _flat_features(box, n, g, width, centre):
+    """n features at most `width` wide: constants padded to [v - w/2, v + w/2], and tiny
+    affine functions of z around v (a linear part the substitution drops)."""
+    B = box.batch
+    v = centre + torch.rand(B, n, generator=g, dtype=DTYPE)
+    w = width * torch.rand(B, n, generator=g, dtype=DTYPE)
+    w[:, 0] = width  # as wide as a flat feature can be
+    w[:, 1] = 0.0  # exact
+    const = LinearBounds.from_interval(v - w / 2, v + w / 2, box)
+    span = float((box.hi - box.lo).abs().sum(1).max()) + 1.0
+    tiny = random_affine(box, n, g, scale=0.5, slack=0.1) * (width / (8.0 * span)) + v
+    return LinearBounds.cat([const, tiny], 1)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    act=st.sampled_from(["relu", "tanh"]),
+    width=st.sampled_from([0.0, 1e-9, 4.8e-7, 1e-6]),
+    box_width=st.sampled_from([0.0, 0.3, 3.0]),
+    centre=st.sampled_from([0.0, 0.5, 1e3]),
+)
+def test_flat_features_enter_the_substitution_by_their_interval(
+    seed, act, width, box_width, centre
+):
+    """A sparse input whose features are mostly flat (at most `_FLAT` wide, as the pixels no
+    sprite edge crosses): CROWN's bounds hold at every sample, at tolerance 0 (flat features
+    at their lower and upper functions too), and are within 1e-6 of those computed with every
+    feature taken exactly (`_FLAT` below 0)."""
+    import importlib
+
+    crown_mod = importlib.import_module("certgym.policy.crown")
+
+    g = torch.Generator().manual_seed(seed)
+    box = random_box(3, g, box_width, batch=3)
+    B, F = 3, 60
+    moving = random_affine(box, 6, g, scale=0.3)
+    xb = LinearBounds.cat([moving, _flat_features(box, 9, g, width, centre)], 1)
+    K = xb.shape[1]
+    base = torch.rand(B, F, generator=g, dtype=DTYPE)
+    index = torch.stack([torch.randperm(F, generator=g)[:K] for _ in range(B)])
+    index[1, -2:] = F  # padding slots
+    sparse = ObservationBounds(base, index, xb)
+    module = nn.Sequential(nn.Flatten(), *mlp(F, [12, 12], act, seed % 1000))
+    net = Network(module, (F,))
+    out = crown(net, sparse)
+    z = sample_box(box, 300, g)
+    dense = sparse.dense()
+    v = sample_inside(dense, z, g)
+    y = net(v.reshape(-1, F)).reshape(B, z.shape[1], -1)
+    assert_network_sound(module, v, y, out, z, what="CROWN bound (flat features)")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(crown_mod, "_FLAT", -1.0)
+        exact = crown(net, sparse)
+    for a, b in ((out.lower(), exact.lower()), (exact.upper(), out.upper())):
+        assert (a <= b + 1e-12).all() and (b - a <= 1e-6 * (1.0 + centre)).all()
+
+
 def test_clamp_affine_identity_layers_sound():
     g = torch.Generator().manual_seed(2)
     box = random_box(4, g, 2.0)
