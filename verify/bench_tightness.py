@@ -17,6 +17,8 @@ verifier settings run on the same policy:
   conf/verify/default.yaml);
 - `split K=512 unbudgeted`: boxes with K = 512 (conf/verify/thorough.yaml), only for Acrobot
   at 25 px, whose goal sets no time limit, and without the budget;
+- `tight K=384 fine`: the verifier's default with K = 384 (`verify.max_cells=384`), only for
+  CartPole at 25 and 50 px and T = 10, within the budget;
 - `tight K=512 fine unbudgeted`: the verifier's default with K = 512 (`verify.max_cells=512`),
   only for CartPole at 25 and 50 px and T = 10, without the budget: how far more cells go on
   the goals when time is not counted.
@@ -75,13 +77,18 @@ SETTINGS = {
     "split K=512 unbudgeted": dict(
         mode="tight", max_cells=512, split_depth=8, cut_order="score", **_COARSE
     ),
+    "tight K=384 fine": dict(  # the default with verify.max_cells=384
+        mode="tight", max_cells=384, split_depth=12, cells=32, fine_cells=128
+    ),
     "tight K=512 fine unbudgeted": dict(  # the default with verify.max_cells=512
         mode="tight", max_cells=512, split_depth=12, cells=32, fine_cells=128
     ),
 }
-# settings that run only for these (env, size, horizon)s, without --budget
+# settings that run only for these (env, size, horizon)s (those named `unbudgeted` without
+# --budget)
 ONLY = {
     "split K=512 unbudgeted": {("acrobot", 25, 10)},
+    "tight K=384 fine": {("cartpole", 25, 10), ("cartpole", 50, 10)},
     "tight K=512 fine unbudgeted": {("cartpole", 25, 10), ("cartpole", 50, 10)},
 }
 GOALS = """\
@@ -348,7 +355,7 @@ def main(argv=None) -> None:
                         box,
                         props,
                         setting,
-                        None if setting in ONLY else args.budget,
+                        None if setting.endswith("unbudgeted") else args.budget,
                         samples,
                         x0,
                     )
