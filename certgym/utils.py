@@ -185,8 +185,9 @@ def kept_heap():
     cells; about 1 s with this). Inside the block (nested blocks count once) both thresholds
     are out of reach. At its end they are set to 32 and 64 MiB, the ceilings of glibc's own
     adjustment (which setting them turns off for the process), and `malloc_trim` returns the
-    free memory. Outside glibc, nothing changes."""
-    libc = _glibc()
+    free memory. Outside glibc, or with CERTGYM_KEEP_HEAP=0 (a process that sets its own
+    thresholds), nothing changes."""
+    libc = None if os.environ.get("CERTGYM_KEEP_HEAP") == "0" else _glibc()
     if libc is None:
         yield
         return

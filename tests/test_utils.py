@@ -119,6 +119,21 @@ def test_kept_heap_leaves_a_libc_alone_that_refuses_the_mmap_threshold(monkeypat
     assert fake.calls == [("mallopt", -3, 2**31 - 1), ("mallopt", -3, 32 << 20)]
 
 
+def test_kept_heap_off_with_the_environment_variable(monkeypatch):
+    from certgym import utils
+
+    fake = _FakeLibc()
+    monkeypatch.setitem(utils._HEAP, "libc", fake)
+    monkeypatch.setenv("CERTGYM_KEEP_HEAP", "0")
+    with utils.kept_heap():
+        pass
+    assert fake.calls == []
+    monkeypatch.setenv("CERTGYM_KEEP_HEAP", "1")
+    with utils.kept_heap():
+        pass
+    assert len(fake.calls) == 5
+
+
 def test_kept_heap_finds_glibc_here_or_does_nothing():
     from certgym import utils
 
