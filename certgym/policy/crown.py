@@ -251,8 +251,11 @@ class _Input:
         order = torch.argsort(flat.to(torch.int8), dim=1, stable=True)
         nv = int((~flat).sum(1).max()) if self.K else 0
         sel = order[:, :nv]
-        self.Wv = self.Wa.gather(2, sel[:, None].expand(-1, self.h, -1))  # (B, h, nv)
-        self.radv = self.rad.gather(1, sel[..., None].expand(-1, -1, self.rad.shape[-1]))
+        if nv == self.K:  # (no flat feature left out: the columns as they are)
+            self.Wv, self.radv = self.Wa, self.rad
+        else:
+            self.Wv = self.Wa.gather(2, sel[:, None].expand(-1, self.h, -1))  # (B, h, nv)
+            self.radv = self.rad.gather(1, sel[..., None].expand(-1, -1, self.rad.shape[-1]))
         rest = torch.ones_like(flat).scatter_(1, sel, False)
         self.flat_rad = (Wabs @ torch.where(rest, self.rad[..., -1], 0.0)[..., None])[..., 0]
 
@@ -312,7 +315,9 @@ class _Input:
             err = torch.zeros_like(off) if folded else _absdot(lam, self.lam_err)
             Ab = lam @ self.Wmid - lam_k.abs() @ self.radv  # (B, c, d + 1)
             # the flat features left out: sum_k |lam_k| r_k <= |lam| flat_rad, whose own
-            # rounding (h + K terms) goes to err; the subtraction's, to b's 4 U |b| below
+            # rounding (h + K terms) goes to err. The subtraction's, U |Ab_b - t| <= U |Ab_b|
+            # + U t: the first part as for the addition of `off` below (within the slack of
+            # lam_err, which bounds |Ab_b|), the second within gamma(h + K + 4) t
             t = _absdot(lam, self.flat_rad)
             Ab[..., -1] -= t
             err = err + gamma(self.h + self.K + 4) * t

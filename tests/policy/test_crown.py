@@ -189,8 +189,26 @@ def test_flat_features_enter_the_substitution_by_their_interval(
     g = torch.Generator().manual_seed(seed)
     box = random_box(3, g, box_width, batch=3)
     B, F = 3, 60
-    moving = random_affine(box, 6, g, scale=0.3)
-    xb = LinearBounds.cat([moving, _flat_features(box, 9, g, width, centre)], 1)
+    moving = random_affine(box, 6, g, scale=0.3)  # made 1e-3 wider, never flat:
+    moving = moving + LinearBounds.from_interval(
+        torch.zeros(3, 6, dtype=DTYPE), torch.full((3, 6), 1e-3, dtype=DTYPE), box
+    )
+    flat = _flat_features(box, 9, g, width, centre)
+    xb = LinearBounds.cat([moving, flat], 1)
+    # in cell 0, three of the moving features are flat too: cells differ in how many are not,
+    # so some flat features of the others go through the exact product
+    alt = LinearBounds.cat(
+        [_flat_features(box, 3, g, width, centre)[:, :3], moving[:, 3:], flat], 1
+    )
+    first = (torch.arange(3) == 0)[:, None]
+    parts = [torch.where(first[..., None], a, b) for a, b in ((alt.lA, xb.lA), (alt.uA, xb.uA))]
+    vals = [
+        torch.where(first, a, b)
+        for a, b in zip((alt.lb, alt.ub, alt.lo, alt.hi), (xb.lb, xb.ub, xb.lo, xb.hi), strict=True)
+    ]
+    xb = LinearBounds(parts[0], vals[0], parts[1], vals[1], box, vals[2], vals[3])
+    narrow = (xb.hi - xb.lo <= 1e-6).sum(1)
+    assert narrow[0] > narrow[1] == narrow[2]
     K = xb.shape[1]
     base = torch.rand(B, F, generator=g, dtype=DTYPE)
     index = torch.stack([torch.randperm(F, generator=g)[:K] for _ in range(B)])
