@@ -22,6 +22,7 @@ from certgym.perception.pixels import (
     CellIntervals,
     Footprint,
     Grid,
+    _compact,
     cell_ranges,
     choose_grid,
     fit_lines,
@@ -315,18 +316,13 @@ def _put(Y: LinearBounds, where: Tensor, new: LinearBounds) -> LinearBounds:
     )
 
 
-def _select(mask: Tensor, a: LinearBounds, b: LinearBounds) -> LinearBounds:
-    """Per pixel (mask (B, M)), a where True else b."""
-    m3, m4 = mask[:, :, None], mask[:, :, None, None]
-    return LinearBounds(
-        torch.where(m4, a.lA, b.lA),
-        torch.where(m3, a.lb, b.lb),
-        torch.where(m4, a.uA, b.uA),
-        torch.where(m3, a.ub, b.ub),
-        a.box,
-        torch.where(m3, a.lo, b.lo),
-        torch.where(m3, a.hi, b.hi),
-    )
+def _cells_at(ci: CellIntervals, at: Tensor) -> CellIntervals:
+    """The cell intervals of positions `at` (B, M) of each box's pixel list (position P, past
+    the list, reads the last one)."""
+    P = ci.lo.shape[1]
+    w = at.clamp(max=max(P - 1, 0))
+    g = w[:, :, None, None].expand(-1, -1, *ci.lo.shape[2:])
+    return CellIntervals(ci.index.gather(1, w), ci.lo.gather(1, g), ci.hi.gather(1, g), ci.grid)
 
 
 def _in_unit(Y: LinearBounds, top: float = 1.0) -> LinearBounds:
@@ -364,9 +360,16 @@ def _composite_state(scene, box, base, first, cells):
         entities[e.name] = layer
         new = _lines(CellIntervals(fp.index, clo, chi, fp.grid), box)
         if not bool(known.all()):
-            lb = layer.bounds
-            blend = _widen(under * (1.0 - lb[:, :, 3:4]) + lb[:, :, 0:3], _COMPOSITE_PAD)
-            new = _select(known, new, blend)
+            # only the pixels over a colour not known (a tenth of the pole's, where it
+            # crosses the cart) need the layer's own lines and the blend: they are gathered
+            # to the front of each cell's list (P_e, the sink, in the slots past its count)
+            Pe = known.shape[1]
+            valid, (at,) = _compact(~known, torch.arange(Pe, device=box.device).expand_as(known))
+            at = torch.where(valid, at, Pe)
+            lb = _lines(_cells_at(layer._cells, at), box)  # (B, M, 4)
+            u = _take(under, at)
+            blend = _widen(u * (1.0 - lb[:, :, 3:4]) + lb[:, :, 0:3], _COMPOSITE_PAD)
+            new = _put(new, at, blend)
         Y = _put(Y, where, _in_unit(new, top))
     return index, Y, entities
 
