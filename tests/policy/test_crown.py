@@ -184,7 +184,7 @@ def test_flat_features_enter_the_substitution_by_their_interval(
     feature taken exactly (`_FLAT` below 0)."""
     import importlib
 
-    crown_mod = importlib.import_module("certgym.policy.crown")
+    inputs = importlib.import_module("certgym.policy.inputs")
 
     g = torch.Generator().manual_seed(seed)
     box = random_box(3, g, box_width, batch=3)
@@ -223,7 +223,7 @@ def test_flat_features_enter_the_substitution_by_their_interval(
     y = net(v.reshape(-1, F)).reshape(B, z.shape[1], -1)
     assert_network_sound(module, v, y, out, z, what="CROWN bound (flat features)")
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(crown_mod, "_FLAT", -1.0)
+        mp.setattr(inputs, "_FLAT", -1.0)
         exact = crown(net, sparse)
     for a, b in ((out.lower(), exact.lower()), (exact.upper(), out.upper())):
         assert (a <= b + 1e-12).all() and (b - a <= 1e-6 * (1.0 + centre)).all()
