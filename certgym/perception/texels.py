@@ -130,12 +130,12 @@ def _uniform(entity: Entity, fx0: Tensor, cx1: Tensor, fy0: Tensor, cy1: Tensor)
     as well. Which blocks of the padded sprite hold one value is tabulated once per sprite
     (`_block_table`), so a rectangle costs one lookup."""
     H, W = entity.height, entity.width
-    table, values = _block_table(entity, fx0.device)
+    table, p, values = _block_table(entity, fx0.device)
     # the block's first and last column and row in the padded sprite
     c0, c1 = ((t + 1.0).clamp_(0.0, W + 1.0).long() for t in (fx0, cx1))
     r0, r1 = ((t + 1.0).clamp_(0.0, H + 1.0).long() for t in (fy0, cy1))
     if table is None:  # a large sprite: the counts from summed-area tables, 8 lookups
-        return _uniform_counts(entity, values, c0, c1, r0, r1)
+        return _block_counts(p, c0, c1, r0, r1) == 0, values[r0 * (W + 2) + c0]
     h, w = H + 2, W + 2
     flat = table[((r0 * h + r1) * w + c0) * w + c1]
     return flat, values[r0 * w + c0]  # (*shape, 4)
@@ -149,11 +149,11 @@ _TABLE_MAX = 1 << 22
 def _block_table(entity: Entity, device):
     """For the sprite padded with a ring of zeros, (H + 2, W + 2): a flat boolean table over
     (r0, r1, c0, c1) of whether the block rows r0..r1 x columns c0..c1 holds one value (None
-    for a sprite too large to tabulate), and the padded texels (pixel-major, (.., 4)). Cached
-    on the entity for its current sprite."""
+    for a sprite too large to tabulate), the padded sprite, and its texels pixel-major
+    ((h w, 4)). Cached on the entity for its current sprite."""
     got = getattr(entity, "_block_cache", None)
     if got is not None and got[0] is entity.sprite and got[1] == device:
-        return got[2], got[3]
+        return got[2:]
     p = torch.nn.functional.pad(entity.sprite.to(device), (1, 1, 1, 1))  # (4, H + 2, W + 2)
     h, w = p.shape[1:]
     values = p.reshape(4, -1).t().contiguous()
@@ -163,13 +163,8 @@ def _block_table(entity: Entity, device):
         c = torch.arange(w, device=device)
         r0, r1, c0, c1 = torch.meshgrid(r, r, c, c, indexing="ij")
         table = (_block_counts(p, c0, c1, r0, r1) == 0).reshape(-1)
-    entity._block_cache = (entity.sprite, device, table, values)
-    return table, values
-
-
-def _uniform_counts(entity: Entity, values: Tensor, c0, c1, r0, r1):
-    p = torch.nn.functional.pad(entity.sprite.to(c0.device), (1, 1, 1, 1))
-    return _block_counts(p, c0, c1, r0, r1) == 0, values[r0 * p.shape[2] + c0]
+    entity._block_cache = (entity.sprite, device, table, p, values)
+    return table, p, values
 
 
 def _block_counts(p: Tensor, c0, c1, r0, r1) -> Tensor:
