@@ -134,10 +134,11 @@ def _uniform(entity: Entity, fx0: Tensor, cx1: Tensor, fy0: Tensor, cy1: Tensor)
     # the block's first and last column and row in the padded sprite
     c0, c1 = ((t + 1.0).clamp_(0.0, W + 1.0).long() for t in (fx0, cx1))
     r0, r1 = ((t + 1.0).clamp_(0.0, H + 1.0).long() for t in (fy0, cy1))
-    if table is None:  # a large sprite: the counts from summed-area tables, 8 lookups
-        return _block_counts(p, c0, c1, r0, r1) == 0, values[r0 * (W + 2) + c0]
     h, w = H + 2, W + 2
-    flat = table[((r0 * h + r1) * w + c0) * w + c1]
+    if table is None:  # a large sprite: the counts from summed-area tables, 8 lookups
+        flat = _block_counts(p, c0, c1, r0, r1) == 0
+    else:
+        flat = table[((r0 * h + r1) * w + c0) * w + c1]
     return flat, values[r0 * w + c0]  # (*shape, 4)
 
 
