@@ -199,13 +199,17 @@ class Renderer:
         operations elementwise, so the same rectangles): (B, 4) int rows (i0, i1, j0, j1) and
         (B,) whether each is there."""
         tx, ty, c, s, sc = coefs[:, 0], coefs[:, 1], coefs[:, 2], coefs[:, 3], coefs[:, 5]
-        xs = np.stack([ax * c - ay * s for ax, ay in self._geometry[i][2]], 1)  # (B, 4)
-        ys = np.stack([ay * c + ax * s for ax, ay in self._geometry[i][2]], 1)
+        xs = [ax * c - ay * s for ax, ay in self._geometry[i][2]]  # 4 x (B,)
+        ys = [ay * c + ax * s for ax, ay in self._geometry[i][2]]
+        # min and max of the four corners (NaN-propagating, like a reduction, but on whole
+        # arrays, which is faster than reducing rows of four)
+        min_x, max_x = _least(xs), _most(xs)
+        min_y, max_y = _least(ys), _most(ys)
         pos = sc >= 0
-        lo_x = np.where(pos, xs.min(1), xs.max(1))
-        hi_x = np.where(pos, xs.max(1), xs.min(1))
-        lo_y = np.where(pos, ys.min(1), ys.max(1))
-        hi_y = np.where(pos, ys.max(1), ys.min(1))
+        lo_x = np.where(pos, min_x, max_x)
+        hi_x = np.where(pos, max_x, min_x)
+        lo_y = np.where(pos, min_y, max_y)
+        hi_y = np.where(pos, max_y, min_y)
         k, n = self.scale, self.size
         lo_y = ((ty + sc * lo_y) - _MARGIN) * k - 0.5
         hi_y = ((ty + sc * hi_y) + _MARGIN) * k - 0.5
@@ -257,21 +261,26 @@ class Renderer:
         dx = self._centres[top[:, 1, None] + np.arange(W)] - tx  # (V, W)
         dy = self._centres[top[:, 0, None] + np.arange(H)] - ty  # (V, H)
         V = coefs.shape[0]
-        grid = np.empty((V, H, W, 2))
-        np.add((dx * c)[:, None, :], (dy * s)[:, :, None], out=grid[..., 0])
-        np.subtract((dy * c)[:, :, None], (dx * s)[:, None, :], out=grid[..., 1])
-        if (inv != 1.0).any():
-            grid *= inv[:, :, None, None]
-        grid += pivot
-        grid *= 2.0
-        grid += 1.0
-        grid /= size
-        grid -= 1.0
+        # the two coordinates as separate planes, so that each operation below runs over one
+        # contiguous plane with a scalar (over interleaved pairs, NumPy loops two at a time)
+        grid = np.empty((2, V, H, W))
+        np.add((dx * c)[:, None, :], (dy * s)[:, :, None], out=grid[0])
+        np.subtract((dy * c)[:, :, None], (dx * s)[:, None, :], out=grid[1])
+        scaled = (inv != 1.0).any()
+        for k in (0, 1):
+            g = grid[k]
+            if scaled:
+                g *= inv[:, :, None]
+            g += pivot[k]
+            g *= 2.0
+            g += 1.0
+            g /= size[k]
+            g -= 1.0
         # One image of V * H rows: grid_sample is a function of each grid point alone, and a
         # batch of one keeps it on one thread.
         out = F.grid_sample(
             self._sprites[i],
-            torch.from_numpy(grid).view(1, V * H, W, 2),
+            torch.from_numpy(grid).permute(1, 2, 3, 0).reshape(1, V * H, W, 2),
             mode="bilinear",
             padding_mode="zeros",
             align_corners=False,
@@ -372,6 +381,14 @@ class Renderer:
             np.clip(tonal, 0.0, 1.0, out=tonal)
             out[:] = tonal
         return out
+
+
+def _least(v: list) -> np.ndarray:
+    return np.minimum(np.minimum(v[0], v[1]), np.minimum(v[2], v[3]))
+
+
+def _most(v: list) -> np.ndarray:
+    return np.maximum(np.maximum(v[0], v[1]), np.maximum(v[2], v[3]))
 
 
 def _composite(img: np.ndarray, rect, samples: np.ndarray) -> None:

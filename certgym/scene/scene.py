@@ -103,8 +103,28 @@ class Entity:
         return self.width, self.height
 
     def support(self) -> tuple[float, float, float, float]:
-        """Sprite-coordinate rectangle (x0, y0, x1, y1) outside which bilinear sampling is 0."""
-        return -1.0, -1.0, float(self.width), float(self.height)
+        """Sprite-coordinate rectangle (x0, y0, x1, y1) outside which bilinear sampling is 0.
+
+        The texel in column x and row y is interpolated on the open square (x - 1, x + 1) x
+        (y - 1, y + 1) only (its weight is 0 from one texel centre away), so the rectangle is
+        that of the texels with any non-zero channel, one texel wider on every side:
+        transparent borders (most sprites have them) are left out. An all-zero sprite keeps
+        the whole texel grid's rectangle (-1, -1, width, height). On the edges themselves,
+        grid_sample's rounding of the coordinate may leave about 1e-16 of a texel's value;
+        every user of the rectangle widens it by a margin (at least 1e-6 px) that covers it."""
+        # cached with the sprite itself and its in-place version (a new or edited sprite
+        # is measured again)
+        cached = getattr(self, "_support", None)
+        if cached is None or cached[0] is not self.sprite or cached[1] != self.sprite._version:
+            seen = (self.sprite != 0).any(0)  # (height, width); NaN counts as non-zero
+            rows = torch.nonzero(seen.any(1)).flatten().tolist()
+            cols = torch.nonzero(seen.any(0)).flatten().tolist()
+            if rows:
+                box = (cols[0] - 1.0, rows[0] - 1.0, cols[-1] + 1.0, rows[-1] + 1.0)
+            else:
+                box = (-1.0, -1.0, float(self.width), float(self.height))
+            self._support = (self.sprite, self.sprite._version, box)
+        return self._support[2]
 
 
 def bilinear(entity: Entity, qx: Tensor, qy: Tensor) -> Tensor:

@@ -388,7 +388,7 @@ def test_successors_of_symbolic_cells_start_where_their_action_is_possible():
     from certgym.reach.step import Deployed, Stepper
 
     name = "cartpole"
-    model = tiny_policy(name, seed=2)  # (a seed on which some symbolic cells are cut)
+    model = tiny_policy(name, seed=4)  # (a seed on which some symbolic cells are cut)
     env = make_env(name, image_size=SIZE, nuisance={"camera_dx": (-0.5, 0.5)})
     system, pol = get_system(name), Deployed(model, None)
     stepper = Stepper(pol, env.scene, system, env, _cfg(mode="symbolic", split_depth=3))

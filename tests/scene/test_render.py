@@ -6,6 +6,8 @@ import math
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from certgym.bounds import DTYPE, Box, Interval, LinearBounds, ops
 from certgym.scene import Canvas, Entity, Pose, Scene, bilinear, make_scene, render
@@ -164,6 +166,61 @@ def test_entity_outside_the_frame_is_transparent():
     scene = Scene(8, ("x", "y"), [dot_entity()])
     img = render(scene, torch.tensor([[-50.0, 3.0], [3.0, 1e6]], dtype=DTYPE)).image
     assert bool((img == 1.0).all())
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    w=st.integers(1, 9),
+    h=st.integers(1, 9),
+    seed=st.integers(0, 2**31 - 1),
+    empty=st.booleans(),
+)
+def test_support_is_where_bilinear_sampling_can_be_nonzero(w, h, seed, empty):
+    """`Entity.support()` is a rectangle outside which every channel of the bilinear sample is
+    exactly 0, at tolerance 0: random sprites with random transparent borders and holes,
+    sampled at random points beyond each edge and corner, from 1e-9 texels to far away. It
+    is also the smallest such rectangle: just inside each edge some channel is non-zero. An
+    edit of the sprite in place is measured again; an all-zero sprite keeps the grid's."""
+    g = torch.Generator().manual_seed(seed)
+    sprite = torch.zeros(4, h, w, dtype=DTYPE)
+    c0, c1 = sorted(torch.randint(0, w, (2,), generator=g).tolist())
+    r0, r1 = sorted(torch.randint(0, h, (2,), generator=g).tolist())
+    if not empty:
+        block = torch.rand(4, r1 - r0 + 1, c1 - c0 + 1, generator=g, dtype=DTYPE)
+        block[:3] *= block[3:]  # premultiplied: colour at most alpha
+        block[:, torch.rand(block.shape[1:], generator=g) < 0.3] = 0.0  # holes inside
+        block[:, 0, 0] = block[:, -1, -1] = 0.5  # the corners' texels non-zero
+        block[:, 0, -1] = block[:, -1, 0] = 0.5
+        sprite[:, r0 : r1 + 1, c0 : c1 + 1] = block
+    e = Entity("e", sprite, (0.0, 0.0), lambda: Pose())
+    x0, y0, x1, y1 = e.support()
+    if empty:
+        assert (x0, y0, x1, y1) == (-1.0, -1.0, float(w), float(h))
+    else:
+        assert (x0, y0, x1, y1) == (c0 - 1.0, r0 - 1.0, c1 + 1.0, r1 + 1.0)
+    # outside: random points beyond each edge, from just beyond (1e-9 texels: more than
+    # grid_sample's rounding of the coordinate, 1e-16 here, and less than any caller's margin)
+    # to far away, the corners among them
+    n = 400
+
+    def rand():
+        return torch.rand(n, generator=g, dtype=DTYPE)
+
+    far = torch.tensor([1e-9, 1e-6, 0.5, 3.0, 1e6], dtype=DTYPE)
+    d = far[torch.randint(0, 5, (n,), generator=g)] * (1.0 + rand())
+    along_x, along_y = x0 - 1 + (x1 - x0 + 2) * rand(), y0 - 1 + (y1 - y0 + 2) * rand()
+    cx = torch.where(rand() < 0.5, x0 - d, x1 + d)
+    cy = torch.where(rand() < 0.5, y0 - d, y1 + d)
+    qx = torch.cat([x0 - d, x1 + d, along_x, along_x, cx])
+    qy = torch.cat([along_y, along_y, y0 - d, y1 + d, cy])
+    assert bool((bilinear(e, qx, qy) == 0).all())
+    if not empty:  # just inside each edge, beside a corner texel: non-zero
+        eps = 1e-3
+        inside_x = torch.tensor([x0 + eps, x1 - eps, c0, c1], dtype=DTYPE)
+        inside_y = torch.tensor([r0, r1, y0 + eps, y1 - eps], dtype=DTYPE)
+        assert bool((bilinear(e, inside_x, inside_y)[3] > 0).all())
+        e.sprite.zero_()  # an edit in place: measured again
+        assert e.support() == (-1.0, -1.0, float(w), float(h))
 
 
 # ------------------------------------------------------------------------------ bad input
