@@ -46,10 +46,15 @@ rng = np.random.default_rng(0)
 lo, hi = np.array(lo), np.array(hi)
 x0 = lo + rng.random((2000, lo.size)) * (hi - lo)
 pol = Pol(model, None)
+try:  # the main command's set-up and run keep freed memory in the process (this checkout)
+    from certgym.utils import kept_heap
+except ImportError:  # the base commit had no such block
+    from contextlib import nullcontext as kept_heap
 simulate(pol, system, env, x0[:50], 2, np.random.default_rng(1))  # warm-up
-t = time.perf_counter()
-out = simulate(pol, system, env, x0, 10, np.random.default_rng(1))
-dt = time.perf_counter() - t
+with kept_heap():
+    t = time.perf_counter()
+    out = simulate(pol, system, env, x0, 10, np.random.default_rng(1))
+    dt = time.perf_counter() - t
 print(json.dumps({"seconds": dt, "final": out[-1].tolist()}))
 """
 

@@ -20,6 +20,7 @@ rearranged algebraically, exactly, for tighter bounds; the tests check the match
 from __future__ import annotations
 
 import math
+import threading
 
 from certgym.bounds import ops
 from certgym.dynamics.system import System
@@ -75,9 +76,10 @@ def cartpole_step_batch(env, states, actions):
         return None
     states = np.asarray(states, dtype=np.float64)
     n = states.shape[0]
-    vec = _CARTPOLE_VEC.get(n)
+    cache = _CARTPOLE_VEC.__dict__  # this thread's vectorised envs, by size
+    vec = cache.get(n)
     if vec is None:
-        vec = _CARTPOLE_VEC[n] = CartPoleVectorEnv(num_envs=n)
+        vec = cache[n] = CartPoleVectorEnv(num_envs=n)
         vec.reset(seed=0)
     for name in _CARTPOLE_CONSTANTS:
         setattr(vec, name, getattr(env, name))
@@ -88,7 +90,7 @@ def cartpole_step_batch(env, states, actions):
     return np.asarray(vec.state, dtype=np.float64).T.copy()
 
 
-_CARTPOLE_VEC: dict = {}
+_CARTPOLE_VEC = threading.local()  # each thread steps its own (the sampled check's groups)
 
 
 # ---------------------------------------------------------------------------- Pendulum-v1

@@ -15,6 +15,9 @@ Reach boxes of wrapped angles are arcs; to compare, a sampled angle is shifted i
 from __future__ import annotations
 
 import copy
+import queue
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 
 import numpy as np
 import torch
@@ -45,7 +48,8 @@ def initial_samples(lo: np.ndarray, hi: np.ndarray, n: int, rng) -> np.ndarray:
 
 def _live_env(wrapper):
     """A private copy of the wrapper's inner environment to step from set states (so the
-    caller's environment keeps its own state)."""
+    caller's environment keeps its own state), or the inner environment itself when it cannot
+    be copied."""
     inner = wrapper.unwrapped
     try:
         env = copy.deepcopy(inner)
@@ -69,11 +73,13 @@ def simulate(
     one and it takes this env). Returns the states (T + 1, N, n_x) in the environment's
     coordinates.
 
-    A step's images and actions go in chunks of at most `SIM_CHUNK` states, whose arrays stay
-    in the caches. Every state's image, action and next state are what one call on the whole
-    batch gives, since each is a function of that state alone (the nuisance is drawn for all
-    steps first, in the order the steps would draw it)."""
-    env = _live_env(wrapper)
+    The states go in chunks of at most `SIM_CHUNK`, whose arrays stay in the caches. With
+    several torch threads, consecutive chunks form one group per thread, and each group runs
+    its whole trajectories on its own thread (one torch thread each; its own copy of the
+    environment and of the policy, since SB3's `predict` keeps its distribution on the
+    policy). Every state's image, action and next state are what one call on the whole batch
+    gives, since each is a function of that state alone (the nuisance is drawn for all steps
+    first, in the order the steps would draw it), so the grouping changes no result."""
     scene = wrapper.scene
     N = x0.shape[0]
     nuis = None
@@ -81,35 +87,95 @@ def simulate(
         nuis_lo = np.array([scene.nuisance[k][0] for k in scene.nuisance_names])
         nuis_hi = np.array([scene.nuisance[k][1] for k in scene.nuisance_names])
         nuis = nuis_lo + rng.random((horizon, N, nuis_lo.size)) * (nuis_hi - nuis_lo)
-    xs = [x0.astype(np.float64)]
-    discrete = system.action == "discrete"
-    n_chunks = max(1, -(-N // SIM_CHUNK))
+    x0 = x0.astype(np.float64)
+    threads = torch.get_num_threads()
+    # enough chunks for every thread, where each keeps SIM_SPLIT states or more
+    n_chunks = max(-(-N // SIM_CHUNK), min(threads, N // SIM_SPLIT), 1)
     edges = np.linspace(0, N, n_chunks + 1).round().astype(int)
-    chunks = [slice(a, b) for a, b in zip(edges[:-1], edges[1:], strict=True)]
-    obs = np.empty((N, *wrapper.observation_space.shape), dtype=np.float32)
+    env = _live_env(wrapper)
+    n_groups = min(threads, n_chunks) if env is not wrapper.unwrapped else 1
+    at = np.linspace(0, n_chunks, n_groups + 1).round().astype(int)
+    groups = [edges[a : b + 1] for a, b in zip(at[:-1], at[1:], strict=True)]
+
+    def roll(k: int, tick) -> np.ndarray:
+        """Group k's trajectories (T + 1, n, n_x); `tick()` after each step."""
+        a, b = groups[k][0], groups[k][-1]
+        mine = pol if k == 0 else pol.replica()
+        live = env if k == 0 else _live_env(wrapper)
+        spans = [slice(c - a, d - a) for c, d in zip(groups[k][:-1], groups[k][1:], strict=True)]
+        obs = np.empty((b - a, *wrapper.observation_space.shape), dtype=np.float32)
+        xs = [x0[a:b]]
+        for t in range(horizon):
+            x, w = xs[-1], None if nuis is None else nuis[t, a:b]
+            for s in spans:
+                wrapper.observe(x[s], None if w is None else w[s], out=obs[s])
+            actions = np.concatenate([mine.act(obs[s]) for s in spans])
+            xs.append(_step(system, live, x, actions))
+            tick()
+        return np.stack(xs)
+
     from certgym.utils import progress
 
-    for t in progress(range(horizon), desc=f"sampled check ({N} trajectories)", enabled=show):
-        x = xs[-1]
-        for s in chunks:
-            wrapper.observe(x[s], None if nuis is None else nuis[t, s], out=obs[s])
-        actions = np.concatenate([pol.act(obs[s]) for s in chunks])
-        nxt = None if system.step_batch is None else system.step_batch(env, x, actions)
-        if nxt is not None:
-            xs.append(np.asarray(nxt, dtype=np.float64))
-            continue
-        nxt = np.empty_like(x)
-        for i in range(N):
-            system.set_state(env, x[i])
-            env.step(int(actions[i]) if discrete else actions[i])
-            nxt[i] = system.get_state(env)
-        xs.append(nxt)
-    return np.stack(xs)
+    bar = progress(range(horizon), desc=f"sampled check ({N} trajectories)", enabled=show)
+    if n_groups == 1:
+        steps = iter(bar)
+        out = roll(0, lambda: next(steps, None))
+        for _ in steps:  # the end of the loop, which a log's progress line reports
+            pass
+        return out
+    ticks: queue.SimpleQueue = queue.SimpleQueue()
+
+    def run(k: int) -> np.ndarray:
+        try:
+            return roll(k, lambda: ticks.put(True))
+        finally:
+            ticks.put(False)  # this group is done (or failed): the bar waits for it no more
+
+    with _torch_threads(1), ThreadPoolExecutor(n_groups) as pool:
+        futures = [pool.submit(run, k) for k in range(n_groups)]
+        live = n_groups
+        for _ in bar:  # a step is done when every group still running has done it
+            need = live
+            while need:
+                if ticks.get():
+                    need -= 1
+                else:
+                    live, need = live - 1, need - 1
+        parts = [f.result() for f in futures]
+    return np.concatenate(parts, axis=1)
+
+
+def _step(system, env, x: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """The environment's own step from every state x (n, n_x) with its action: all at once
+    where `system.step_batch` takes this env, else one state at a time."""
+    nxt = None if system.step_batch is None else system.step_batch(env, x, actions)
+    if nxt is not None:
+        return np.asarray(nxt, dtype=np.float64)
+    discrete = system.action == "discrete"
+    nxt = np.empty_like(x)
+    for i in range(x.shape[0]):
+        system.set_state(env, x[i])
+        env.step(int(actions[i]) if discrete else actions[i])
+        nxt[i] = system.get_state(env)
+    return nxt
+
+
+@contextmanager
+def _torch_threads(n: int):
+    """torch's intra-op threads set to n for the block, then given back."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 # States per chunk of the sampled check (measured on CartPole 25 px: the policy's cost per
-# state at 1000 is half that at 2000, where its arrays no longer fit in the caches)
+# state at 1000 is half that at 2000, where its arrays no longer fit in the caches), and the
+# fewest states a chunk is cut to so that every torch thread gets one
 SIM_CHUNK = 1024
+SIM_SPLIT = 256
 
 
 def _in_frames(samples: np.ndarray, boxes: np.ndarray, wrapped) -> np.ndarray:

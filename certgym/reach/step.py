@@ -27,6 +27,7 @@ nuisance):
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass, fields
@@ -72,6 +73,16 @@ class Deployed:
         with torch.no_grad():
             out = self.module(torch.as_tensor(obs, dtype=torch.float32))
         return out.argmax(-1).numpy() if self.kind == "discrete" else out.numpy()
+
+    def replica(self) -> Deployed:
+        """The same policy, for another thread to `act` with at the same time: SB3's `predict`
+        keeps its distribution on the policy, so an SB3 policy is copied (`model.predict` is
+        its policy's `predict`); a torch module keeps nothing and is shared."""
+        if self._model is None:
+            return self
+        twin = copy.copy(self)
+        twin._model = copy.deepcopy(self._model.policy)
+        return twin
 
 
 @dataclass

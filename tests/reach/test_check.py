@@ -75,6 +75,42 @@ def test_sampled_check_is_the_real_closed_loop_state_by_state(name, nuisance, th
         assert np.abs(got - want).max() <= 1e-6 and not np.array_equal(got[0], got[-1])
 
 
+def test_a_failing_group_of_the_sampled_check_raises_its_error(monkeypatch):
+    """On two threads the check runs two groups of trajectories; when one group's step fails,
+    `simulate` raises that error once the other group is done (nothing waits for the failed
+    group's steps), and torch's threads are given back."""
+    import dataclasses
+
+    from certgym.dynamics import get_system
+    from certgym.reach import check
+    from certgym.reach.step import Deployed
+
+    monkeypatch.setattr(check, "SIM_CHUNK", 7)
+    name = "cartpole"
+    env = make_env(name, image_size=SIZE)
+    system = get_system(name)
+    calls = []
+
+    def step_batch(env, x, actions):  # the second group (12 of the 30 states) fails
+        calls.append(len(x))
+        if len(x) == 12:
+            raise ValueError("step failed on 12 states")
+        return system.step_batch(env, x, actions)
+
+    broken = dataclasses.replace(system, step_batch=step_batch)
+    box = np.array(BOXES[name])
+    x0 = box[:, 0] + np.random.default_rng(0).random((30, 4)) * (box[:, 1] - box[:, 0])
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with pytest.raises(ValueError, match="step failed on 12 states"):
+            check.simulate(Deployed(tiny_policy(name), None), broken, env, x0, 5, None, show=True)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    assert calls.count(18) == 5 and calls.count(12) == 1
+
+
 @pytest.mark.parametrize("name, kwargs", [("pendulum", {"g": 9.81}), ("cartpole", {})])
 def test_sampled_check_steps_the_users_env(name, kwargs):
     """The sampled check's batch step runs the wrapper's own inner env (here one made with
@@ -131,3 +167,23 @@ def test_slackness_of_an_arc_in_its_frame():
     up, lo, ratio = slackness(boxes, samples, wrapped=(0,))
     assert up[0] == pytest.approx(3.4 - (2 * math.pi - 3.0))
     assert lo[0] == pytest.approx(0.1)
+
+
+def test_a_replica_of_the_deployed_policy_acts_alike_on_its_own_policy():
+    """`Deployed.replica` gives another thread an SB3 policy of its own (SB3's `predict`
+    keeps its distribution on the policy) that takes the same actions; a torch module, which
+    keeps nothing, is shared."""
+    from certgym.reach.step import Deployed
+
+    model = tiny_policy("cartpole")
+    pol = Deployed(model, None)
+    twin = pol.replica()
+    assert twin._model is not pol._model and twin._model is not model.policy
+    assert twin.module is pol.module  # CROWN's module is not called by `act`
+    env = make_env("cartpole", image_size=SIZE)
+    box = np.array(BOXES["cartpole"])
+    x = box[:, 0] + np.random.default_rng(3).random((64, 4)) * (box[:, 1] - box[:, 0])
+    obs = env.observe(x)
+    assert np.array_equal(twin.act(obs), model.predict(obs, deterministic=True)[0])
+    net = Deployed(pol.module, "discrete")
+    assert net.replica() is net
