@@ -15,7 +15,6 @@ Reach boxes of wrapped angles are arcs; to compare, a sampled angle is shifted i
 from __future__ import annotations
 
 import copy
-import queue
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 
@@ -75,11 +74,12 @@ def simulate(
 
     The states go in chunks of at most `SIM_CHUNK`, whose arrays stay in the caches. With
     several torch threads, consecutive chunks form one group per thread, and each group runs
-    its whole trajectories on its own thread (one torch thread each; its own copy of the
-    environment and of the policy, since SB3's `predict` keeps its distribution on the
-    policy). Every state's image, action and next state are what one call on the whole batch
-    gives, since each is a function of that state alone (the nuisance is drawn for all steps
-    first, in the order the steps would draw it), so the grouping changes no result."""
+    its whole trajectories on its own thread (the first on the calling thread; one torch
+    thread each; its own copy of the environment and of the policy, since SB3's `predict`
+    keeps its distribution on the policy). Every state's image, action and next state are
+    what one call on the whole batch gives, since each is a function of that state alone (the
+    nuisance is drawn for all steps first, in the order the steps would draw it), so the
+    grouping changes no result."""
     scene = wrapper.scene
     N = x0.shape[0]
     nuis = None
@@ -117,31 +117,20 @@ def simulate(
     from certgym.utils import progress
 
     bar = progress(range(horizon), desc=f"sampled check ({N} trajectories)", enabled=show)
+    steps = iter(bar)  # the bar follows the first group, which runs on this thread
+
+    def tick():
+        next(steps, None)
+
     if n_groups == 1:
-        steps = iter(bar)
-        out = roll(0, lambda: next(steps, None))
-        for _ in steps:  # the end of the loop, which a log's progress line reports
-            pass
-        return out
-    ticks: queue.SimpleQueue = queue.SimpleQueue()
-
-    def run(k: int) -> np.ndarray:
-        try:
-            return roll(k, lambda: ticks.put(True))
-        finally:
-            ticks.put(False)  # this group is done (or failed): the bar waits for it no more
-
-    with _torch_threads(1), ThreadPoolExecutor(n_groups) as pool:
-        futures = [pool.submit(run, k) for k in range(n_groups)]
-        live = n_groups
-        for _ in bar:  # a step is done when every group still running has done it
-            need = live
-            while need:
-                if ticks.get():
-                    need -= 1
-                else:
-                    live, need = live - 1, need - 1
-        parts = [f.result() for f in futures]
+        parts = [roll(0, tick)]
+    else:
+        with _torch_threads(1), ThreadPoolExecutor(n_groups - 1) as pool:
+            others = [pool.submit(roll, k, lambda: None) for k in range(1, n_groups)]
+            parts = [roll(0, tick)]  # (on an error here, the pool still waits for the others)
+            parts += [f.result() for f in others]
+    for _ in steps:  # the end of the loop, which a log's progress line reports
+        pass
     return np.concatenate(parts, axis=1)
 
 
