@@ -173,7 +173,9 @@ class _Pass:
             else:
                 kl, bl, ku, bu = (t[:, None] for t in self.lines_of(j))
             lp, ln = flat.clamp(min=0), flat.clamp(max=0)
-            new = lp * kl + ln * ku
+            # lp kl + ln ku: one of the two products is exactly 0 at every entry, so the
+            # multiply-add gives the same floats
+            new = (lp * kl).addcmul_(ln, ku)
             n = flat.shape[-1]
             g, mag = gamma(n + 2), self.mag[j][:, None]
             vl = g * bl.abs() + _U * kl.abs() * mag
@@ -182,8 +184,17 @@ class _Pass:
             if pe is not None:
                 vl = vl + kl.abs() * pe[:, None]
                 vu = vu + ku.abs() * pe[:, None]
-            off = off + (lp * bl).sum(-1) + (ln * bu).sum(-1)
-            err = err + (lp * vl).sum(-1) - (ln * vu).sum(-1) + 2 * _U * off.abs()
+            if bl.shape[1] == 1 and vl.shape[1] == 1:
+                # lines shared by every row: the offset's and the rounding's sums over the
+                # neurons as two products with two columns each (n-term sums in another
+                # order: the same gamma_(n + 2) bounds hold, for any order)
+                sp = torch.bmm(lp, torch.stack([bl[:, 0], vl[:, 0]], -1))
+                sn = torch.bmm(ln, torch.stack([bu[:, 0], vu[:, 0]], -1))
+                off = off + sp[..., 0] + sn[..., 0]
+                err = err + sp[..., 1] - sn[..., 1] + 2 * _U * off.abs()
+            else:  # per-row slopes (alpha-CROWN)
+                off = off + (lp * bl).sum(-1) + (ln * bu).sum(-1)
+                err = err + (lp * vl).sum(-1) - (ln * vu).sum(-1) + 2 * _U * off.abs()
             folded = pe is not None
             lam = new.reshape(lam.shape)
         return lam, off, err, folded

@@ -149,14 +149,37 @@ def normalised(q: Tensor, n: int) -> Tensor:
 def sample_normalised(entity: Entity, gx: Tensor, gy: Tensor) -> Tensor:
     """`bilinear` at normalised coordinates gx, gy (broadcast together): shape (4, *shape)."""
     g = torch.stack(torch.broadcast_tensors(gx, gy), -1)
+    sprite = entity.sprite[None].to(device=gx.device, dtype=gx.dtype)
+    n = g.numel() // 2
+    # grid_sample's CPU kernel runs its batch on the threads and each image of it on one; so
+    # a long list of points goes as one row per thread (each point's value is a function of
+    # that point alone: the same floats), padded to equal rows with copies of the first point
+    k = torch.get_num_threads() if g.device.type == "cpu" and n >= _ROWS_FROM else 1
+    if k > 1:
+        m = -(-n // k)
+        pts = g.reshape(n, 2)
+        if m * k > n:
+            pts = torch.cat([pts, pts[:1].expand(m * k - n, 2)])
+        out = F.grid_sample(
+            sprite.expand(k, -1, -1, -1),
+            pts.view(k, 1, m, 2),
+            mode="bilinear",
+            padding_mode="zeros",
+            align_corners=False,
+        )  # (k, 4, 1, m)
+        return out.permute(1, 0, 2, 3).reshape(4, m * k)[:, :n].reshape((4,) + g.shape[:-1])
     out = F.grid_sample(
-        entity.sprite[None].to(device=gx.device, dtype=gx.dtype),
+        sprite,
         g.view(1, 1, -1, 2),
         mode="bilinear",
         padding_mode="zeros",
         align_corners=False,
     )
     return out.view((4,) + g.shape[:-1])
+
+
+# from this many points on, `sample_normalised` spreads them over torch's threads
+_ROWS_FROM = 1 << 15
 
 
 def check_size(size, where: str = "Scene") -> int:

@@ -293,3 +293,27 @@ def test_ops_namespace_in_pose_maps():
     scene = Scene(8, ("t",), [e], background=(0.0, 0.0, 0.0))
     img = render(scene, torch.tensor([[0.0]], dtype=DTYPE)).image[0]
     assert img[0, 3, 6] == 1.0
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+def test_sampling_spread_over_threads_gives_the_same_floats(threads, monkeypatch):
+    """`sample_normalised` spreads a long list of points over torch's threads (one row each,
+    padded to equal rows): the same floats as one row of all points, for a count the
+    threads do not divide, points outside the sprite and a broadcast grid."""
+    import certgym.scene.scene as sc
+
+    e = make_scene("cartpole", 25).entities[2]
+    g = torch.Generator().manual_seed(threads)
+    gx = torch.rand(7, 1, 1001, generator=g, dtype=DTYPE) * 2.6 - 1.3
+    gy = torch.rand(1, 5, 1001, generator=g, dtype=DTYPE) * 2.6 - 1.3
+    before = torch.get_num_threads()
+    monkeypatch.setattr(sc, "_ROWS_FROM", 10**9)
+    one = sc.sample_normalised(e, gx, gy)  # one row
+    monkeypatch.setattr(sc, "_ROWS_FROM", 1000)
+    torch.set_num_threads(threads)
+    try:
+        spread = sc.sample_normalised(e, gx, gy)
+    finally:
+        torch.set_num_threads(before)
+    assert spread.shape == one.shape == (4, 7, 5, 1001)
+    assert torch.equal(spread, one) and bool((one > 0).any())
