@@ -157,7 +157,12 @@ def main(argv=None) -> None:
         "and Pendulum through its own `PendulumEnv.step` on all states at once "
         "(`System.step_batch`; Acrobot one state at a time), and renders and runs SB3's "
         "predict in chunks of "
-        "`certgym.reach.check.SIM_CHUNK` states, whose arrays stay in the caches.",
+        "`certgym.reach.check.SIM_CHUNK` states, whose arrays stay in the caches. With 2 "
+        "torch threads the chunks form one group per thread, each run through all steps on "
+        "its own thread (with its own copies of the env and the SB3 policy). The renderer "
+        "draws each entity only on the pixels around its non-zero texels (`Entity.support`; "
+        "CartPole's pole on 6 x 3 pixels instead of 10 x 7). Both runs keep freed memory as "
+        "the main command does (`certgym.utils.kept_heap`, where the code has it).",
         "",
         f"Reproduce: `python verify/bench_sampling.py --base {args.base}"
         + ("" if args.env == "cartpole" else f" --env {args.env}")
