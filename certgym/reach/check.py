@@ -92,16 +92,25 @@ def simulate(
     # enough chunks for every thread, where each keeps SIM_SPLIT states or more
     n_chunks = max(-(-N // SIM_CHUNK), min(threads, N // SIM_SPLIT), 1)
     edges = np.linspace(0, N, n_chunks + 1).round().astype(int)
-    env = _live_env(wrapper)
-    n_groups = min(threads, n_chunks) if env is not wrapper.unwrapped else 1
+    # each group's policy and env (an env that cannot be copied, or a policy that cannot be
+    # replicated, keeps every state on this thread)
+    pols, envs = [pol], [_live_env(wrapper)]
+    try:
+        for _ in range(1, min(threads, n_chunks)):
+            envs.append(_live_env(wrapper))
+            pols.append(pol.replica())
+    except Exception:  # noqa: BLE001 (one group is always possible)
+        del envs[1:], pols[1:]
+    if any(e is wrapper.unwrapped for e in envs):
+        del envs[1:], pols[1:]
+    n_groups = len(pols)
     at = np.linspace(0, n_chunks, n_groups + 1).round().astype(int)
     groups = [edges[a : b + 1] for a, b in zip(at[:-1], at[1:], strict=True)]
 
     def roll(k: int, tick) -> np.ndarray:
         """Group k's trajectories (T + 1, n, n_x); `tick()` after each step."""
         a, b = groups[k][0], groups[k][-1]
-        mine = pol if k == 0 else pol.replica()
-        live = env if k == 0 else _live_env(wrapper)
+        mine, live = pols[k], envs[k]
         spans = [slice(c - a, d - a) for c, d in zip(groups[k][:-1], groups[k][1:], strict=True)]
         obs = np.empty((b - a, *wrapper.observation_space.shape), dtype=np.float32)
         xs = [x0[a:b]]

@@ -77,11 +77,23 @@ class Deployed:
     def replica(self) -> Deployed:
         """The same policy, for another thread to `act` with at the same time: SB3's `predict`
         keeps its distribution on the policy, so an SB3 policy is copied (`model.predict` is
-        its policy's `predict`); a torch module keeps nothing and is shared."""
+        its policy's `predict`); a torch module keeps nothing and is shared.
+
+        A policy that holds tensors computed from its parameters (gSDE's exploration noise)
+        cannot be deep-copied; it is rebuilt as SB3 loads a saved one, from its constructor
+        parameters and its state dict (the same weights, so the same deterministic actions)."""
         if self._model is None:
             return self
+        policy = self._model.policy
+        try:
+            copied = copy.deepcopy(policy)
+        except RuntimeError:
+            copied = type(policy)(**policy._get_constructor_parameters())
+            copied.load_state_dict(policy.state_dict())
+            copied.to(policy.device)
+        copied.set_training_mode(False)
         twin = copy.copy(self)
-        twin._model = copy.deepcopy(self._model.policy)
+        twin._model = copied
         return twin
 
 

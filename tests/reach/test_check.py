@@ -187,3 +187,51 @@ def test_a_replica_of_the_deployed_policy_acts_alike_on_its_own_policy():
     assert np.array_equal(twin.act(obs), model.predict(obs, deterministic=True)[0])
     net = Deployed(pol.module, "discrete")
     assert net.replica() is net
+
+
+def test_a_policy_that_cannot_be_deep_copied_is_replicated_or_run_on_one_thread(monkeypatch):
+    """gSDE keeps tensors computed from the parameters, which `copy.deepcopy` refuses: the
+    replica is then rebuilt as SB3 loads a saved policy, and acts alike. A policy that cannot
+    be replicated at all keeps every state on the calling thread. Either way the sampled
+    check gives the same states as on one thread."""
+    import copy
+
+    from stable_baselines3 import PPO
+
+    from certgym.dynamics import get_system
+    from certgym.policy import policy_kwargs
+    from certgym.reach import check
+    from certgym.reach.step import Deployed
+
+    name = "pendulum"
+    env = make_env(name, image_size=SIZE)
+    kw = policy_kwargs("tiny", center=env)
+    model = PPO("MlpPolicy", env, use_sde=True, policy_kwargs=kw, device="cpu", seed=0)
+    with pytest.raises(RuntimeError):
+        copy.deepcopy(model.policy)
+    pol = Deployed(model, None)
+    twin = pol.replica()
+    box = np.array(BOXES[name])
+    x0 = box[:, 0] + np.random.default_rng(0).random((40, 2)) * (box[:, 1] - box[:, 0])
+    obs = env.observe(x0)
+    assert np.array_equal(twin.act(obs), model.predict(obs, deterministic=True)[0])
+    system = get_system(name)
+    monkeypatch.setattr(check, "SIM_CHUNK", 8)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = check.simulate(pol, system, env, x0, 3, None)
+        torch.set_num_threads(2)
+        two = check.simulate(pol, system, env, x0, 3, None)
+        calls = []
+
+        def refuse(self):
+            calls.append(1)
+            raise RuntimeError("cannot replicate")
+
+        monkeypatch.setattr(Deployed, "replica", refuse)
+        alone = check.simulate(pol, system, env, x0, 3, None)
+    finally:
+        torch.set_num_threads(before)
+    assert calls == [1]
+    assert np.array_equal(two, one) and np.array_equal(alone, one)
