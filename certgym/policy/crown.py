@@ -184,7 +184,7 @@ class _Pass:
             if pe is not None:
                 vl = vl + kl.abs() * pe[:, None]
                 vu = vu + ku.abs() * pe[:, None]
-            if bl.shape[1] == 1 and vl.shape[1] == 1:
+            if bl.shape[1] == vl.shape[1] == bu.shape[1] == vu.shape[1] == 1:
                 # lines shared by every row: the offset's and the rounding's sums over the
                 # neurons as two products with two columns each (n-term sums in another
                 # order: the same gamma_(n + 2) bounds hold, for any order)

@@ -127,6 +127,7 @@ def simulate(
 
     bar = progress(range(horizon), desc=f"sampled check ({N} trajectories)", enabled=show)
     steps = iter(bar)  # the bar follows the first group, which runs on this thread
+    next(steps, None)  # (the bar's clock starts here, before the first step)
 
     def tick():
         next(steps, None)

@@ -87,6 +87,13 @@ class Entity:
             raise TypeError(f"Entity {self.name!r}: pose must be callable, got {self.pose!r}")
         self.inputs = tuple(self.inputs)
 
+    def __getstate__(self):
+        # copies and pickles leave out caches of the sprite (`texels._block_table`'s): a copy's
+        # sprite is another tensor, whose in-place version counts anew
+        state = self.__dict__.copy()
+        state.pop("_block_cache", None)
+        return state
+
     @property
     def height(self) -> int:
         """Texel rows (along y)."""
@@ -112,19 +119,14 @@ class Entity:
         the whole texel grid's rectangle (-1, -1, width, height). On the edges themselves,
         grid_sample's rounding of the coordinate may leave about 1e-16 of a texel's value;
         every user of the rectangle widens it by a margin (at least 1e-6 px) that covers it."""
-        # cached with the sprite itself and its in-place version (a new or edited sprite
-        # is measured again)
-        cached = getattr(self, "_support", None)
-        if cached is None or cached[0] is not self.sprite or cached[1] != self.sprite._version:
-            seen = (self.sprite != 0).any(0)  # (height, width); NaN counts as non-zero
-            rows = torch.nonzero(seen.any(1)).flatten().tolist()
-            cols = torch.nonzero(seen.any(0)).flatten().tolist()
-            if rows:
-                box = (cols[0] - 1.0, rows[0] - 1.0, cols[-1] + 1.0, rows[-1] + 1.0)
-            else:
-                box = (-1.0, -1.0, float(self.width), float(self.height))
-            self._support = (self.sprite, self.sprite._version, box)
-        return self._support[2]
+        # measured on every call (a few microseconds): a cache could miss an edit of the
+        # sprite in place, and a rectangle too small is unsound
+        seen = (self.sprite != 0).any(0)  # (height, width)
+        rows = torch.nonzero(seen.any(1)).flatten().tolist()
+        cols = torch.nonzero(seen.any(0)).flatten().tolist()
+        if not rows:
+            return -1.0, -1.0, float(self.width), float(self.height)
+        return cols[0] - 1.0, rows[0] - 1.0, cols[-1] + 1.0, rows[-1] + 1.0
 
 
 def bilinear(entity: Entity, qx: Tensor, qy: Tensor) -> Tensor:

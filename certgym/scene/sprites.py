@@ -109,7 +109,9 @@ def as_sprite(sprite, name: str = "entity", premultiplied: bool = True) -> Tenso
             f"Entity {name!r}: sprite must be RGBA with shape (4, H, W) or (H, W, 4), got "
             f"shape {shape}" + (" (no alpha channel)" if rgb else "")
         )
-    s = s.contiguous()
+    s = s.clone(
+        memory_format=torch.contiguous_format
+    )  # the entity's own (the caller may edit theirs)
     if not bool(torch.isfinite(s).all()) or float(s.min()) < 0 or float(s.max()) > 1:
         raise ValueError(f"Entity {name!r}: sprite values must lie in [0, 1]")
     if not premultiplied:

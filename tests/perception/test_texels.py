@@ -246,3 +246,24 @@ def test_rectangles_of_mixed_lattice_sizes_get_what_each_gets_alone(with_under, 
         s = slice(i, i + 1)
         alone = bilinear_range(e, x0[s], x1[s], y0[s], y1[s], None if u is None else u[s])
         assert all(torch.equal(a[s], b) for a, b in zip(grouped, alone, strict=True)), i
+
+
+def test_the_table_of_blocks_follows_an_edit_of_the_sprite_and_copies_leave_it_out():
+    """`_block_table` is cached per sprite and its in-place version: after an edit in place
+    (here: the sprite made one value), a rectangle gets the edited sprite's range; a copy of
+    the entity carries no table, so its own sprite's is built."""
+    import copy
+
+    e = _plateaus()
+    x0 = torch.tensor([0.3], dtype=DTYPE)
+    x1, y0, y1 = x0 + 5.0, x0, x0 + 5.0
+    before = bilinear_range(e, x0, x1, y0, y1)
+    assert texels._block_table(e, torch.device("cpu")) is not None
+    twin = copy.deepcopy(e)
+    assert not hasattr(twin, "_block_cache")
+    with torch.no_grad():
+        e.sprite.fill_(0.25)
+    lo, hi = bilinear_range(e, x0, x1, y0, y1)
+    assert float((hi - lo).max()) < 1e-9 and abs(float(lo[0, 0]) - 0.25) < 1e-9
+    again = bilinear_range(twin, x0, x1, y0, y1)  # the copy kept the sprite as it was
+    assert all(torch.equal(a, b) for a, b in zip(again, before, strict=True))

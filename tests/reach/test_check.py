@@ -75,10 +75,12 @@ def test_sampled_check_is_the_real_closed_loop_state_by_state(name, nuisance, th
         assert np.abs(got - want).max() <= 1e-6 and not np.array_equal(got[0], got[-1])
 
 
-def test_a_failing_group_of_the_sampled_check_raises_its_error(monkeypatch):
-    """On two threads the check runs two groups of trajectories; when one group's step fails,
-    `simulate` raises that error once the other group is done (nothing waits for the failed
-    group's steps), and torch's threads are given back."""
+@pytest.mark.parametrize("failing", [12, 18])
+def test_a_failing_group_of_the_sampled_check_raises_its_error(failing, monkeypatch):
+    """On two threads the check runs two groups of trajectories (12 states on this thread,
+    18 on the pool's); when one group's step fails, `simulate` raises that error once the
+    other group is done (nothing waits for the failed group's steps), and torch's threads
+    are given back."""
     import dataclasses
 
     from certgym.dynamics import get_system
@@ -91,10 +93,10 @@ def test_a_failing_group_of_the_sampled_check_raises_its_error(monkeypatch):
     system = get_system(name)
     calls = []
 
-    def step_batch(env, x, actions):  # the second group (12 of the 30 states) fails
+    def step_batch(env, x, actions):
         calls.append(len(x))
-        if len(x) == 12:
-            raise ValueError("step failed on 12 states")
+        if len(x) == failing:
+            raise ValueError(f"step failed on {failing} states")
         return system.step_batch(env, x, actions)
 
     broken = dataclasses.replace(system, step_batch=step_batch)
@@ -103,12 +105,38 @@ def test_a_failing_group_of_the_sampled_check_raises_its_error(monkeypatch):
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        with pytest.raises(ValueError, match="step failed on 12 states"):
+        with pytest.raises(ValueError, match=f"step failed on {failing} states"):
             check.simulate(Deployed(tiny_policy(name), None), broken, env, x0, 5, None, show=True)
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
-    assert calls.count(18) == 5 and calls.count(12) == 1
+    other = 30 - failing
+    assert calls.count(other) == 5 and calls.count(failing) == 1
+
+
+def test_the_sampled_checks_progress_line_counts_every_step(monkeypatch, capsys):
+    """In a log, the check's progress line gives the time of all its steps (its clock starts
+    before the first one)."""
+    import time
+
+    from certgym.dynamics import get_system
+    from certgym.reach import check
+    from certgym.reach.step import Deployed
+
+    step = check._step
+
+    def slow(*args):
+        time.sleep(0.1)
+        return step(*args)
+
+    monkeypatch.setattr(check, "_step", slow)
+    monkeypatch.setenv("CERTGYM_PROGRESS", "")
+    name = "cartpole"
+    env = make_env(name, image_size=SIZE)
+    x0 = np.array(BOXES[name])[:, 0][None].repeat(4, 0)
+    check.simulate(Deployed(tiny_policy(name), None), get_system(name), env, x0, 3, None, True)
+    line = [t for t in capsys.readouterr().err.splitlines() if "sampled check" in t][-1]
+    assert "3/3 in " in line and float(line.split(" in ")[1].split()[0]) >= 0.25
 
 
 @pytest.mark.parametrize("name, kwargs", [("pendulum", {"g": 9.81}), ("cartpole", {})])

@@ -180,7 +180,9 @@ def test_support_is_where_bilinear_sampling_can_be_nonzero(w, h, seed, empty):
     exactly 0, at tolerance 0: random sprites with random transparent borders and holes,
     sampled at random points beyond each edge and corner, from 1e-9 texels to far away. It
     is also the smallest such rectangle: just inside each edge some channel is non-zero. An
-    edit of the sprite in place is measured again; an all-zero sprite keeps the grid's."""
+    edit of the sprite in place is measured again (the rectangle is not cached), an edit of
+    the array the entity was made from does not reach it, and an all-zero sprite keeps the
+    grid's."""
     g = torch.Generator().manual_seed(seed)
     sprite = torch.zeros(4, h, w, dtype=DTYPE)
     c0, c1 = sorted(torch.randint(0, w, (2,), generator=g).tolist())
@@ -219,8 +221,13 @@ def test_support_is_where_bilinear_sampling_can_be_nonzero(w, h, seed, empty):
         inside_x = torch.tensor([x0 + eps, x1 - eps, c0, c1], dtype=DTYPE)
         inside_y = torch.tensor([r0, r1, y0 + eps, y1 - eps], dtype=DTYPE)
         assert bool((bilinear(e, inside_x, inside_y)[3] > 0).all())
-        e.sprite.zero_()  # an edit in place: measured again
+        e.sprite.numpy()[:] = 0.0  # an edit in place (that torch does not count): measured
         assert e.support() == (-1.0, -1.0, float(w), float(h))
+    # the entity keeps its own copy: an edit of the array it was made from does not reach it
+    mine = torch.zeros(4, h, w, dtype=DTYPE)
+    e = Entity("e", mine, (0.0, 0.0), lambda: Pose())
+    mine[:, 0, 0] = 1.0
+    assert e.support() == (-1.0, -1.0, float(w), float(h)) and float(e.sprite.abs().sum()) == 0
 
 
 # ------------------------------------------------------------------------------ bad input
