@@ -119,7 +119,7 @@ class Entity:
         the whole texel grid's rectangle (-1, -1, width, height). On the edges themselves,
         grid_sample's rounding of the coordinate may leave about 1e-16 of a texel's value;
         every user of the rectangle widens it by a margin (at least 1e-6 px) that covers it."""
-        # measured on every call (a few microseconds): a cache could miss an edit of the
+        # measured on every call (about 50 us at 100 px): a cache could miss an edit of the
         # sprite in place, and a rectangle too small is unsound
         seen = (self.sprite != 0).any(0)  # (height, width)
         rows = torch.nonzero(seen.any(1)).flatten().tolist()
