@@ -158,7 +158,7 @@ def main(argv=None) -> None:
         }
         r["crown_s"], r["crown_width"] = measure(net, obs, None, args.repeat)
         r["alpha_s"], r["alpha_width"] = measure(net, obs, CrownConfig(alpha=True), 1)
-        r["full_s"], r["full_width"] = measure(net, obs, FULL, 1)
+        r["full_s"], r["full_width"] = measure(net, obs, FULL, 2)
         if name in N_ACTIONS:
             C = differences(N_ACTIONS[name])
             for key, fold in (("diff_unfolded", False), ("diff_folded", True)):
@@ -190,7 +190,7 @@ def main(argv=None) -> None:
         obs = reference_bounds(args.reference)
         ref = {"commit": args.reference, "auto_lirpa_width": AUTO_LIRPA_WIDTH}
         ref["crown_s"], ref["crown_width"] = measure(net, obs, None, args.repeat)
-        ref["full_s"], ref["full_width"] = measure(net, obs, FULL, 1)
+        ref["full_s"], ref["full_width"] = measure(net, obs, FULL, 2)
         print(
             f"reference bounds of {args.reference}: CROWN {ref['crown_width']:.4g}, full alpha "
             f"{ref['full_width']:.4g} in {ref['full_s']:.2f} s (auto_LiRPA {AUTO_LIRPA_WIDTH})"
@@ -211,8 +211,8 @@ def main(argv=None) -> None:
         "L-infinity ball is centred on the observation set with the radius eps that covers it,",
         "bounded with CROWN too. `full alpha` optimises the slopes behind every layer's bounds",
         f"({FULL.alpha_steps} Adam steps at most, learning rate {FULL.alpha_lr}, stopping after "
-        f"{FULL.patience} without gain). Seconds: best of {args.repeat} (alpha-CROWN and the "
-        "ball: one run). Same run, same machine.",
+        f"{FULL.patience} without gain). Seconds: best of {args.repeat} (full alpha: of 2; "
+        "alpha-CROWN and the ball: one run). Same run, same machine.",
         "",
         f"Machine: {machine_info()}",
         "",

@@ -156,10 +156,11 @@ class _Pass:
                     lam = op.back(lam)
                     continue
                 t = op.bias(lam)
-                if not folded:
-                    err = err + gamma(op.terms) * _absdot(lam, self.vabs[j])
                 off = off + t
-                err = err + 2 * _U * off.abs()
+                with torch.no_grad():  # (rounding terms: no gradient for alpha-CROWN)
+                    if not folded:
+                        err = err + gamma(op.terms) * _absdot(lam, self.vabs[j])
+                    err = err + 2 * _U * off.abs()
                 lam = op.back(lam)
                 folded = False
                 continue
@@ -178,12 +179,13 @@ class _Pass:
             new = (lp * kl).addcmul_(ln, ku)
             n = flat.shape[-1]
             g, mag = gamma(n + 2), self.mag[j][:, None]
-            vl = g * bl.abs() + _U * kl.abs() * mag
-            vu = g * bu.abs() + _U * ku.abs() * mag
             pe = self.pre_err.get(j)
-            if pe is not None:
-                vl = vl + kl.abs() * pe[:, None]
-                vu = vu + ku.abs() * pe[:, None]
+            with torch.no_grad():
+                vl = g * bl.abs() + _U * kl.abs() * mag
+                vu = g * bu.abs() + _U * ku.abs() * mag
+                if pe is not None:
+                    vl = vl + kl.abs() * pe[:, None]
+                    vu = vu + ku.abs() * pe[:, None]
             if bl.shape[1] == vl.shape[1] == bu.shape[1] == vu.shape[1] == 1:
                 # lines shared by every row: the offset's and the rounding's sums over the
                 # neurons as two products with two columns each (n-term sums in another
@@ -194,7 +196,8 @@ class _Pass:
                 err = err + sp[..., 1] - sn[..., 1] + 2 * _U * off.abs()
             else:  # per-row slopes (alpha-CROWN)
                 off = off + (lp * bl).sum(-1) + (ln * bu).sum(-1)
-                err = err + (lp * vl).sum(-1) - (ln * vu).sum(-1) + 2 * _U * off.abs()
+                with torch.no_grad():
+                    err = err + (lp * vl).sum(-1) - (ln * vu).sum(-1) + 2 * _U * off.abs()
             folded = pe is not None
             lam = new.reshape(lam.shape)
         return lam, off, err, folded
@@ -205,7 +208,8 @@ class _Pass:
         lam, off, err, folded = self.back(k, C, self.inp.fused, slopes, pre)
         A, b, e = self.inp.substitute(lam, shallow, folded)
         b = b + off
-        total = (err + e) * (1.0 + 8 * _U) + 4 * _U * b.abs() + 1e-300
+        with torch.no_grad():
+            total = (err + e) * (1.0 + 8 * _U) + 4 * _U * b.abs() + 1e-300
         return A, b - total
 
 

@@ -226,7 +226,8 @@ class _Input:
         if self.fused and shallow:
             lo, hi, e1, vh = self._first()
             Ab = lam.clamp(min=0) @ lo + lam.clamp(max=0) @ hi
-            err = gamma(self.h + 2) * _absdot(lam, vh) + _absdot(lam, e1)  # (not lam_err)
+            with torch.no_grad():  # (not lam_err)
+                err = gamma(self.h + 2) * _absdot(lam, vh) + _absdot(lam, e1)
             A, b = Ab[..., :-1], Ab[..., -1]
             off = torch.zeros_like(b)
             return self._outer_compose(A, b, err, off)
@@ -235,7 +236,8 @@ class _Input:
         if self.fused:
             lam_k = lam @ self.Wv  # (B, c, nv): the features that are not flat, and a few
             off = (lam @ self.wb[..., None])[..., 0]
-            err = torch.zeros_like(off) if folded else _absdot(lam, self.lam_err)
+            with torch.no_grad():  # (rounding terms: no gradient for alpha-CROWN)
+                err = torch.zeros_like(off) if folded else _absdot(lam, self.lam_err)
             Ab = lam @ self.Wmid - lam_k.abs() @ self.radv  # (B, c, d + 1)
             # the flat features left out: sum_k |lam_k| r_k <= |lam| flat_rad, whose own
             # rounding (h + K terms) goes to err. The subtraction's, U |Ab_b - t| <= U |Ab_b|
@@ -243,11 +245,12 @@ class _Input:
             # lam_err, which bounds |Ab_b|), the second within gamma(h + K + 4) t
             t = _absdot(lam, self.flat_rad)
             Ab[..., -1] -= t
-            err = err + gamma(self.h + self.K + 4) * t
+            err = err + gamma(self.h + self.K + 4) * t.detach()
         else:
             lam_k = lam.reshape(lam.shape[:2] + (-1,))
             off = torch.zeros(lam.shape[:2], dtype=DTYPE, device=lam.device)
-            err = gamma(self.K + 3) * _absdot(lam_k, self.vin)
+            with torch.no_grad():
+                err = gamma(self.K + 3) * _absdot(lam_k, self.vin)
             Ab = lam_k @ self.mid - lam_k.abs() @ self.rad
         A, b = Ab[..., :-1], Ab[..., -1] + off
         return self._outer_compose(A, b, err, off)
@@ -258,8 +261,10 @@ class _Input:
             Ap, An = A.clamp(min=0), A.clamp(max=0)
             b = b + (Ap @ o.lb[..., None] + An @ o.ub[..., None])[..., 0]
             A = Ap @ o.lA + An @ o.uA
-            err = err + gamma(o.shape[1] + 2) * _absdot(Ap - An, self.vout)
-        err = err + 4 * _U * (b.abs() + off.abs())
+            with torch.no_grad():
+                err = err + gamma(o.shape[1] + 2) * _absdot(Ap - An, self.vout)
+        with torch.no_grad():
+            err = err + 4 * _U * (b.abs() + off.abs())
         return A, b, err
 
     def intervals(self) -> tuple[Tensor, Tensor]:

@@ -273,10 +273,12 @@ class ActOp(Op):
     def lines_with(self, l: Tensor, u: Tensor, slopes):
         """Lines with the given slopes (kl, ku) and exact offsets on [l, u] (alpha-CROWN); ku
         None (a ReLU or leaky ReLU only) takes the chord of [l, u].
-        A ReLU or leaky ReLU (`neg_slope` set) has them in closed form: h(v) = f(v) - k v is
-        piecewise linear with its kink at 0, so its extremes on [l, u] are at l, u and 0
-        clamped into [l, u]; each is padded for its rounding (two products and a difference,
-        under 4 ulps of |v| + |k v|). Others use the relaxation table."""
+        A ReLU or leaky ReLU (`neg_slope` a set) has them in closed form: h(v) = f(v) - k v is
+        piecewise linear with its kink at 0, of slope a - k left of it and 1 - k right of it.
+        For a <= 1 it is convex, so its maximum on [l, u] is at l or u, and its minimum at l
+        (k <= a: h rises), at u (k >= 1: h falls) or at 0 clamped into [l, u]; for a > 1 the
+        reverse. Each value is padded for its rounding (two products and a difference, under
+        4 ulps of |v| + |k v|; the pads carry no gradient). Others use the relaxation table."""
         a = getattr(self, "neg_slope", None)
         if a is None:
             return self.relaxation.lines(l, u, slopes)
@@ -288,22 +290,33 @@ class ActOp(Op):
             f_u = torch.where(u >= 0, u, a * u)
             f_l = torch.where(l >= 0, l, a * l)
             ku = torch.where(flat, (f_u - f_l) / torch.where(flat, w, 1.0), side)
-        z = torch.clamp(torch.zeros_like(l), l, u)
 
         def h(v, k):
-            f = torch.where(v >= 0, v, a * v)
+            f = v.clamp(min=0.0) if a == 0 else torch.where(v >= 0, v, a * v)
             kv = k * v
-            return f - kv, 4 * _U * 2 * (v.abs() + kv.abs()) + 1e-300
+            with torch.no_grad():
+                pad = (v.abs() + kv.abs()).mul_(8 * _U).add_(1e-300)
+            return f - kv, pad
 
-        hl, pl = h(l, kl)
-        hu, pu = h(u, kl)
-        hz, pz = h(z, kl)
-        bl = torch.minimum(torch.minimum(hl - pl, hu - pu), hz - pz)
-        hl, pl = h(l, ku)
-        hu, pu = h(u, ku)
-        hz, pz = h(z, ku)
-        bu = torch.maximum(torch.maximum(hl + pl, hu + pu), hz + pz)
-        return kl, bl, ku, bu
+        def inner(k):  # where h = f - k v has the extreme that is not always at an end
+            z = torch.clamp(torch.zeros_like(l), l, u)
+            if a <= 1:  # the minimum: h rises for k <= a, falls for k >= 1
+                return torch.where(k <= a, l, torch.where(k >= 1.0, u, z))
+            # the maximum: h rises for k <= 1, falls for k >= a
+            return torch.where(k <= 1.0, u, torch.where(k >= a, l, z))
+
+        def ends(k, sign):  # the extreme of h at l and u: sign -1 the minimum, +1 the maximum
+            hl, pl = h(l, k)
+            hu, pu = h(u, k)
+            if sign < 0:
+                return torch.minimum(hl - pl, hu - pu)
+            return torch.maximum(hl + pl, hu + pu)
+
+        if a <= 1:  # convex: the minimum inside, the maximum at an end
+            hv, pv = h(inner(kl), kl)
+            return kl, hv - pv, ku, ends(ku, +1)
+        hv, pv = h(inner(ku), ku)  # concave: the maximum inside, the minimum at an end
+        return kl, ends(kl, -1), ku, hv + pv
 
     def inexact(self, lo: Tensor, hi: Tensor) -> Tensor:
         """Where the relaxation on [lo, hi] is not the activation itself: a kink strictly

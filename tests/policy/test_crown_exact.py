@@ -165,12 +165,16 @@ def test_rounding_bound_is_tiny(act):
     assert torch.isfinite(lo).all() and torch.isfinite(hi).all() and (hi >= lo).all()
 
 
-@pytest.mark.parametrize("neg", [0.0, 0.01, 0.5])
-def test_relu_chord_lines_hold_exactly(neg):
-    """alpha-CROWN's (leaky) ReLU upper line with no slope given is the chord of [l, u] (with
-    its offset padded for rounding), and the lower line for a given slope holds too: checked
-    on the corners, the kink and random points, in exact rationals, over degenerate, tiny,
-    stable, straddling and huge intervals."""
+@pytest.mark.parametrize("neg", [0.0, 0.01, 0.5, 1.0, 3.0])
+def test_relu_lines_with_slopes_hold_exactly(neg):
+    """alpha-CROWN's (leaky) ReLU lines for given slopes (`ActOp.lines_with`) hold: the upper
+    line with no slope given is the chord of [l, u] (with its offset padded for rounding), and
+    every line for a given slope, inside the derivative range [min(a, 1), max(a, 1)] or far
+    outside it (where the offset's extreme moves from the kink to an end), lies on the right
+    side of f. Checked on the corners, the kink and random points, in exact rationals, over
+    degenerate, tiny, stable, straddling, huge and mixed-sign intervals, for convex (a <= 1)
+    and concave (a > 1) leaky ReLUs. The offsets are also no looser than the extremes over
+    the ends and the kink computed separately, up to their rounding pad."""
     from fractions import Fraction
 
     from certgym.policy.layers import _relu
@@ -178,21 +182,43 @@ def test_relu_chord_lines_hold_exactly(neg):
     op = _relu(torch.nn.ReLU(), (1,))
     op.neg_slope = neg
     g = torch.Generator().manual_seed(0)
-    l = torch.tensor([-1.0, 0.0, 2.0, -3.0, -1e-12, -1e6, -0.3, 5.0], dtype=DTYPE)
-    u = torch.tensor([1.0, 0.0, 3.0, -1.0, 1e-12, 1e7, 1e-300, 5.0], dtype=DTYPE)
-    kl = torch.rand(8, generator=g, dtype=DTYPE)
-    kl, bl, ku, bu = op.lines_with(l, u, (kl, None))
-    exact_chord = torch.where(l >= 0, 1.0, torch.where(u <= 0, neg, (u - neg * l) / (u - l)))
-    straddle = (l < 0) & (u > 0)
-    assert torch.allclose(ku[straddle], exact_chord[straddle], rtol=1e-12, atol=0)
+    base_l = [-1.0, 0.0, 2.0, -3.0, -1e-12, -1e6, -0.3, 5.0, -1e12, 1e-300, -7.0, -2.0]
+    base_u = [1.0, 0.0, 3.0, -1.0, 1e-12, 1e7, 1e-300, 5.0, 3e11, 2e-300, 7.0, 2.0]
+    n = len(base_l)
+    l = torch.tensor(base_l * 4, dtype=DTYPE)
+    u = torch.tensor(base_u * 4, dtype=DTYPE)
+    lo_k, hi_k = min(neg, 1.0), max(neg, 1.0)
+    inside = lo_k + torch.rand(n, generator=g, dtype=DTYPE) * (hi_k - lo_k)
+    slopes = torch.cat(
+        [
+            inside,
+            torch.full((n,), lo_k, dtype=DTYPE),  # on the kinks of the offset's argmin
+            hi_k + 0.5 + 3 * torch.rand(n, generator=g, dtype=DTYPE),  # above the range
+            lo_k - 0.5 - 3 * torch.rand(n, generator=g, dtype=DTYPE),  # below it
+        ]
+    )
+    concave = neg > 1
+    given = (slopes, slopes) if concave else (slopes, None)
+    kl, bl, ku, bu = op.lines_with(l, u, given)
+    if not concave:
+        exact_chord = torch.where(l >= 0, 1.0, torch.where(u <= 0, neg, (u - neg * l) / (u - l)))
+        straddle = (l < 0) & (u > 0)
+        assert torch.allclose(ku[straddle], exact_chord[straddle], rtol=1e-12, atol=0)
 
     def f(v):
         return v if v >= 0 else Fraction(neg) * v
 
-    for i in range(8):
-        pts = [l[i], u[i], torch.clamp(torch.zeros(()), l[i], u[i])]
+    for i in range(len(l)):
+        pts = [l[i], u[i], torch.clamp(torch.zeros((), dtype=DTYPE), l[i], u[i])]
         pts += list(l[i] + torch.rand(50, generator=g, dtype=DTYPE) * (u[i] - l[i]))
+        hs_l, hs_u = [], []
         for v in pts:
             v = Fraction(float(min(max(v, l[i]), u[i])))
             assert Fraction(float(kl[i])) * v + Fraction(float(bl[i])) <= f(v)
             assert f(v) <= Fraction(float(ku[i])) * v + Fraction(float(bu[i]))
+            hs_l.append(f(v) - Fraction(float(kl[i])) * v)
+            hs_u.append(f(v) - Fraction(float(ku[i])) * v)
+        # tight: the offsets are the exact extremes over [l, u] up to the rounding pad
+        scale = 16 * 2.0**-53 * (abs(float(l[i])) + abs(float(u[i]))) * (1 + abs(float(slopes[i])))
+        assert float(min(hs_l)) - float(bl[i]) <= scale + 1e-299
+        assert float(bu[i]) - float(max(hs_u)) <= scale + 1e-299
