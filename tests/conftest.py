@@ -11,6 +11,8 @@ is imported, so the children inherit them. A test that needs more threads sets t
 
 from __future__ import annotations
 
+import os
+
 import background
 
 from certgym.utils import limit_threads
@@ -19,12 +21,15 @@ limit_threads(1)
 
 
 def pytest_collection_finish(session):
+    # SB3 makes a log folder in the system temp directory on every `learn` without a
+    # tensorboard_log (SB3_LOGDIR names another): keep them in pytest's own, which it prunes
+    factory = session.config._tmp_path_factory  # (the one behind `tmp_path_factory`)
+    os.environ.setdefault("SB3_LOGDIR", str(factory.mktemp("sb3")))
     opt = session.config.option
     if not any(
         getattr(opt, k, False) for k in ("collectonly", "setupplan", "setuponly", "showfixtures")
     ):
-        # pytest's own tmp_path_factory (the one behind the `tmp_path_factory` fixture)
-        background.start(session.items, session.config._tmp_path_factory.mktemp("background"))
+        background.start(session.items, factory.mktemp("background"))
 
 
 def pytest_unconfigure(config):

@@ -37,6 +37,7 @@ import torch
 from gymnasium.wrappers import TimeLimit
 from omegaconf import OmegaConf
 from stable_baselines3 import PPO
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
@@ -125,6 +126,9 @@ def steps_per_second(name: str, size: int, variant: str, steps: int, seed: int):
         "paper6", cfg.get("activation"), center=centering(make_env(name, image_size=size))
     )
     model = PPO("MlpPolicy", venv, seed=seed, device="cpu", policy_kwargs=kwargs, **ppo)
+    # SB3's own logger for verbose=0 (no output), without the empty SB3-<date> folder it would
+    # make in the system temp directory for every run
+    model.set_logger(Logger(None, []))
     t, cpu = time.perf_counter(), time.process_time()
     model.learn(total_timesteps=steps)
     dt, dcpu = time.perf_counter() - t, time.process_time() - cpu
