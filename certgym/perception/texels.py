@@ -151,11 +151,21 @@ def _block_table(entity: Entity, device):
     """For the sprite padded with a ring of zeros, (H + 2, W + 2): a flat boolean table over
     (r0, r1, c0, c1) of whether the block rows r0..r1 x columns c0..c1 holds one value (None
     for a sprite too large to tabulate), the padded sprite, and its texels pixel-major
-    ((h w, 4)). Cached on the entity for its current sprite and that sprite's in-place version."""
+    ((h w, 4)). Cached on the entity with a copy of the sprite it was made from, and used only
+    while the sprite still equals that copy: an edit through NumPy or `.data` leaves torch's
+    in-place version as it was, and a table of a sprite's older texels would be unsound. (The
+    comparison costs a few microseconds; the table, milliseconds.)"""
     got = getattr(entity, "_block_cache", None)
-    if got is not None and got[0] is entity.sprite and got[1] == (device, entity.sprite._version):
+    sprite = entity.sprite
+    if (
+        got is not None
+        and got[1] == device
+        and got[0].shape == sprite.shape
+        and got[0].dtype == sprite.dtype
+        and torch.equal(got[0], sprite)
+    ):
         return got[2:]
-    p = torch.nn.functional.pad(entity.sprite.to(device), (1, 1, 1, 1))  # (4, H + 2, W + 2)
+    p = torch.nn.functional.pad(sprite.to(device), (1, 1, 1, 1))  # (4, H + 2, W + 2)
     h, w = p.shape[1:]
     values = p.reshape(4, -1).t().contiguous()
     table = None
@@ -164,7 +174,7 @@ def _block_table(entity: Entity, device):
         c = torch.arange(w, device=device)
         r0, r1, c0, c1 = torch.meshgrid(r, r, c, c, indexing="ij")
         table = (_block_counts(p, c0, c1, r0, r1) == 0).reshape(-1)
-    entity._block_cache = (entity.sprite, (device, entity.sprite._version), table, p, values)
+    entity._block_cache = (sprite.detach().clone(), device, table, p, values)
     return table, p, values
 
 

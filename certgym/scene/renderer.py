@@ -65,6 +65,10 @@ def _field(v, B: int, entity: str, name: str):
 class Renderer:
     """`certgym.scene.render` compiled for one scene: the same images, bit for bit.
 
+    The scene is compiled as it is at construction (its static layers, each sprite's support):
+    after an edit of a sprite or of the scene, build a new Renderer (the wrapper builds its
+    own when it is made).
+
     Args:
         scene: the `Scene` to draw.
         dtype: storage of the image between compositing steps and of the result, as in

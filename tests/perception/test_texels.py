@@ -248,22 +248,33 @@ def test_rectangles_of_mixed_lattice_sizes_get_what_each_gets_alone(with_under, 
         assert all(torch.equal(a[s], b) for a, b in zip(grouped, alone, strict=True)), i
 
 
-def test_the_table_of_blocks_follows_an_edit_of_the_sprite_and_copies_leave_it_out():
-    """`_block_table` is cached per sprite and its in-place version: after an edit in place
-    (here: the sprite made one value), a rectangle gets the edited sprite's range; a copy of
-    the entity carries no table, so its own sprite's is built."""
+@pytest.mark.parametrize("how", ["torch", "numpy", "data", "replace"])
+def test_the_table_of_blocks_follows_an_edit_of_the_sprite_and_copies_leave_it_out(how):
+    """`_block_table` is cached with the sprite it was made from: after an edit (here: the
+    sprite made one value), in place through torch, through a NumPy view or `.data` (which
+    torch's in-place version does not count), or by a new tensor, a rectangle gets the edited
+    sprite's range; a copy of the entity carries no table, so its own sprite's is built."""
     import copy
 
     e = _plateaus()
-    x0 = torch.tensor([0.3], dtype=DTYPE)
-    x1, y0, y1 = x0 + 5.0, x0, x0 + 5.0
+    # a rectangle across several values, and one inside the hole: one value (0), in the table
+    x0, x1 = torch.tensor([0.3, 5.6], dtype=DTYPE), torch.tensor([5.3, 6.4], dtype=DTYPE)
+    y0, y1 = torch.tensor([0.3, 4.6], dtype=DTYPE), torch.tensor([5.3, 5.4], dtype=DTYPE)
     before = bilinear_range(e, x0, x1, y0, y1)
+    assert float(before[1][1].abs().max()) < 1e-12  # the hole's rectangle: 0 (and its pad)
     assert texels._block_table(e, torch.device("cpu")) is not None
     twin = copy.deepcopy(e)
     assert not hasattr(twin, "_block_cache")
-    with torch.no_grad():
-        e.sprite.fill_(0.25)
+    if how == "torch":
+        with torch.no_grad():
+            e.sprite.fill_(0.25)
+    elif how == "numpy":
+        e.sprite.numpy()[:] = 0.25
+    elif how == "data":
+        e.sprite.data.fill_(0.25)
+    else:
+        e.sprite = torch.full_like(e.sprite, 0.25)
     lo, hi = bilinear_range(e, x0, x1, y0, y1)
-    assert float((hi - lo).max()) < 1e-9 and abs(float(lo[0, 0]) - 0.25) < 1e-9
+    assert float((hi - lo).max()) < 1e-9 and float((lo - 0.25).abs().max()) < 1e-9
     again = bilinear_range(twin, x0, x1, y0, y1)  # the copy kept the sprite as it was
     assert all(torch.equal(a, b) for a, b in zip(again, before, strict=True))
