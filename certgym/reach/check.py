@@ -15,6 +15,7 @@ Reach boxes of wrapped angles are arcs; to compare, a sampled angle is shifted i
 from __future__ import annotations
 
 import copy
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 
@@ -107,14 +108,26 @@ def simulate(
     at = np.linspace(0, n_chunks, n_groups + 1).round().astype(int)
     groups = [edges[a : b + 1] for a, b in zip(at[:-1], at[1:], strict=True)]
 
-    def roll(k: int, tick) -> np.ndarray:
-        """Group k's trajectories (T + 1, n, n_x); `tick()` after each step."""
+    stop = threading.Event()  # set by a group that fails: the others stop at their next step
+
+    def roll(k: int, tick) -> np.ndarray | None:
+        """Group k's trajectories (T + 1, n, n_x); `tick()` after each step; None once another
+        group has failed."""
+        try:
+            return _roll(k, tick)
+        except BaseException:
+            stop.set()
+            raise
+
+    def _roll(k: int, tick) -> np.ndarray | None:
         a, b = groups[k][0], groups[k][-1]
         mine, live = pols[k], envs[k]
         spans = [slice(c - a, d - a) for c, d in zip(groups[k][:-1], groups[k][1:], strict=True)]
         obs = np.empty((b - a, *wrapper.observation_space.shape), dtype=np.float32)
         xs = [x0[a:b]]
         for t in range(horizon):
+            if stop.is_set():
+                return None
             x, w = xs[-1], None if nuis is None else nuis[t, a:b]
             for s in spans:
                 wrapper.observe(x[s], None if w is None else w[s], out=obs[s])
@@ -137,8 +150,9 @@ def simulate(
     else:
         with _torch_threads(1), ThreadPoolExecutor(n_groups - 1) as pool:
             others = [pool.submit(roll, k, lambda: None) for k in range(1, n_groups)]
-            parts = [roll(0, tick)]  # (on an error here, the pool still waits for the others)
-            parts += [f.result() for f in others]
+            # an error (or Ctrl-C) here stops the others at their next step; an error there
+            # stops this group, and `result()` raises it
+            parts = [roll(0, tick)] + [f.result() for f in others]
     for _ in steps:  # the end of the loop, which a log's progress line reports
         pass
     return np.concatenate(parts, axis=1)

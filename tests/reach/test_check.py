@@ -78,10 +78,12 @@ def test_sampled_check_is_the_real_closed_loop_state_by_state(name, nuisance, th
 @pytest.mark.parametrize("failing", [12, 18])
 def test_a_failing_group_of_the_sampled_check_raises_its_error(failing, monkeypatch):
     """On two threads the check runs two groups of trajectories (12 states on this thread,
-    18 on the pool's); when one group's step fails, `simulate` raises that error once the
-    other group is done (nothing waits for the failed group's steps), and torch's threads
-    are given back."""
+    18 on the pool's); when one group's step fails, `simulate` raises that error, the other
+    group stops at its next step (here it is let through its first step only once the
+    failure has happened, and does no second one), and torch's threads are given back."""
     import dataclasses
+    import threading
+    import time
 
     from certgym.dynamics import get_system
     from certgym.reach import check
@@ -92,11 +94,15 @@ def test_a_failing_group_of_the_sampled_check_raises_its_error(failing, monkeypa
     env = make_env(name, image_size=SIZE)
     system = get_system(name)
     calls = []
+    failed = threading.Event()
 
     def step_batch(env, x, actions):
         calls.append(len(x))
         if len(x) == failing:
+            failed.set()
             raise ValueError(f"step failed on {failing} states")
+        assert failed.wait(timeout=30)
+        time.sleep(0.3)  # (time for `simulate` to see the failure)
         return system.step_batch(env, x, actions)
 
     broken = dataclasses.replace(system, step_batch=step_batch)
@@ -111,7 +117,7 @@ def test_a_failing_group_of_the_sampled_check_raises_its_error(failing, monkeypa
     finally:
         torch.set_num_threads(before)
     other = 30 - failing
-    assert calls.count(other) == 5 and calls.count(failing) == 1
+    assert calls.count(other) == 1 and calls.count(failing) == 1
 
 
 def test_the_sampled_checks_progress_line_counts_every_step(monkeypatch, capsys):
