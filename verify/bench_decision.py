@@ -81,6 +81,9 @@ def main(argv=None) -> None:
     rows.append(("full alpha-CROWN, grid 32", w, u, dt))
     print(f"{rows[-1][0]}: width {w:.2f}, undecided {u:.2f}, {dt:.1f} s", flush=True)
 
+    by = {r[0]: r for r in rows}
+    base, g128 = by["CROWN, grid 32 (default)"], by["CROWN, grid 128"]
+    finest, full = by[f"CROWN, grid {GRIDS[-1]}"], by["full alpha-CROWN, grid 32"]
     lines = [
         "# Where the policy bound's slack sits on small cells",
         "",
@@ -100,9 +103,13 @@ def main(argv=None) -> None:
         f"| sampled ({args.samples} states per cell) | {sampled_width:.2f} | {mixed:.2f} "
         "(sign changes) | - |",
         "",
-        "Both the pixel grid and CROWN's relaxation hold slack. The finest grids narrow the",
-        "bound about as far as full alpha-CROWN does, and decide more cells, at a fraction of",
-        "its cost; a grid of 128 takes a good part of that gain for about 3 times the default's",
+        "Both the pixel grid and CROWN's relaxation hold slack. In this run the finest grid",
+        f"({GRIDS[-1]}) narrows the bound to {finest[1]:.2f} against full alpha-CROWN's "
+        f"{full[1]:.2f}, and leaves",
+        f"{finest[2]:.0%} of the cells undecided against {full[2]:.0%}, in "
+        f"{finest[3] / full[3]:.0%} of its time; a grid of 128 takes",
+        f"{(base[1] - g128[1]) / max(base[1] - finest[1], 1e-300):.0%} of the finest grid's "
+        f"narrowing for {g128[3] / base[3]:.1f} times the default's",
         "cost. The default verifier therefore bounds each near-decided cell it leaves undecided",
         "once more on a grid of 128 (`verify.fine_cells`). What is left at the finest grid is",
         "the linear pixel bounds' own slack (they cannot follow the kinks of bilinear",
