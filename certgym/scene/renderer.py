@@ -9,7 +9,9 @@ Gymnasium wrapper (one image per step) and the batched VecEnv (N images per step
   image, and the samples of any later static layer are computed once;
 - a moving entity's pixels are the rectangle of rows and columns around its footprint
   (widened by 1e-4 px), so pixel centres are slices of one precomputed table and compositing
-  happens in place on a view of the output, with no index arrays;
+  happens in place on a view of the output, with no index arrays; a batch shares one
+  window shape per group of images, sorted by height (`_shape_groups`: a rotating rod's
+  rectangles run from tall and narrow to short and wide);
 - poses come from the scene's own pose maps, once per call for the whole batch and in torch
   (the float64 operations `render` uses); after that only NumPy arithmetic and one
   `grid_sample` per entity and image remain.
@@ -304,6 +306,12 @@ class Renderer:
         if not len(live):
             return
         r = rect[live]
+        for part in _shape_groups(r[:, 1] - r[:, 0] + 1, r[:, 3] - r[:, 2] + 1):
+            self._draw_windows(i, live[part], r[part], coefs, out)
+
+    def _draw_windows(self, i: int, live: np.ndarray, r: np.ndarray, coefs, out) -> None:
+        """Entity i on the images `live`, each in a window of one common shape holding its
+        rectangle (rows of `r`)."""
         H = int((r[:, 1] - r[:, 0]).max()) + 1
         W = int((r[:, 3] - r[:, 2]).max()) + 1
         # windows of many images at once, up to `batch_points` points per group (a big batch
@@ -385,6 +393,34 @@ class Renderer:
             np.clip(tonal, 0.0, 1.0, out=tonal)
             out[:] = tonal
         return out
+
+
+# The cost of one more group of windows in `_shape_groups`, in window pixels (a group's array
+# operations cost about as much as this many pixels' sampling and compositing)
+_GROUP_COST = 8192
+
+
+def _shape_groups(h: np.ndarray, w: np.ndarray) -> list[np.ndarray]:
+    """The images (indices into h, w: their rectangles' heights and widths) in groups that each
+    share one window shape, the largest height by the largest width of the group. One group
+    pays for the batch's tallest by its widest rectangle on every image; a rotating rod (tall
+    and narrow, or short and wide) pays for a square. So the images are sorted by height and
+    cut into 1, 2, 4 or 8 runs of equal length, whichever costs the fewest window pixels,
+    counting `_GROUP_COST` per group."""
+    n = len(h)
+    one = float(n) * int(h.max()) * int(w.max())
+    if one - float((h * w).sum()) < _GROUP_COST:  # (no grouping can save a group's cost)
+        return [np.arange(n)]
+    order = np.argsort(h, kind="stable")
+    best, best_cost = [order], one + _GROUP_COST
+    for k in (2, 4, 8):
+        if n < 2 * k:
+            break
+        parts = np.array_split(order, k)
+        cost = sum(len(p) * int(h[p].max()) * int(w[p].max()) + _GROUP_COST for p in parts)
+        if cost < best_cost:
+            best, best_cost = parts, cost
+    return best
 
 
 def _least(v: list) -> np.ndarray:

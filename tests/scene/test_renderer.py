@@ -185,3 +185,33 @@ def test_batched_rectangles_equal_one_by_one():
         rect, ok = r._rectangles(i, coefs)
         batched = [tuple(x) if v else None for x, v in zip(rect.tolist(), ok.tolist(), strict=True)]
         assert batched == [r._rectangle(i, list(c)) for c in coefs.tolist()]
+
+
+@pytest.mark.parametrize("env", ["pendulum", "acrobot"])
+def test_rotating_entities_drawn_in_groups_of_window_shapes_are_render(env):
+    """Rods at every angle: the batch is drawn in several groups of one window shape each
+    (`_shape_groups`, sorted by rectangle height), every image exactly once, and the images
+    are `render`'s bit for bit."""
+    from certgym.scene import renderer as rr
+
+    scene = make_scene(env, 50)
+    rng = np.random.default_rng(5)
+    states = rng.uniform(-np.pi, np.pi, (1024, len(scene.state_names)))
+    fast = Renderer(scene)
+    seen = []
+    real = rr._shape_groups
+
+    def spy(h, w):
+        parts = real(h, w)
+        seen.append((len(h), parts))
+        return parts
+
+    try:
+        rr._shape_groups = spy
+        got = fast.render(states)
+    finally:
+        rr._shape_groups = real
+    assert same_bits(got, reference(scene, states, None))
+    assert any(len(parts) > 1 for _, parts in seen)
+    for n, parts in seen:  # a partition of the batch's images
+        assert sorted(np.concatenate(parts).tolist()) == list(range(n))
