@@ -35,11 +35,14 @@ BACKENDS = WORKERS  # ("none", "joblib", "ray")
 _EXTRA = {"joblib": "joblib", "ray": "ray"}
 
 
-def _call(blob: bytes, chunk, threads: int | None):
-    """Run in a worker: cap the threads, load fn, apply it to the chunk."""
+def _call(blob: bytes, chunk, threads: int | None, home: int | None = None):
+    """Run in a worker: cap the threads, load fn, apply it to the chunk. `home` is the pid of
+    the process that made the pool: where joblib runs a task there (a pool of one worker), its
+    threads are left alone."""
     import cloudpickle
 
-    if threads:
+    away = os.getpid() != home
+    if threads and away:
         from certgym.utils import limit_threads
 
         limit_threads(threads)
@@ -145,13 +148,15 @@ class Workers:
         if self.backend == "joblib":
             from joblib import delayed
 
-            return list(self._joblib()(delayed(_call)(blob, c, self.threads) for c in chunks))
+            home = os.getpid()
+            return list(self._joblib()(delayed(_call)(blob, c, self.threads, home) for c in chunks))
         import ray
 
         if self._remote is None:
             self._remote = ray.remote(num_cpus=1)(_call)
         ref = ray.put(blob)  # one copy in the object store for every task of this map
-        return ray.get([self._remote.remote(ref, c, self.threads) for c in chunks])
+        home = os.getpid()
+        return ray.get([self._remote.remote(ref, c, self.threads, home) for c in chunks])
 
     # ---------------------------------------------------------------------------- close
     def close(self) -> None:

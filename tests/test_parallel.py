@@ -121,3 +121,31 @@ def test_a_missing_extra_names_the_install(monkeypatch):
         ImportError, match=r"the 'ray' backend needs ray: pip install -e \"\.\[ray\]\""
     ):
         _require("ray")
+
+
+def _settings(_):
+    import os
+
+    return os.getpid(), torch.get_num_threads()
+
+
+@pytest.mark.slow
+def test_joblib_workers_cap_their_threads_and_leave_this_process_alone():
+    """A worker process caps its torch threads; where joblib runs the one job of a one-worker
+    pool in this process, this process keeps its threads."""
+    pytest.importorskip("joblib")
+    import os
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with Workers("joblib", n_workers=2, threads=1) as w:
+            got = w.map(_settings, [0, 1, 2])
+        assert all(pid != os.getpid() and n == 1 for pid, n in got)
+        with Workers("joblib", n_workers=1, threads=1) as w:
+            ((pid, n),) = w.map(_settings, [0])
+        if pid == os.getpid():
+            assert n == 2
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
