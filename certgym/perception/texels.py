@@ -162,6 +162,7 @@ def _block_table(entity: Entity, device):
         and got[1] == device
         and got[0].shape == sprite.shape
         and got[0].dtype == sprite.dtype
+        and got[0].device == sprite.device
         and torch.equal(got[0], sprite)
     ):
         return got[2:]

@@ -273,12 +273,13 @@ class ActOp(Op):
     def lines_with(self, l: Tensor, u: Tensor, slopes):
         """Lines with the given slopes (kl, ku) and exact offsets on [l, u] (alpha-CROWN); ku
         None (a ReLU or leaky ReLU only) takes the chord of [l, u].
-        A ReLU or leaky ReLU (`neg_slope` a set) has them in closed form: h(v) = f(v) - k v is
+        A ReLU or leaky ReLU (`neg_slope` a) has them in closed form: h(v) = f(v) - k v is
         piecewise linear with its kink at 0, of slope a - k left of it and 1 - k right of it.
         For a <= 1 it is convex, so its maximum on [l, u] is at l or u, and its minimum at l
         (k <= a: h rises), at u (k >= 1: h falls) or at 0 clamped into [l, u]; for a > 1 the
         reverse. Each value is padded for its rounding (two products and a difference, under
-        4 ulps of |v| + |k v|; the pads carry no gradient). Others use the relaxation table."""
+        4 ulps of |f(v)| + |k v|; the pads carry no gradient). Others use the relaxation
+        table."""
         a = getattr(self, "neg_slope", None)
         if a is None:
             return self.relaxation.lines(l, u, slopes)
@@ -294,8 +295,8 @@ class ActOp(Op):
         def h(v, k):
             f = v.clamp(min=0.0) if a == 0 else torch.where(v >= 0, v, a * v)
             kv = k * v
-            with torch.no_grad():
-                pad = (v.abs() + kv.abs()).mul_(8 * _U).add_(1e-300)
+            with torch.no_grad():  # (|f|, not |v|: a leaky slope a may be far above 1)
+                pad = (f.abs() + kv.abs()).mul_(8 * _U).add_(1e-300)
             return f - kv, pad
 
         def inner(k):  # where h = f - k v has the extreme that is not always at an end

@@ -150,9 +150,13 @@ def simulate(
     else:
         with _torch_threads(1), ThreadPoolExecutor(n_groups - 1) as pool:
             others = [pool.submit(roll, k, lambda: None) for k in range(1, n_groups)]
-            # an error (or Ctrl-C) here stops the others at their next step; an error there
-            # stops this group, and `result()` raises it
-            parts = [roll(0, tick)] + [f.result() for f in others]
+            # an error (or Ctrl-C) here, also while waiting for the others, stops them at
+            # their next step; an error there stops this group, and `result()` raises it
+            try:
+                parts = [roll(0, tick)] + [f.result() for f in others]
+            except BaseException:
+                stop.set()
+                raise
     for _ in steps:  # the end of the loop, which a log's progress line reports
         pass
     return np.concatenate(parts, axis=1)

@@ -165,7 +165,7 @@ def test_rounding_bound_is_tiny(act):
     assert torch.isfinite(lo).all() and torch.isfinite(hi).all() and (hi >= lo).all()
 
 
-@pytest.mark.parametrize("neg", [0.0, 0.01, 0.5, 1.0, 3.0])
+@pytest.mark.parametrize("neg", [0.0, 0.01, 0.5, 1.0, 3.0, 10.0, 100.0, -10.0])
 def test_relu_lines_with_slopes_hold_exactly(neg):
     """alpha-CROWN's (leaky) ReLU lines for given slopes (`ActOp.lines_with`) hold: the upper
     line with no slope given is the chord of [l, u] (with its offset padded for rounding), and
@@ -173,7 +173,8 @@ def test_relu_lines_with_slopes_hold_exactly(neg):
     outside it (where the offset's extreme moves from the kink to an end), lies on the right
     side of f. Checked on the corners, the kink and random points, in exact rationals, over
     degenerate, tiny, stable, straddling, huge and mixed-sign intervals, for convex (a <= 1)
-    and concave (a > 1) leaky ReLUs. The offsets are also no looser than the extremes over
+    and concave (a > 1) leaky ReLUs, slopes a far from 1 included (whose products a v round
+    by more than ulps of v). The offsets are also no looser than the extremes over
     the ends and the kink computed separately, up to their rounding pad."""
     from fractions import Fraction
 
@@ -219,6 +220,7 @@ def test_relu_lines_with_slopes_hold_exactly(neg):
             hs_l.append(f(v) - Fraction(float(kl[i])) * v)
             hs_u.append(f(v) - Fraction(float(ku[i])) * v)
         # tight: the offsets are the exact extremes over [l, u] up to the rounding pad
-        scale = 16 * 2.0**-53 * (abs(float(l[i])) + abs(float(u[i]))) * (1 + abs(float(slopes[i])))
+        mag = (abs(float(l[i])) + abs(float(u[i]))) * (max(1.0, abs(neg)) + abs(float(slopes[i])))
+        scale = 16 * 2.0**-53 * mag
         assert float(min(hs_l)) - float(bl[i]) <= scale + 1e-299
         assert float(bu[i]) - float(max(hs_u)) <= scale + 1e-299

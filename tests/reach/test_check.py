@@ -120,6 +120,56 @@ def test_a_failing_group_of_the_sampled_check_raises_its_error(failing, monkeypa
     assert calls.count(other) == 1 and calls.count(failing) == 1
 
 
+def test_ctrl_c_while_the_sampled_check_waits_for_a_group_stops_it(monkeypatch):
+    """Ctrl-C on the calling thread after its own group is done, while it waits for the
+    pool's (slow) group, stops that group at its next step: `simulate` raises
+    KeyboardInterrupt without running the rest of its steps."""
+    import dataclasses
+    import os
+    import signal
+    import threading
+    import time
+
+    from certgym.dynamics import get_system
+    from certgym.reach import check
+    from certgym.reach.step import Deployed
+
+    monkeypatch.setattr(check, "SIM_CHUNK", 7)
+    name = "cartpole"
+    env = make_env(name, image_size=SIZE)
+    system = get_system(name)
+    calls, fired = [], []
+
+    def step_batch(env, x, actions):
+        calls.append(len(x))
+        if len(x) == 18:  # the pool's group
+            time.sleep(0.05)
+        return system.step_batch(env, x, actions)
+
+    def fire():  # a real SIGINT once this thread's group has done all 20 steps, while the
+        # pool's has 5 or more to go (0.25 s or more: never after `simulate` returned)
+        while calls.count(12) < 20:
+            time.sleep(0.005)
+        time.sleep(0.02)
+        if calls.count(18) < 15:
+            fired.append(calls.count(18))
+            os.kill(os.getpid(), signal.SIGINT)
+
+    broken = dataclasses.replace(system, step_batch=step_batch)
+    box = np.array(BOXES[name])
+    x0 = box[:, 0] + np.random.default_rng(0).random((30, 4)) * (box[:, 1] - box[:, 0])
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    threading.Thread(target=fire, daemon=True).start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            check.simulate(Deployed(tiny_policy(name), None), broken, env, x0, 20, None)
+    finally:
+        torch.set_num_threads(before)
+    assert fired and fired[0] < 19  # the pool's group was still running...
+    assert calls.count(18) <= fired[0] + 1  # ...and did at most the step it was in
+
+
 def test_the_sampled_checks_progress_line_counts_every_step(monkeypatch, capsys):
     """In a log, the check's progress line gives the time of all its steps (its clock starts
     before the first one)."""
