@@ -145,17 +145,39 @@ def _label(name: str, angle: bool) -> str:
     return f"{name} [deg]" if angle else name
 
 
+def _pieces(lo: float, hi: float, wrapped: bool) -> list[tuple[float, float]]:
+    """An interval as drawn: a wrapped angle's arc [lo, hi] that passes pi (lo in [-pi, pi),
+    hi up to lo + 2 pi) is drawn as its two parts in Gymnasium's [-pi, pi], [lo, pi] and
+    [-pi, hi - 2 pi], where the sampled angles are; the whole circle as [-pi, pi]."""
+    if not wrapped or hi <= np.pi:
+        return [(lo, hi)]
+    if hi - lo >= 2 * np.pi:
+        return [(-np.pi, np.pi)]
+    return [(lo, np.pi), (-np.pi, hi - 2 * np.pi)]
+
+
+def _rectangles(ax, box, i, j, wrap, scale, **style) -> None:
+    """Variables i, j of a box (n_x, 2) as rectangles (two or four for arcs that pass pi)."""
+    for x0, x1 in _pieces(*box[i], wrap[0]):
+        for y0, y1 in _pieces(*box[j], wrap[1]):
+            (x0, x1), (y0, y1) = (x0 * scale[0], x1 * scale[0]), (y0 * scale[1], y1 * scale[1])
+            ax.add_patch(matplotlib.patches.Rectangle((x0, y0), x1 - x0, y1 - y0, **style))
+
+
 def reach_panel(ax, result, i: int, j: int, angles=(), properties=None, cells=False, cmap=None):
     """Draw variables i (x axis) and j (y axis) of a reach result on `ax`: the union box of
     every step (coloured by step) over the sampled closed-loop states, optionally each step's
     cells, and the property limits (dashed red; those far outside the view are named in the
-    corner instead). Angles are drawn in degrees."""
+    corner instead). Angles are drawn in degrees; a wrapped angle's arc that passes pi is
+    drawn as its two parts within [-180, 180] degrees, where the samples are."""
     names = result.state_names
     boxes, samples = np.asarray(result.boxes), np.asarray(result.samples)
     T = boxes.shape[0] - 1
     cmap = cmap or plt.get_cmap("viridis")
     sx = 180.0 / np.pi if names[i] in angles else 1.0
     sy = 180.0 / np.pi if names[j] in angles else 1.0
+    wrapped = tuple(getattr(result, "wrapped", ()))
+    wrap = (names[i] in wrapped, names[j] in wrapped)
     for t in range(T + 1):
         c = cmap(t / max(T, 1))
         if t < samples.shape[0]:
@@ -164,25 +186,9 @@ def reach_panel(ax, result, i: int, j: int, angles=(), properties=None, cells=Fa
             )
         if cells and t < len(result.cell_boxes):
             for cb in np.asarray(result.cell_boxes[t]).reshape(-1, len(names), 2):
-                (x0, x1), (y0, y1) = cb[i] * sx, cb[j] * sy
-                ax.add_patch(
-                    matplotlib.patches.Rectangle(
-                        (x0, y0),
-                        x1 - x0,
-                        y1 - y0,
-                        fill=True,
-                        facecolor=c,
-                        alpha=0.08,
-                        edgecolor=c,
-                        lw=0.4,
-                    )
-                )
-        (x0, x1), (y0, y1) = boxes[t, i] * sx, boxes[t, j] * sy
-        ax.add_patch(
-            matplotlib.patches.Rectangle(
-                (x0, y0), x1 - x0, y1 - y0, fill=False, edgecolor=c, lw=1.2
-            )
-        )
+                style = dict(fill=True, facecolor=c, alpha=0.08, edgecolor=c, lw=0.4)
+                _rectangles(ax, cb, i, j, wrap, (sx, sy), **style)
+        _rectangles(ax, boxes[t], i, j, wrap, (sx, sy), fill=False, edgecolor=c, lw=1.2)
     ax.autoscale()
     (xl0, xl1), (yl0, yl1) = ax.get_xlim(), ax.get_ylim()
     props = _props_of(result, properties)
