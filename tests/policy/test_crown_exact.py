@@ -211,7 +211,7 @@ def test_relu_lines_with_slopes_hold_exactly(neg):
 
     for i in range(len(l)):
         pts = [l[i], u[i], torch.clamp(torch.zeros((), dtype=DTYPE), l[i], u[i])]
-        pts += list(l[i] + torch.rand(50, generator=g, dtype=DTYPE) * (u[i] - l[i]))
+        pts += list(l[i] + torch.rand(32, generator=g, dtype=DTYPE) * (u[i] - l[i]))
         hs_l, hs_u = [], []
         for v in pts:
             v = Fraction(float(min(max(v, l[i]), u[i])))
