@@ -113,13 +113,6 @@ def simulate(
     def roll(k: int, tick) -> np.ndarray | None:
         """Group k's trajectories (T + 1, n, n_x); `tick()` after each step; None once another
         group has failed."""
-        try:
-            return _roll(k, tick)
-        except BaseException:
-            stop.set()
-            raise
-
-    def _roll(k: int, tick) -> np.ndarray | None:
         a, b = groups[k][0], groups[k][-1]
         mine, live = pols[k], envs[k]
         spans = [slice(c - a, d - a) for c, d in zip(groups[k][:-1], groups[k][1:], strict=True)]
@@ -148,8 +141,16 @@ def simulate(
     if n_groups == 1:
         parts = [roll(0, tick)]
     else:
+
+        def guarded(k: int):  # a pool group: its error stops the others too
+            try:
+                return roll(k, lambda: None)
+            except BaseException:
+                stop.set()
+                raise
+
         with _torch_threads(1), ThreadPoolExecutor(n_groups - 1) as pool:
-            others = [pool.submit(roll, k, lambda: None) for k in range(1, n_groups)]
+            others = [pool.submit(guarded, k) for k in range(1, n_groups)]
             # an error (or Ctrl-C) here, also while waiting for the others, stops them at
             # their next step; an error there stops this group, and `result()` raises it
             try:

@@ -88,8 +88,8 @@ class Entity:
         self.inputs = tuple(self.inputs)
 
     def __getstate__(self):
-        # copies and pickles leave out caches of the sprite (`texels._block_table`'s): a copy's
-        # sprite is another tensor, whose in-place version counts anew
+        # copies and pickles leave out caches derived from the sprite (`texels._block_table`'s,
+        # up to megabytes): a copy builds its own on first use
         state = self.__dict__.copy()
         state.pop("_block_cache", None)
         return state
