@@ -44,6 +44,7 @@ from certgym.bounds import (
     ObservationBounds,
     get_relaxation,
 )
+from certgym.bounds.relax import F32_OVERFLOW
 from certgym.perception.composite import (
     Layer,
     _brightness_contrast,
@@ -245,7 +246,22 @@ def flat_observation(
         cols = [scene.variables.index(v) for v in velocities]
         v = z[:, cols]
         if deployed:
+            _check_float32(v, velocities)
             v = _widen(v, get_relaxation("f32")._pad(v.lo, v.hi))  # 2^-24 |v| + the floor
         parts.append(v)
         idx.append(torch.arange(3 * NN, F, device=box.device).expand(B, len(velocities)))
     return ObservationBounds(base, torch.cat(idx, 1), LinearBounds.cat(parts, 1))
+
+
+def _check_float32(v: LinearBounds, velocities: tuple[str, ...]) -> None:
+    """Refuse velocities that the wrapper's float32 observation holds as infinite: no finite
+    bound contains them."""
+    vmax = torch.maximum(v.lo.abs(), v.hi.abs())
+    bad = ~(vmax < F32_OVERFLOW)  # also NaN
+    if bool(bad.any()):
+        b, k = bad.nonzero()[0].tolist()
+        raise ValueError(
+            f"flat_observation: velocity {velocities[k]!r} reaches {float(vmax[b, k])} in cell "
+            f"{b}, which the wrapper's float32 observation rounds to infinity (float32's "
+            f"largest finite value is {float(torch.finfo(torch.float32).max)})"
+        )

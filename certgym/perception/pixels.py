@@ -384,6 +384,11 @@ def fit_lines(cells: CellIntervals, d: int) -> tuple[Tensor, Tensor, Tensor, Ten
     k = c.shape[-1]
     cbox = c.mean(1)  # (B, k): the box centre
     X = torch.cat([c - cbox[:, None], torch.ones(B, Q, 1, dtype=DTYPE, device=m.device)], -1)
+    if not bool(torch.isfinite(X).all()):  # (the centres' mean overflows near 1.8e308)
+        raise ValueError(
+            f"pixel bounds: grid cell centres up to {float(c.abs().max())} in magnitude leave "
+            "float64's range when the lines are fitted; bound values must stay finite"
+        )
     # (B, Q, k), and a zero column for k = 1: a product with one column is a matrix-vector
     # one, whose rounding differs between a batch and its boxes alone
     pinv = torch.linalg.pinv(X)[:, : max(k, 2)].transpose(1, 2)

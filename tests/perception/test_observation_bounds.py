@@ -263,3 +263,23 @@ def test_tiny_velocities_are_covered_after_float32_rounding():
     ).dense()
     obs = torch.as_tensor(env.observe([[0.5, 1e-45]]), dtype=DTYPE)  # float32(1e-45) = 1.4e-45
     assert (flat.lower()[0] <= obs[0]).all() and (obs[0] <= flat.upper()[0]).all()
+
+
+def test_a_velocity_beyond_float32_is_refused_by_name():
+    """float32(3.5e38) is inf in the wrapper's observation: no finite bound holds it."""
+    env = make_env("cartpole", image_size=10)
+    box = Box([0.0, 3.5e38, 0.1, 0.0], [0.0, 3.5e38, 0.1, 0.0])
+    img = observation_bounds(env.scene, box, deployed=True)
+    with pytest.raises(ValueError, match="velocity 'x_dot' reaches 3.5e"):
+        flat_observation(img, env.velocities)
+    flat_observation(img, env.velocities, deployed=False)  # float64 features: finite, fine
+
+
+@pytest.mark.parametrize(
+    "name, lo", [("acrobot", [0.1, 1.7e308, 0.0, 0.0]), ("cartpole", [5.6e306, 0.0, 0.1, 0.0])]
+)
+def test_paper_mode_names_centres_that_overflow(name, lo):
+    """The paper mode fits lines through its grid in the transformation parameters, whose
+    mean overflows near float64's largest value: a ValueError, not torch's LinAlgError."""
+    with pytest.raises(ValueError, match="leave float64's range"):
+        observation_bounds(make_scene(name, 10), Box(lo, lo), mode="paper")
