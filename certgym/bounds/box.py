@@ -66,7 +66,10 @@ class Box:
         # halving can underflow (|lo| or |hi| below 2^-1020), the concretisation uses
         # radius + 2^-1021 (a normal float: subnormal operands are slow), which covers it.
         self.centre = 0.5 * lo + 0.5 * hi
-        self.radius = 0.5 * (hi - lo)
+        # (hi - lo overflows beyond 1.8e308 in width: the two halvings' difference then,
+        # which equals the halved difference wherever no halving underflows)
+        width = hi - lo
+        self.radius = torch.where(torch.isfinite(width), 0.5 * width, 0.5 * hi - 0.5 * lo)
         spread = self.radius
         tiny = ((lo != 0) & (lo.abs() < 2.0**-1020)) | ((hi != 0) & (hi.abs() < 2.0**-1020))
         if bool(tiny.any()):

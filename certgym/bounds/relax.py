@@ -379,8 +379,13 @@ def _square_domain(l, u):
 
 
 def _reciprocal_critical(k, l, u):
-    # -1/v^2 = k  <=>  v = ±sqrt(-1/k), only for k < 0
-    v = torch.sqrt(-1.0 / k.clamp(max=-1e-300))
+    # -1/v^2 = k  <=>  v = ±sqrt(-1/k) = ±1/sqrt(-k), only for k < 0. Beyond |v| = 1e150 the
+    # slopes fall below 1e-300 in magnitude and -1/k overflows (clamping k there put the point
+    # at 1e150, off the interval, and a convex side's line became its chord): 1/sqrt(-k) then,
+    # which stays finite down to the least subnormal (k >= 0 gives a point far out, clamped
+    # onto an end: one more candidate, harmless)
+    neg = k.clamp(max=-(2.0**-1074))
+    v = torch.where(neg < -1e-300, torch.sqrt(-1.0 / neg), 1.0 / torch.sqrt(-neg))
     return [v, -v]
 
 

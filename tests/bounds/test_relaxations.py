@@ -437,3 +437,43 @@ def test_matmul_and_indexing_keep_the_batch_axis():
     with pytest.raises(ValueError, match="more than one tensor or list index"):
         big[:, [0, 1], :, [0, 1]]
     assert tuple(big[:, [0, 2]].shape) == (2, 2, 4, 5)
+
+
+@pytest.mark.parametrize("lo, hi", [(1e155, 2e155), (6e149, 1e160), (1e300, 1e305)])
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_reciprocal_lines_hold_exactly_beyond_1e150(lo, hi, sign):
+    """There every line's slope is below 1e-300 in magnitude; its critical point
+    sqrt(-1/k) must not overflow (a clamp made the convex side's line the chord, 12% above
+    1/v on [1e155, 2e155]). Checked in exact rationals at the ends and 200 points between."""
+    from fractions import Fraction
+
+    op = get_relaxation("reciprocal")
+    l, u = torch.tensor([lo], dtype=DTYPE), torch.tensor([hi], dtype=DTYPE)
+    if sign < 0:
+        l, u = -u, -l
+    kl, bl, ku, bu = (Fraction(float(t)) for t in op.lines(l, u))
+    t = torch.linspace(0.0, 1.0, 201, dtype=DTYPE)
+    pts = torch.cat([l, u, (l + t * (u - l)).clamp(l, u)])
+    for v in pts.tolist():
+        f = 1 / Fraction(v)
+        assert kl * Fraction(v) + bl <= f <= ku * Fraction(v) + bu, (lo, hi, sign, v)
+    # through the API: 1 / (z 1e155) for z in [1, 2], at the ends and between
+    z = LinearBounds.variables(Box([1.0], [2.0]))
+    y = 1.0 / (z * (sign * 1e155))
+    for zz in torch.linspace(1.0, 2.0, 41, dtype=DTYPE).tolist():
+        f = 1 / (Fraction(sign * 1e155) * Fraction(zz))
+        low = Fraction(float(y.lA[0, 0, 0])) * Fraction(zz) + Fraction(float(y.lb[0, 0]))
+        up = Fraction(float(y.uA[0, 0, 0])) * Fraction(zz) + Fraction(float(y.ub[0, 0]))
+        assert low <= f <= up, zz
+
+
+def test_a_box_wider_than_float64s_largest_value_is_bounded():
+    """[-1e308, 1e308] is 2e308 wide, beyond float64: its radius is taken as two halvings,
+    and the identity's bounds hold it (it was refused as "not finite")."""
+    box = Box([-1e308, 0.0], [1e308, 1.0])
+    assert torch.equal(box.radius, torch.tensor([[1e308, 0.5]], dtype=DTYPE))
+    z = LinearBounds.variables(box)
+    pts = box.sample(64, generator=torch.Generator().manual_seed(0))
+    _check(z, pts, pts, "identity over a box 2e308 wide")
+    y = ops.sin(z[:, 0]) * z[:, 1]
+    _check(y, pts, torch.sin(pts[..., 0]) * pts[..., 1], "sin(z0) z1 over it")
