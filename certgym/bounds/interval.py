@@ -41,6 +41,18 @@ class Interval:
             raise ValueError(f"Interval: lo has shape {tuple(lo.shape)}, hi {tuple(hi.shape)}")
         self.lo, self.hi = lo, hi
 
+    def _checked(self, what: str) -> Interval:
+        """self, refused if an end is NaN: an infinite end (an overflow, which is sound)
+        times 0 or plus the other infinity has no value, and no bound holds with it."""
+        bad = torch.isnan(self.lo) | torch.isnan(self.hi)
+        if bool(bad.any()):
+            i = tuple(bad.nonzero()[0].tolist())
+            raise ValueError(
+                f"Interval: {what} at index {i} is not a number (an end of an operand is "
+                "infinite: an earlier operation overflowed float64, or was given NaN)"
+            )
+        return self
+
     @classmethod
     def point(cls, v: Tensor) -> Interval:
         return cls(v, v)
@@ -74,11 +86,11 @@ class Interval:
 
     def __add__(self, other) -> Interval:
         if isinstance(other, Interval):
-            return Interval(down_(self.lo + other.lo), up_(self.hi + other.hi))
+            return Interval(down_(self.lo + other.lo), up_(self.hi + other.hi))._checked("a sum")
         if not isinstance(other, _CONSTANTS):
             return NotImplemented
         c = _tensor(other, self.lo)
-        return Interval(down_(self.lo + c), up_(self.hi + c))
+        return Interval(down_(self.lo + c), up_(self.hi + c))._checked("a sum")
 
     __radd__ = __add__
 
@@ -98,12 +110,12 @@ class Interval:
             c, d = self.hi * other.lo, self.hi * other.hi
             lo = torch.minimum(torch.minimum(a, b), torch.minimum(c, d))
             hi = torch.maximum(torch.maximum(a, b), torch.maximum(c, d))
-            return Interval(down_(lo), up_(hi))
+            return Interval(down_(lo), up_(hi))._checked("a product")
         if not isinstance(other, _CONSTANTS):
             return NotImplemented
         c = _tensor(other, self.lo)
         a, b = self.lo * c, self.hi * c
-        return Interval(down_(torch.minimum(a, b)), up_(torch.maximum(a, b)))
+        return Interval(down_(torch.minimum(a, b)), up_(torch.maximum(a, b)))._checked("a product")
 
     __rmul__ = __mul__
 
@@ -130,7 +142,7 @@ class Interval:
 
     def apply(self, op: Relaxation) -> Interval:
         lo, hi = op.image(self.lo, self.hi)
-        return Interval(lo, hi)
+        return Interval(lo, hi)._checked(f"{op.name}'s image")
 
     def contains(self, v: Tensor, tol: float = 0.0) -> Tensor:
         return (v >= self.lo - tol) & (v <= self.hi + tol)

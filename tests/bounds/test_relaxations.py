@@ -477,3 +477,16 @@ def test_a_box_wider_than_float64s_largest_value_is_bounded():
     _check(z, pts, pts, "identity over a box 2e308 wide")
     y = ops.sin(z[:, 0]) * z[:, 1]
     _check(y, pts, torch.sin(pts[..., 0]) * pts[..., 1], "sin(z0) z1 over it")
+
+
+def test_interval_arithmetic_refuses_the_nan_an_overflow_leads_to():
+    """1e200 squared is [1.8e308, inf] (sound); times 0, or through tanh after x x - x x,
+    it has no value: a ValueError, where these gave NaN bounds."""
+    x = Interval.point(torch.tensor([1e200], dtype=DTYPE))
+    p = x * x
+    assert p.lo.item() == torch.finfo(DTYPE).max and p.hi.item() == math.inf
+    for f in (lambda: p * 0.0, lambda: Interval.point(torch.zeros(1, dtype=DTYPE)) * p):
+        with pytest.raises(ValueError, match="a product at index \\(0,\\) is not a number"):
+            f()
+    with pytest.raises(ValueError, match="tanh's image at index \\(0,\\) is not a number"):
+        ops.tanh(p - p)
