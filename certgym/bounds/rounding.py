@@ -24,6 +24,7 @@ on the coefficients (see `LinearBounds`).
 from __future__ import annotations
 
 import math
+import threading
 from contextlib import contextmanager
 
 import torch
@@ -47,7 +48,11 @@ def _inf(like: Tensor, sign: float) -> Tensor:
     return t
 
 
-_NEAREST = [False]
+class _Switch(threading.local):
+    on = False  # per thread: bounds computed on another thread meanwhile keep their rounding
+
+
+_NEAREST = _Switch()
 
 
 @contextmanager
@@ -56,12 +61,12 @@ def nearest():
     nearest. Only for a computation whose whole rounding error is then covered by one proved
     pad (the per-pixel inverse map of `certgym.perception.pixels._source_rect`): a pad there
     costs two operations per end point, one ulp per operation costs two per operation."""
-    prev = _NEAREST[0]
-    _NEAREST[0] = True
+    prev = _NEAREST.on
+    _NEAREST.on = True
     try:
         yield
     finally:
-        _NEAREST[0] = prev
+        _NEAREST.on = prev
 
 
 def down(x: Tensor) -> Tensor:
@@ -71,7 +76,7 @@ def down(x: Tensor) -> Tensor:
     It is `nextafter(fl(x - TINY))`, which is at most `nextafter(x)` (rounding is monotone) and
     never subnormal: `nextafter(0)` alone would be 5e-324, and subnormal operands take x86's
     slow path in every later operation. (TINY = 2^-1000 is absorbed unless |x| < 2^-947.)"""
-    if _NEAREST[0]:
+    if _NEAREST.on:
         return x
     t = x - TINY
     return torch.nextafter(t, _inf(x, -1.0), out=t)  # in place: one temporary, not two
@@ -79,7 +84,7 @@ def down(x: Tensor) -> Tensor:
 
 def up(x: Tensor) -> Tensor:
     """A float above x by about one ulp (see `down`)."""
-    if _NEAREST[0]:
+    if _NEAREST.on:
         return x
     t = x + TINY
     return torch.nextafter(t, _inf(x, 1.0), out=t)
@@ -88,14 +93,14 @@ def up(x: Tensor) -> Tensor:
 def down_(x: Tensor) -> Tensor:
     """`down`, computed in place in x: for a fresh temporary that nothing else holds (on 10^6
     elements a fresh tensor costs about as much as the arithmetic itself, in page faults)."""
-    if _NEAREST[0]:
+    if _NEAREST.on:
         return x
     return torch.nextafter(x.sub_(TINY), _inf(x, -1.0), out=x)
 
 
 def up_(x: Tensor) -> Tensor:
     """`up`, computed in place in x (see `down_`)."""
-    if _NEAREST[0]:
+    if _NEAREST.on:
         return x
     return torch.nextafter(x.add_(TINY), _inf(x, 1.0), out=x)
 

@@ -3,6 +3,7 @@ steps `down` / `up`, checked against exact rationals."""
 
 from __future__ import annotations
 
+import math
 from fractions import Fraction
 
 import torch
@@ -55,3 +56,28 @@ def test_down_and_up_bracket_one_operation(x, y):
     lo, hi = widen(tx, tx, 1e-300)
     assert Fraction(float(lo)) <= Fraction(x) - Fraction(1e-300)
     assert Fraction(float(hi)) >= Fraction(x) + Fraction(1e-300)
+
+
+def test_nearest_is_per_thread():
+    """Inside `nearest()` one thread's `down`/`up` return their argument; bounds computed on
+    another thread meanwhile must still round outward."""
+    import threading
+
+    from certgym.bounds.rounding import nearest
+
+    x = torch.tensor([1.0], dtype=torch.float64)
+    inside, outside, done = threading.Event(), threading.Event(), []
+
+    def other():
+        inside.wait()
+        done.append((float(down(x)), float(up(x))))
+        outside.set()
+
+    t = threading.Thread(target=other)
+    t.start()
+    with nearest():
+        assert float(down(x)) == 1.0 == float(up(x))
+        inside.set()
+        outside.wait(10)
+    t.join()
+    assert done == [(math.nextafter(1.0, 0.0), math.nextafter(1.0, 2.0))]
