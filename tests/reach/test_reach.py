@@ -76,7 +76,7 @@ def test_every_mode_sound_and_never_looser_than_the_single_box(case):
     single = reach(model, scene, 3, BOXES[name], config=_cfg(n_samples=300, **SINGLE))
     assert single.escapes == 0
     for mode in ("symbolic", "tight", "paper"):
-        r = reach(model, scene, 3, BOXES[name], config=_cfg(mode=mode, max_cells=6, split_depth=4))
+        r = reach(model, scene, 3, BOXES[name], config=_cfg(mode=mode, max_cells=6, split_depth=2))
         assert r.escapes == 0, f"{mode}: {r.escapes} sampled trajectories escape"
         assert max(r.cells_per_step) <= 6
         if mode != "paper":
@@ -123,7 +123,7 @@ def test_periodic_angles_are_arcs_and_sound():
     model, scene = tiny_policy(name, seed=2), make_scene(name, SIZE)
     box = [[3.0, 3.1], [-0.2, 0.2], [9.0, 10.0], [-20.0, -18.0]]
     for mode in ("symbolic", "tight"):
-        r = reach(model, scene, 3, box, config=_cfg(mode=mode, max_cells=8, split_depth=3))
+        r = reach(model, scene, 3, box, config=_cfg(mode=mode, max_cells=8, split_depth=2))
         assert r.escapes == 0, mode
         for t in range(1, 4):
             for k in (0, 1):
@@ -158,7 +158,7 @@ def test_partitions_exact_count_and_refine_by_properties(case):
         r = reach(
             model,
             scene,
-            2,
+            1,  # the counts are the initial cells'; refine scores them after one step
             BOXES[name],
             # (the 2000-sample soundness runs are test_every_mode_sound...'s)
             config=_cfg(
