@@ -27,6 +27,31 @@ class ObservationBounds:
     index: Tensor
     bounds: LinearBounds
 
+    def __post_init__(self):
+        B, F = self.base.shape
+        idx = self.index
+        if idx.ndim != 2 or idx.shape[0] != B or tuple(self.bounds.shape) != tuple(idx.shape):
+            raise ValueError(
+                f"ObservationBounds: index of shape {tuple(idx.shape)} and bounds of shape "
+                f"{tuple(self.bounds.shape)} for a base of shape {(B, F)}; expected both (B, K)"
+            )
+        if not idx.numel():
+            return
+        if bool(((idx < 0) | (idx > F)).any()):
+            raise ValueError(
+                f"ObservationBounds: indices must lie in [0, {F}] ({F} marks padding), got "
+                f"{int(idx.min())} to {int(idx.max())}"
+            )
+        # a feature bounded twice would enter CROWN's fused first layer twice
+        srt = idx.sort(1).values
+        dup = (srt[:, 1:] == srt[:, :-1]) & (srt[:, 1:] < F)
+        if bool(dup.any()):
+            b, k = dup.nonzero()[0].tolist()
+            raise ValueError(
+                f"ObservationBounds: feature {int(srt[b, k])} of cell {b} is listed twice; "
+                "each feature may be bounded once"
+            )
+
     @property
     def features(self) -> int:
         return self.base.shape[1]

@@ -119,11 +119,14 @@ class _Input:
         B, F_ = x.base.shape
         s = torch.ones(F_, dtype=DTYPE, device=x.base.device)
         t = torch.zeros(F_, dtype=DTYPE, device=x.base.device)
+        # tm bounds the magnitudes the shift's multiply-adds round at: t's own rounding is
+        # relative to them, not to the final |t|, which a later shift can cancel to about 0
+        tm = torch.zeros_like(t)
         for p in pre:
             if isinstance(p, AffineOp):
                 ps = p.s.expand(p.in_shape).reshape(-1)
                 pt = p.t.expand(p.in_shape).reshape(-1)
-                s, t = s * ps, t * ps + pt
+                s, t, tm = s * ps, t * ps + pt, tm * ps.abs() + pt.abs()
         W = op.W * s
         b = op.W @ t + (op.b if op.b is not None else 0.0)
         ok = x.index < F_
@@ -140,7 +143,7 @@ class _Input:
         # entry), then F-term dot products
         Wabs = op.W.abs() * s.abs()
         self.wb_err = gamma(F_ + 2 * len(pre) + 4) * (
-            base.abs() @ Wabs.t() + op.W.abs() @ t.abs() + (0.0 if op.b is None else op.b.abs())
+            base.abs() @ Wabs.t() + op.W.abs() @ tm + (0.0 if op.b is None else op.b.abs())
         )
         self.xb = x.bounds  # LinearBounds (B, K)
         # Features narrower than _FLAT (pixels a cell's sprite never moves across: their

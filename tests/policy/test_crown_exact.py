@@ -224,3 +224,57 @@ def test_relu_lines_with_slopes_hold_exactly(neg):
         scale = 16 * 2.0**-53 * mag
         assert float(min(hs_l)) - float(bl[i]) <= scale + 1e-299
         assert float(bu[i]) - float(max(hs_u)) <= scale + 1e-299
+
+
+@pytest.mark.parametrize("n_affine", [2, 3])
+def test_fused_affine_shifts_that_cancel_stay_sound(n_affine):
+    """Leading Affine ops fused into the first Linear on a sparse input: their shifts compose
+    by multiply-adds that round at about 3e7 and then cancel to about 0; the pad must count
+    those roundings (it counted the final |t| only: 6.6e-10 off). Exact rationals."""
+    from fractions import Fraction as Fr
+
+    import numpy as np
+    from torch import nn
+
+    from certgym.bounds.sparse import ObservationBounds
+    from certgym.policy import Affine
+
+    s1, s2 = float(np.float32(1 / 3)), float(np.float32(1 / 7))
+    p2 = -float(np.float32(1e8 * s1))  # cancels the first shift, 1e8 s1, to float32 precision
+    ops = [(s1, 1e8), (s2, p2)] + [(1.0, float(np.float32(-1e-9)))] * (n_affine - 2)
+    lin = nn.Linear(2, 1)
+    with torch.no_grad():
+        lin.weight[:] = torch.tensor([[1.0, 0.5]])
+        lin.bias[:] = 0.0
+    module = nn.Sequential(nn.Flatten(), *(Affine(s, 0.0, t) for s, t in ops), lin)
+    net = Network(module, (2,))
+    box = Box([[0.0]], [[0.0]])
+    x = torch.tensor([[0.25, 0.5]], dtype=DTYPE)
+    z0 = torch.zeros(1, 2, 1, dtype=DTYPE)
+    ob = ObservationBounds(
+        torch.zeros(1, 2, dtype=DTYPE), torch.tensor([[0, 1]]), LinearBounds(z0, x, z0, x, box)
+    )
+    h = [Fr(v) for v in (0.25, 0.5)]
+    for s, t in ops:  # Affine(s, 0, t): (v + t) s
+        h = [(v + Fr(t)) * Fr(s) for v in h]
+    w = [Fr(float(v)) for v in lin.weight[0].detach().tolist()]
+    y = sum(a * v for a, v in zip(w, h, strict=True))
+    for inp in (ob, ob.dense()):
+        out = crown(net, inp)
+        assert Fr(float(out.lo[0, 0])) <= y <= Fr(float(out.hi[0, 0]))
+        assert Fr(float(out.lb[0, 0])) <= y <= Fr(float(out.ub[0, 0]))  # (A = 0: z is 0)
+
+
+def test_observation_bounds_refuse_a_feature_listed_twice():
+    """The fused first layer would count its column twice."""
+    from certgym.bounds.sparse import ObservationBounds
+
+    box = Box([[0.0]], [[1.0]])
+    one = torch.ones(1, 2, 1, dtype=DTYPE)
+    xb = LinearBounds(one, torch.zeros(1, 2, dtype=DTYPE), one, torch.zeros(1, 2, dtype=DTYPE), box)
+    base = torch.tensor([[0.5, 0.0, 0.25]], dtype=DTYPE)
+    with pytest.raises(ValueError, match="feature 1 of cell 0 is listed twice"):
+        ObservationBounds(base, torch.tensor([[1, 1]]), xb)
+    with pytest.raises(ValueError, match=r"indices must lie in \[0, 3\]"):
+        ObservationBounds(base, torch.tensor([[1, 4]]), xb)
+    ObservationBounds(base, torch.tensor([[3, 3]]), xb)  # padding may repeat
