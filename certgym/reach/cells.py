@@ -312,6 +312,13 @@ def arc_hull(lo: np.ndarray, hi: np.ndarray) -> tuple[float, float]:
             merged[-1][1] = max(merged[-1][1], b)
         else:
             merged.append([a, b])
+    # the last arc may run on past pi over the first ones (their starts plus 2 pi): they are
+    # one arc with it (else the largest "gap" can be covered by that arc's wrapped part)
+    while len(merged) > 1 and merged[-1][1] >= merged[0][0] + TWO_PI:
+        a, b = merged.pop(0)
+        merged[-1][1] = max(merged[-1][1], b + TWO_PI)
+    if merged[-1][1] - merged[0][0] >= TWO_PI:
+        return -PI_UP, PI_UP
     # gaps between consecutive arcs, and the one across the circle's seam
     gaps = [merged[i + 1][0] - merged[i][1] for i in range(len(merged) - 1)]
     seam = merged[0][0] + TWO_PI - merged[-1][1]

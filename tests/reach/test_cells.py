@@ -103,6 +103,30 @@ def test_arc_hull_finds_the_shortest_cover():
     assert arc_hull(np.array([-3.2, 0.0]), np.array([0.0, 3.2])) == (-PI_UP, PI_UP)
 
 
+def test_arc_hull_covers_arcs_that_run_past_pi_over_earlier_ones():
+    """[1, 3.5] runs past pi to 3.5 - 2 pi = -2.78, over [-3, -2.9]'s end: the gap between
+    them is not a gap (the hull was [1, 3.38], leaving 3.38 to 3.5 out)."""
+    assert arc_hull(np.array([-3.0, 1.0]), np.array([-2.9, 3.5])) == (1.0, 3.5)
+    assert arc_hull(np.array([-3.0, -2.5, 0.0]), np.array([-2.9, -2.4, 4.0])) == (0.0, 4.0)
+    # against brute force: every arc inside the hull, and the hull as short as the best cover
+    rng = np.random.default_rng(0)
+    for _ in range(3000):
+        n = int(rng.integers(1, 6))
+        lo = rng.uniform(-math.pi, math.pi, n)
+        hi = lo + rng.uniform(0.0, 1.0, n) ** 3 * TWO_PI * 0.99
+        a, b = arc_hull(lo, hi)
+        assert -PI_UP <= a < math.pi
+        if (a, b) == (-PI_UP, PI_UP):
+            continue
+        for l, h in zip(lo, hi, strict=True):
+            start = a + np.mod(l - a, TWO_PI)  # the arc in the hull's frame
+            if start > b + 1e-12:  # (or just below a, by rounding)
+                start -= TWO_PI
+            assert a - 1e-12 <= start and start + (h - l) <= b + 1e-12, (lo, hi, a, b)
+        best = min(max(s + np.mod(lo - s, TWO_PI) + hi - lo) - s for s in lo)
+        assert b - a <= best + 1e-12, (lo, hi, a, b, best)
+
+
 def test_clip_meets_arcs_and_keeps_unreachable_cells():
     c = _cells([[3.0, 0.0]], [[3.5, 1.0]])
     out = clip(
