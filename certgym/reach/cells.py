@@ -405,6 +405,10 @@ def _join(a: Cells, b: Cells, wrapped) -> Cells:
         same &= ((h_lo[:, k] - torch.minimum(a.lo[:, k], b.lo[:, k])).abs() < 1.0) & (
             (h_hi[:, k] - torch.maximum(a.hi[:, k], b.hi[:, k])).abs() < 1.0
         )
+        # ...and is not the whole circle, whose ends (-pi, pi) can lie near the plain hull's
+        # ([-3.0, 3.4]): functions over the plain roots would reach 3.2, which the circle
+        # holds as -3.08, a state they then miss
+        same &= (h_hi[:, k] - h_lo[:, k]) < TWO_PI
     idx = same.nonzero()[:, 0]
     if not len(idx):
         return out

@@ -12,7 +12,7 @@ from helpers import exact_affine
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from certgym.bounds import DTYPE, Box
+from certgym.bounds import DTYPE, Box, LinearBounds
 from certgym.reach.cells import (
     PI_UP,
     Cells,
@@ -125,6 +125,21 @@ def test_arc_hull_covers_arcs_that_run_past_pi_over_earlier_ones():
             assert a - 1e-12 <= start and start + (h - l) <= b + 1e-12, (lo, hi, a, b)
         best = min(max(s + np.mod(lo - s, TWO_PI) + hi - lo) - s for s in lo)
         assert b - a <= best + 1e-12, (lo, hi, a, b, best)
+
+
+def test_a_join_that_covers_the_circle_holds_both_cells_angles():
+    """Arcs [-3.0, 1.0] and [0.5, 3.4] cover the circle together. The joined cell kept the
+    plain roots [-3.0, 3.4] and their identity functions, with the whole circle as its box:
+    the angle 3.2 (-3.08 in [-pi, pi]) then lay in no representation of it."""
+    cells = _cells([[-3.0, 0.0], [0.5, 0.0]], [[1.0, 1.0], [3.4, 1.0]])
+    out, m = merge(cells, 1, wrapped=(0,))
+    assert m == 1 and out.batch == 1
+    # the state set the next step starts from: the functions over the root, within the box
+    st = LinearBounds(out.lA, out.lb, out.uA, out.ub, Box(out.root_lo, out.root_hi), out.lo, out.hi)
+    lo, hi = float(st.lo[0, 0]), float(st.hi[0, 0])
+    for x in np.concatenate([np.linspace(-3.0, 1.0, 101), np.linspace(0.5, 3.4, 101)]):
+        w = (x + math.pi) % TWO_PI - math.pi  # Gymnasium's angle
+        assert any(lo <= w + k * TWO_PI <= hi for k in (-1, 0, 1)), (x, lo, hi)
 
 
 def test_clip_meets_arcs_and_keeps_unreachable_cells():
