@@ -15,6 +15,7 @@ Reach boxes of wrapped angles are arcs; to compare, a sampled angle is shifted i
 from __future__ import annotations
 
 import copy
+import math
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -246,21 +247,32 @@ def slackness(boxes: np.ndarray, samples: np.ndarray, wrapped=()) -> tuple[list,
 
 
 def properties(
-    props: dict, names, boxes: np.ndarray, samples: np.ndarray, x0: np.ndarray, horizon=None
+    props: dict,
+    names,
+    boxes: np.ndarray,
+    samples: np.ndarray,
+    x0: np.ndarray,
+    horizon=None,
+    wrapped=(),
 ) -> list:
     """Each property {name: (lo, hi)} over steps 0..t: "verified" (every step's box inside),
     "violated" (a sampled trajectory leaves it; with the counterexample) or "unknown" (the
     box leaves it at step `lost_at`, and no sample does). A run stopped before `horizon` (a
     time budget) verifies nothing: its boxes inside the property up to the last step done give
     "unknown" with `verified_until`. Samples are in the environment's coordinates, boxes of
-    wrapped angles are arcs: an arc passing pi is not inside [lo, hi] for any hi <= pi, as it
-    should not be."""
+    wrapped angles (indices `wrapped`) are arcs: an arc [a, b] within pi holds the angles
+    [a, b]; one passing pi holds [a, pi] and [-pi, b - 2 pi], so it lies inside [lo, hi] only
+    where that covers all of [-pi, pi] (an arc [2.85, 3.19] is not inside (2.8, 4.0): it holds
+    -3.1)."""
     done = boxes.shape[0] - 1
     horizon = done if horizon is None else horizon
     out = []
     for name, (lo, hi) in props.items():
         k = names.index(name)
         inside = (boxes[:, k, 0] >= lo) & (boxes[:, k, 1] <= hi)
+        if k in wrapped:
+            past = boxes[:, k, 1] > math.pi
+            inside = np.where(past, (lo <= -math.pi) & (hi >= math.pi), inside)
         bad = (samples[:, :, k] < lo) | (samples[:, :, k] > hi)
         rec = {"variable": name, "bounds": [float(lo), float(hi)]}
         if bool(inside.all()) and done >= horizon:

@@ -109,7 +109,7 @@ def run(
         # SUCCESSORS, wrapped, clipped, re-rooted, merged
         nxt = stepper.successors(parts, dec)
         nxt = wrap_angles(nxt, wrapped)
-        nxt = clip(nxt, lim_lo, lim_hi)
+        nxt = clip(nxt, lim_lo, lim_hi, wrapped)  # (a wrapped angle's limits meet as arcs)
         if envelope is not None:
             e = torch.as_tensor(envelope[t], dtype=DTYPE)
             nxt = clip(nxt, e[:, 0], e[:, 1], wrapped)

@@ -318,7 +318,7 @@ def _loop_and_check(
         slackness_upper=slack_u,
         slackness_lower=slack_l,
         width_ratio=ratio,
-        properties=check.properties(props, names, boxes, samples, x0, horizon),
+        properties=check.properties(props, names, boxes, samples, x0, horizon, wrapped),
         cells_per_step=[c.batch for c in cell_list],
         splits=splits,
         merges=merges,

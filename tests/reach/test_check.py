@@ -319,3 +319,23 @@ def test_a_policy_that_cannot_be_deep_copied_is_replicated_or_run_on_one_thread(
         torch.set_num_threads(before)
     assert calls == [1]
     assert np.array_equal(two, one) and np.array_equal(alone, one)
+
+
+def test_a_property_on_a_wrapped_angle_reads_an_arc_past_pi_as_two_pieces():
+    """The arc [2.85, 3.19] holds -3.09 (= 3.19 - 2 pi): not inside (2.8, 4.0), which was
+    "verified" by comparing its ends; inside (-4, 4), which covers every angle."""
+    from certgym.reach.check import properties
+
+    boxes = np.array([[[2.9, 3.0]], [[2.85, 3.19]]])  # (T + 1, n_x, 2), theta wrapped
+    samples = np.array([[[2.95]], [[3.1]]])  # (T + 1, N, n_x): no sample leaves (2.8, 4.0)
+    x0 = samples[0]
+    for wrapped, bounds, status in (
+        ((0,), (2.8, 4.0), "unknown"),
+        ((0,), (-4.0, 4.0), "verified"),
+        ((), (2.8, 4.0), "verified"),  # a plain variable: [2.85, 3.19] is inside
+    ):
+        (rec,) = properties({"theta": bounds}, ("theta",), boxes, samples, x0, 1, wrapped)
+        assert rec["status"] == status, (wrapped, bounds, rec)
+    within = np.array([[[2.9, 3.0]], [[2.85, 3.1]]])  # an arc within pi compares as before
+    (rec,) = properties({"theta": (2.8, 3.1)}, ("theta",), within, samples, x0, 1, (0,))
+    assert rec["status"] == "verified"

@@ -512,3 +512,29 @@ def test_cuts_go_first_to_cells_whose_successors_leave_the_sampled_hull():
             model, scene, 3, BOXES[name], config=_cfg(max_cells=4, split_depth=6, cut_order=order)
         )
         assert r.escapes == 0 and _inside(r.boxes, single.boxes)
+
+
+def test_limits_on_a_wrapped_angle_meet_its_arcs():
+    """A system may limit a wrapped angle to (-pi, pi), Gymnasium's range; the successors
+    were clipped to it as plain intervals, cutting an arc that passes pi (508 of 2000
+    trajectories escaped)."""
+    import dataclasses
+
+    from certgym.dynamics import get_system
+
+    name = "acrobot"
+    base = get_system(name)
+    limited = dataclasses.replace(
+        base, limits={**base.limits, "theta1": (-math.pi, math.pi), "theta2": (-math.pi, math.pi)}
+    )
+    box = [[2.9, 3.0], [0.0, 0.1], [0.0, 1.0], [0.0, 0.5]]
+    r = reach(
+        tiny_policy(name),
+        make_scene(name, SIZE),
+        1,
+        box,
+        system=limited,
+        env=make_env(name, image_size=SIZE),
+        config=_cfg(max_cells=4, split_depth=1),
+    )
+    assert r.escapes == 0 and r.boxes[1, 0, 1] > math.pi  # the arc runs past pi
