@@ -272,16 +272,21 @@ def envelope(stepper: Stepper, cells0: Cells, horizon: int, deadline=None) -> np
     return tr.union(stepper.system.wrapped_index)
 
 
-def _excess(boxes: np.ndarray, props: dict, names) -> float:
+def _excess(boxes: np.ndarray, props: dict, names, wrapped=()) -> float:
     """How far a leaf's boxes are from deciding the properties: summed over steps and
-    properties, the part of the box outside the property's bounds, relative to its width."""
+    properties, the part of the box outside the property's bounds, relative to its width (an
+    arc of a wrapped angle past pi holds its part beyond pi as angles from -pi on, outside
+    unless the property covers every angle, as `check.properties` reads it)."""
     total = 0.0
     for name, (a, b) in props.items():
         k = names.index(name)
         lo, hi = boxes[:, k, 0], boxes[:, k, 1]
         w = np.maximum(hi - lo, 1e-300)
         out = np.maximum(hi - b, 0.0) + np.maximum(a - lo, 0.0)
-        total += float(np.sum(np.minimum(out / w, 1.0)))
+        frac = np.minimum(out / w, 1.0)
+        if k in wrapped and not (a <= -math.pi and b >= math.pi):
+            frac = np.where(hi > math.pi, np.maximum(frac, (hi - math.pi) / w), frac)
+        total += float(np.sum(frac))
     return total
 
 
@@ -332,7 +337,7 @@ def refine(
             break
         boxes = [tr.union(wrapped) for _, _, tr in leaves]
         if props:
-            scores = [_excess(b, props, names) for b in boxes]
+            scores = [_excess(b, props, names, wrapped) for b in boxes]
             if max(scores) == 0.0:
                 why = "every property verified"
                 break

@@ -339,3 +339,14 @@ def test_a_property_on_a_wrapped_angle_reads_an_arc_past_pi_as_two_pieces():
     within = np.array([[[2.9, 3.0]], [[2.85, 3.1]]])  # an arc within pi compares as before
     (rec,) = properties({"theta": (2.8, 3.1)}, ("theta",), within, samples, x0, 1, (0,))
     assert rec["status"] == "verified"
+
+
+def test_refinement_scores_an_arc_past_pi_as_undecided():
+    """`refine` stops once every leaf's score is 0 ("every property verified"): an arc past pi
+    must score above 0 wherever `properties` leaves it undecided."""
+    from certgym.reach.loop import _excess
+
+    boxes = np.array([[[2.9, 3.0]], [[2.85, 3.19]]])
+    assert _excess(boxes, {"theta": (2.8, 4.0)}, ("theta",), (0,)) > 0
+    assert _excess(boxes, {"theta": (-4.0, 4.0)}, ("theta",), (0,)) == 0
+    assert _excess(boxes, {"theta": (2.8, 4.0)}, ("theta",)) == 0  # a plain variable
