@@ -178,6 +178,7 @@ def _source_rect(
     renderer's own float64 q (the same operations) is off by as much again. The pad,
     32 u (I M + |pivot|) + 2 u |q|, covers both with room; the pose fields themselves come
     outward rounded from the pose map."""
+    _check_pose(pose, e)
     with nearest():
         qx, qy = inverse_map(pose, e.pivot, (px, py))
     qx = qx if isinstance(qx, Interval) else Interval.point(torch.as_tensor(qx, dtype=DTYPE))
@@ -189,6 +190,28 @@ def _source_rect(
     IM = inv * M
     pad = 32.0 * UNIT * (IM + piv) + 2.0 * UNIT * (piv + 2.0 * IM) + TINY
     return Interval(*widen(qx.lo, qx.hi, pad)), Interval(*widen(qy.lo, qy.hi, pad))
+
+
+def _check_pose(pose: Pose, e: Entity) -> None:
+    """Refuse, naming the entity, a pose that is NaN somewhere over the boxes or whose scale
+    may be 0 there (the inverse map divides by it)."""
+    for f in Pose.FIELDS:
+        v = getattr(pose, f)
+        parts = (v.lo, v.hi) if isinstance(v, Interval) else (torch.as_tensor(v),)
+        if any(bool(torch.isnan(t).any()) for t in parts):
+            raise ValueError(f"Entity {e.name!r}: its pose map gives {f} = NaN over the box")
+    sc = pose.scale
+    if isinstance(sc, Interval):
+        zero = (sc.lo <= 0) & (sc.hi >= 0)
+        if bool(zero.any()):
+            k = int(zero.reshape(-1).nonzero()[0, 0])
+            lo, hi = float(sc.lo.reshape(-1)[k]), float(sc.hi.reshape(-1)[k])
+            raise ValueError(
+                f"Entity {e.name!r}: its scale may be 0 over the box (scale in [{lo:.6g}, "
+                f"{hi:.6g}]); a scale must keep away from 0 on the states verified"
+            )
+    elif bool((torch.as_tensor(sc) == 0).any()):
+        raise ValueError(f"Entity {e.name!r}: its scale is 0; a scale must not be 0")
 
 
 def _inv_magnitude(scale) -> Tensor | float:

@@ -254,6 +254,7 @@ def properties(
     x0: np.ndarray,
     horizon=None,
     wrapped=(),
+    escapes: int = 0,
 ) -> list:
     """Each property {name: (lo, hi)} over steps 0..t: "verified" (every step's box inside),
     "violated" (a sampled trajectory leaves it; with the counterexample) or "unknown" (the
@@ -263,7 +264,12 @@ def properties(
     wrapped angles (indices `wrapped`) are arcs: an arc [a, b] within pi holds the angles
     [a, b]; one passing pi holds [a, pi] and [-pi, b - 2 pi], so it lies inside [lo, hi] only
     where that covers all of [-pi, pi] (an arc [2.85, 3.19] is not inside (2.8, 4.0): it holds
-    -3.1)."""
+    -3.1).
+
+    Sets that `escapes` (> 0) sampled trajectories leave are not sound, so they verify
+    nothing: what would be "verified" is "unknown" with `unsound` = that count (a model of the
+    dynamics or the perception that differs from the real loop's, most often a System whose
+    step is not the env's)."""
     done = boxes.shape[0] - 1
     horizon = done if horizon is None else horizon
     out = []
@@ -275,7 +281,7 @@ def properties(
             inside = np.where(past, (lo <= -math.pi) & (hi >= math.pi), inside)
         bad = (samples[:, :, k] < lo) | (samples[:, :, k] > hi)
         rec = {"variable": name, "bounds": [float(lo), float(hi)]}
-        if bool(inside.all()) and done >= horizon:
+        if bool(inside.all()) and done >= horizon and not escapes:
             rec["status"] = "verified"
         elif bad.any():
             t, i = map(int, np.argwhere(bad)[0])
@@ -291,5 +297,7 @@ def properties(
             rec["lost_at"] = int(np.argmin(inside))
         elif done < horizon:
             rec["verified_until"] = done
+        if escapes and rec["status"] == "unknown":
+            rec["unsound"] = int(escapes)
         out.append(rec)
     return out

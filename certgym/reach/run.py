@@ -146,6 +146,8 @@ def reach(
             f"{scene.size} px gives {expected} (3 x {scene.size}^2 pixels + velocities "
             f"{tuple(getattr(env, 'velocities', ()))}); was it trained at another image size?"
         )
+    _check_actions(pol, system, env)
+    _check_chain(env)
     # the sampled trajectories may be drawn from a wrapper whose scene has another nuisance box
     if env.scene.nuisance != scene.nuisance:
         env = _rewrapped(env, scene)
@@ -153,6 +155,43 @@ def reach(
     # SET-UP and RUN, with freed memory kept in the process (see `kept_heap`)
     with kept_heap():
         return _set_up_and_run(pol, scene, system, env, cfg, ib, props, horizon, policy_path)
+
+
+def _check_actions(pol, system, env) -> None:
+    """The actor's outputs must be what the dynamics take: one logit per `System.inputs`
+    entry (discrete), or one action component (box: `System.step` gets component 0 alone, so
+    a second one would be dropped from the model while the real env uses it)."""
+    with torch.no_grad():
+        zero = torch.zeros((1, *env.observation_space.shape), dtype=torch.float32)
+        n = int(pol.module(zero).reshape(1, -1).shape[1])
+    if pol.kind == "discrete" and n != len(system.inputs):
+        raise ValueError(
+            f"reach: the policy has {n} discrete actions but {system.name}'s System has "
+            f"{len(system.inputs)} inputs {tuple(system.inputs)}; give one input per action"
+        )
+    if pol.kind == "box" and n != 1:
+        raise ValueError(
+            f"reach: the policy's Box action has {n} components; the dynamics bounds take one "
+            f"(System.step gets a single action input)"
+        )
+
+
+def _check_chain(env) -> None:
+    """The sampled check steps the innermost env (`env.unwrapped`, set to each state through
+    the System), which is what the System models; an ActionWrapper between it and the
+    observation wrapper would change the action in the real loop and in neither of them."""
+    import gymnasium as gym
+
+    inner = getattr(env, "env", None)
+    while isinstance(inner, gym.Wrapper):
+        if isinstance(inner, gym.ActionWrapper):
+            raise ValueError(
+                f"reach: the env has the action wrapper {type(inner).__name__} beneath its "
+                "observation wrapper; the System models env.unwrapped's step, so the "
+                "verified loop would not be the deployed one: make the action change part of "
+                "the env itself (and of its System)"
+            )
+        inner = inner.env
 
 
 def _set_up_and_run(pol, scene, system, env, cfg, ib, props, horizon, policy_path):
@@ -318,7 +357,7 @@ def _loop_and_check(
         slackness_upper=slack_u,
         slackness_lower=slack_l,
         width_ratio=ratio,
-        properties=check.properties(props, names, boxes, samples, x0, horizon, wrapped),
+        properties=check.properties(props, names, boxes, samples, x0, horizon, wrapped, esc),
         cells_per_step=[c.batch for c in cell_list],
         splits=splits,
         merges=merges,

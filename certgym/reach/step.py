@@ -50,8 +50,10 @@ class Deployed:
     calls: SB3's `predict(deterministic=True)`, or the module itself in float32)."""
 
     def __init__(self, policy, action: str | None):
+        # The bounds are computed on the CPU: a model trained on a GPU is bounded through a
+        # CPU copy of its actor (the same float32 weights), and acts on its own device.
         if hasattr(policy, "predict") and hasattr(policy, "policy"):
-            self.module = extract_actor(policy)
+            self.module = extract_actor(policy).cpu()
             self.kind = action_kind(policy)
             self._model = policy
         elif isinstance(policy, nn.Module):
@@ -59,7 +61,8 @@ class Deployed:
                 raise ValueError(
                     f"reach: a torch policy needs action='box' or action='discrete', got {action!r}"
                 )
-            self.module = policy.eval()
+            on_cpu = all(t.device.type == "cpu" for t in (*policy.parameters(), *policy.buffers()))
+            self.module = (policy if on_cpu else copy.deepcopy(policy).cpu()).eval()
             self.kind = action
             self._model = None
         else:
@@ -320,10 +323,19 @@ class Bounder:
         else:
             u = LinearBounds(*spec[1:5], Z, spec[5], spec[6])
         nb = self.system.step(self.state(cells, Z), u)
+        B = cells.batch
+        if not isinstance(nb, LinearBounds) or tuple(nb.lb.shape) != (B, self.n_x):
+            got = type(nb).__name__
+            shape = getattr(getattr(nb, "lb", nb), "shape", None)
+            raise ValueError(
+                f"System {self.system.name!r}: step(x, u) must return the next states, "
+                f"({B}, {self.n_x}) for {B} cells of {self.system.state_names}, computed from "
+                f"x and u with certgym.bounds.ops and arithmetic (ops.stack(..., -1) to put "
+                f"them together); it returned {got}" + ("" if shape is None else f" {tuple(shape)}")
+            )
         n = cells.root_lo.shape[1]
         lA, lb = _drop_nuisance(nb.lA, nb.lb, n, cells.w_lo, cells.w_hi, lower=True)
         uA, ub = _drop_nuisance(nb.uA, nb.ub, n, cells.w_lo, cells.w_hi, lower=False)
-        B = cells.batch
         out = Cells(
             cells.root_lo,
             cells.root_hi,

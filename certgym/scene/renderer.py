@@ -51,17 +51,26 @@ def _field(v, B: int, entity: str, name: str):
     """A pose field as a float or a (B,) float64 array: `render`'s `_batch_field` (which
     converts it to a float64 tensor, exactly), with its shape check, without the copies."""
     if isinstance(v, (int, float)):
-        return float(v)
-    t = v.detach() if isinstance(v, Tensor) else torch.as_tensor(v)
-    t = t.to(DTYPE)
-    if t.ndim == 0 or t.shape == (1,):
-        return float(t.reshape(()))
-    if t.shape != (B,):
-        raise ValueError(
-            f"Entity {entity!r}: pose map returned {name} of shape {tuple(t.shape)}; "
-            f"expected a number or a tensor of shape ({B},)"
-        )
-    return t.numpy()
+        out = float(v)
+    else:
+        t = v.detach() if isinstance(v, Tensor) else torch.as_tensor(v)
+        t = t.to(DTYPE)
+        if t.ndim == 0 or t.shape == (1,):
+            out = float(t.reshape(()))
+        elif t.shape != (B,):
+            raise ValueError(
+                f"Entity {entity!r}: pose map returned {name} of shape {tuple(t.shape)}; "
+                f"expected a number or a tensor of shape ({B},)"
+            )
+        else:
+            out = t.numpy()
+    # (an infinite pose is off the image; a NaN one would silently draw nothing, and a scale
+    # of 0 has no inverse map)
+    if np.isnan(out).any():
+        raise ValueError(f"Entity {entity!r}: pose map returned {name} = NaN")
+    if name == "scale" and (np.asarray(out) == 0).any():
+        raise ValueError(f"Entity {entity!r}: pose map returned scale = 0, which has no inverse")
+    return out
 
 
 class Renderer:

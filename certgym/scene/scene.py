@@ -24,7 +24,7 @@ rendering and verification alike.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -227,12 +227,19 @@ class Scene:
         if self.background.shape != (3,):
             raise ValueError(f"Scene: background must be an RGB triple, got {background!r}")
         self.nuisance = {}
+        if nuisance is not None and not isinstance(nuisance, Mapping):
+            raise TypeError(f"Scene: nuisance must be a dict {{name: (lo, hi)}}, got {nuisance!r}")
         for k, v in (nuisance or {}).items():
             if k not in NUISANCE:
                 raise ValueError(
                     f"Scene: unknown nuisance parameter {k!r}; known: {list(NUISANCE)}"
                 )
-            lo, hi = float(v[0]), float(v[1])
+            try:
+                lo, hi = (float(t) for t in v)
+            except (TypeError, ValueError):
+                raise ValueError(
+                    f"Scene: nuisance {k!r} needs (lo, hi), two numbers; got {v!r}"
+                ) from None
             if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
                 raise ValueError(f"Scene: nuisance {k!r} needs a finite lo <= hi, got {tuple(v)!r}")
             self.nuisance[k] = (lo, hi)
@@ -328,7 +335,15 @@ class Scene:
         return pose
 
     def _local_pose(self, e: Entity, values: dict) -> Pose:
-        pose = e.pose(**{k: values[k] for k in e.inputs})
+        try:
+            pose = e.pose(**{k: values[k] for k in e.inputs})
+        except TypeError as err:  # parameters other than `inputs`, or maps not run on bounds
+            raise TypeError(
+                f"Entity {e.name!r}: its pose map failed on its inputs {e.inputs} ({err}); a "
+                "pose map takes exactly the parameters named in `inputs` and is written with "
+                "certgym.bounds.ops and arithmetic (not numpy, torch or math functions), "
+                "which run on tensors, Intervals and LinearBounds alike"
+            ) from err
         if not isinstance(pose, Pose):
             raise TypeError(
                 f"Entity {e.name!r}: pose map must return a Pose, got {type(pose).__name__}"

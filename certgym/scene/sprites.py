@@ -113,7 +113,8 @@ def as_sprite(sprite, name: str = "entity", premultiplied: bool = True) -> Tenso
         memory_format=torch.contiguous_format
     )  # the entity's own (the caller may edit theirs)
     if not bool(torch.isfinite(s).all()) or float(s.min()) < 0 or float(s.max()) > 1:
-        raise ValueError(f"Entity {name!r}: sprite values must lie in [0, 1]")
+        bad = s[~(torch.isfinite(s) & (s >= 0) & (s <= 1))].reshape(-1)[0]
+        raise ValueError(f"Entity {name!r}: sprite values must lie in [0, 1], got {float(bad)!r}")
     if not premultiplied:
         s = torch.cat([s[:3] * s[3:], s[3:]])
     elif bool((s[:3] > s[3:] + 1e-12).any()):

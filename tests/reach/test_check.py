@@ -341,6 +341,20 @@ def test_a_property_on_a_wrapped_angle_reads_an_arc_past_pi_as_two_pieces():
     assert rec["status"] == "verified"
 
 
+def test_sets_that_samples_escape_verify_nothing():
+    """A run whose own soundness check failed (escapes > 0) proves nothing: a property its
+    boxes hold is "unknown" with the count, not "verified"; a sampled violation stays one."""
+    from certgym.reach.check import properties
+
+    boxes = np.array([[[0.0, 1.0]], [[0.0, 1.0]]])
+    samples = np.array([[[0.5]], [[0.7]]])
+    for escapes, status in ((0, "verified"), (3, "unknown")):
+        (rec,) = properties({"x": (-1.0, 2.0)}, ("x",), boxes, samples, samples[0], 1, (), escapes)
+        assert rec["status"] == status and rec.get("unsound") == (escapes or None), rec
+    (rec,) = properties({"x": (-1.0, 0.6)}, ("x",), boxes, samples, samples[0], 1, (), 3)
+    assert rec["status"] == "violated" and "unsound" not in rec
+
+
 def test_refinement_scores_an_arc_past_pi_as_undecided():
     """`refine` stops once every leaf's score is 0 ("every property verified"): an arc past pi
     must score above 0 wherever `properties` leaves it undecided."""

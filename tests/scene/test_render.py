@@ -244,6 +244,17 @@ def test_bad_image_sizes_are_named():
         Scene(True, ("x",), [])
 
 
+def test_bad_nuisance_boxes_are_named():
+    scene = make_scene("cartpole", 10)
+    with pytest.raises(TypeError, match=r"nuisance must be a dict .*got \[1, 2\]"):
+        scene.with_nuisance([1, 2])
+    for bad in (1.0, (0, "a"), (0, 1, 2)):
+        with pytest.raises(ValueError, match=r"'camera_dx' needs \(lo, hi\), two numbers"):
+            scene.with_nuisance({"camera_dx": bad})
+    with pytest.raises(ValueError, match=r"'camera_dx' needs a finite lo <= hi, got \(1, 0\)"):
+        scene.with_nuisance({"camera_dx": (1, 0)})
+
+
 def test_unknown_env_is_named():
     with pytest.raises(ValueError, match="unknown environment 'MountainCar-v0'"):
         make_scene("MountainCar-v0", 25)
@@ -254,7 +265,7 @@ def test_sprite_without_alpha_is_rejected():
         ValueError, match=r"Entity 'rgb': sprite must be RGBA.*\(no alpha channel\)"
     ):
         Entity("rgb", torch.zeros(3, 4, 4), (0, 0), lambda: Pose())
-    with pytest.raises(ValueError, match="values must lie in"):
+    with pytest.raises(ValueError, match=r"values must lie in \[0, 1\], got 2\.0"):
         Entity("hot", torch.full((4, 2, 2), 2.0), (0, 0), lambda: Pose())
 
 
