@@ -220,7 +220,8 @@ def _reach_job(cfg, run_dir: Path, bench: dict) -> dict:
         "slack_upper_T": res.slackness_upper[-1],
         "slack_lower_T": res.slackness_lower[-1],
         "properties": {
-            p["variable"]: p["status"] + (f"@{p['lost_at']}" if p["status"] == "unknown" else "")
+            p["variable"]: p["status"]
+            + (f"@{p['lost_at']}" if p["status"] == "unknown" and "lost_at" in p else "")
             for p in res.properties
         },
         "state_names": list(res.state_names),

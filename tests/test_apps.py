@@ -148,6 +148,8 @@ def test_verify_writes_reach_json_and_png(policy, tmp_path):
         (["horizon=0"], "horizon must be an integer >= 1, got 0"),
         (["verify.mode=loose"], r"verify.mode must be one of \('symbolic', 'tight', 'paper'\)"),
         (["verify.partitions=0"], "verify.partitions must be an integer >= 1, got 0"),
+        # a misspelt option would otherwise run with the preset's value
+        (["+verify.max_cell=4"], r"verify.max_cell: unknown option \(value 4\); the options"),
         (["verify.partitions=2.5"], "verify.partitions must be an integer >= 1, got 2.5"),
         (
             ["verify.observation_mode=exact"],
@@ -194,6 +196,29 @@ def test_bad_input_is_named_and_writes_nothing(policy, tmp_path, overrides, mess
     with pytest.raises(AppError, match=message):
         verify(cfg, tmp_path)
     assert not any((tmp_path / f).exists() for f in ("reach.json", "reach.png", "samples.npz"))
+
+
+def test_a_run_the_budget_stops_is_summed_up_and_recorded(policy, tmp_path):
+    """A time budget that stops the run with every box so far inside a property leaves it
+    unknown with `verified_until` and no `lost_at`: the summary says so, and the job record
+    (job.json, written last) is written too (it raised KeyError: 'lost_at')."""
+    cfg = _cfg(
+        "verify_app",
+        ["env=pendulum", "image_size=10", "horizon=3", f"policy.path={policy}"]
+        + ["verify=quick", "verify.n_samples=20", "verify.budget_s=1e-3"],
+    )
+    result = verify(cfg, tmp_path)
+    assert result.horizon_done < 3
+    job = json.loads((tmp_path / "job.json").read_text())
+    assert job["status"] == "ok" and job["T"] == result.horizon_done
+    assert job["prop theta_dot"] == f"unknown (in to {result.horizon_done})"
+    log = (tmp_path / "verify.log").read_text()
+    assert "stopped early: the time budget" in log
+    assert (
+        f"theta_dot in [-8, 8]: unknown: the reachable box of every step 0..{result.horizon_done}"
+        " lies inside it, but the run stopped before its horizon" in log
+    )
+    assert "step None" not in log
 
 
 def test_wrong_file_is_named(tmp_path):
@@ -290,6 +315,23 @@ def test_a_real_multirun():
             ["train.cert.every=100", "train.cert.horizon=0"],
             "train.cert.horizon must be an integer >= 1",
         ),
+        (["env.ppo.n_envs=0"], "env.ppo.n_envs must be an integer >= 1, got 0"),
+        (["env.ppo.n_envs=two"], "env.ppo.n_envs must be an integer >= 1, got 'two'"),
+        (["env.ppo.n_steps=-5"], "env.ppo.n_steps must be an integer >= 1, got -5"),
+        (["+env.ppo.n_step=32"], "env.ppo: .*unexpected keyword argument 'n_step'"),
+        # read after training: a bad value would lose the trained model
+        (["train.eval_episodes=ten"], "train.eval_episodes must be an integer >= 0, got 'ten'"),
+        (["train.tensorboard=yes"], "train.tensorboard must be true or false, got 'yes'"),
+        (["seed=-1"], "seed must be an integer >= 0, got -1"),
+        (["env.reset_options=5"], "env.reset_options must map reset.. options to values"),
+        (
+            ["train.cert.every=100", "train.cert.background=maybe"],
+            "train.cert.background must be true or false, got 'maybe'",
+        ),
+        (
+            ["train.cert.every=100", "+train.cert.max_cell=4"],
+            r"train.cert.max_cell: unknown option \(value 4\)",
+        ),
         (["env=mountaincar"], None),
     ],
 )
@@ -342,6 +384,7 @@ CONFIG_ERRORS = [
     (["horizon=0"], "horizon must be an integer >= 1, got 0"),
     (["image_size=7"], "image_size must be an integer >= 8, got 7"),
     (["verify.mode=loose"], "verify.mode must be one of"),
+    (["+verify.max_cell=4"], "verify.max_cell: unknown option"),
     (["+env.nuisance.blur=[0,1]"], "env.nuisance.blur: unknown nuisance"),
     (["threads=0"], "threads must be an integer >= 1, got 0"),
     (["policy.path=/no/such.zip"], "policy file not found: /no/such.zip"),
@@ -416,6 +459,33 @@ def test_verify_app_takes_a_users_env_through_its_factory(rail_policy, tmp_path)
     assert "pos in [-1, 1]" in (tmp_path / "verify.log").read_text()
 
 
+def test_a_run_that_fails_its_soundness_check_is_an_error_that_verifies_nothing(
+    rail_policy, tmp_path
+):
+    """A System that models another loop (3 times the env's push): the samples escape, no
+    property is verified, and the app stops with an error after writing its files."""
+    over = RAIL[:1] + ["env.factory._target_=userenv.wrong_parts", "image_size=10"]
+    cfg = _cfg(
+        "verify_app",
+        over
+        + [
+            "env.initial_box={pos:[-0.2,0.2],vel:[0.5,0.5]}",
+            "env.properties={pos:[-5.0,5.0]}",
+            "horizon=3",
+            f"policy.path={rail_policy}",
+            "verify=quick",
+        ],
+    )
+    with pytest.raises(AppError, match=r"soundness check failed: [1-9]\d* of"):
+        verify(cfg, tmp_path)
+    rec = json.loads((tmp_path / "reach.json").read_text())
+    assert rec["escapes"] > 0
+    (p,) = rec["properties"]
+    assert p["status"] == "unknown" and p["unsound"] == rec["escapes"]
+    log = (tmp_path / "verify.log").read_text()
+    assert "FAILED: these sets are not sound" in log and "verify nothing" in log
+
+
 def test_train_app_takes_a_users_env_through_its_factory(tmp_path):
     cfg = _cfg(
         "train_app",
@@ -485,6 +555,14 @@ def test_every_verify_preset_is_a_valid_reach_config(preset):
     for key, value in own.items():
         if key != "defaults":
             assert getattr(rc, key) == value, (preset, key)
+
+
+def test_the_earlier_alpha_crown_name_still_sets_alpha():
+    """`verify.alpha_crown` (alpha's earlier name) wins over the preset's `alpha: off`."""
+    from certgym.apps.config import reach_config
+
+    cfg = _cfg("verify_app", ["+verify.alpha_crown=final"])
+    assert reach_config(cfg.verify, "verify").alpha == "final"
 
 
 def test_the_built_in_tables_match_the_library():
@@ -568,3 +646,19 @@ def test_the_summary_gives_degrees_and_explains_each_verdict():
         "reaches v = +0.17 at step 1" in text
     )
     assert "escapes: 0 of 50" in text
+    # a budget-stopped run whose boxes stayed inside: unknown, with no step it was lost at
+    r = _fake_result()
+    r.properties = [
+        {"variable": "v", "bounds": [-1.0, 1.0], "status": "unknown", "verified_until": 1}
+    ]
+    text = summary(r)
+    assert (
+        "v in [-1, 1]: unknown: the reachable box of every step 0..1 lies inside it, but the "
+        "run stopped before its horizon (the time budget" in text
+    )
+    assert "step None" not in text
+    # inside at every step, but sampled trajectories escape the sets: unsound, not "lost"
+    r.properties = [{"variable": "v", "bounds": [-1.0, 1.0], "status": "unknown", "unsound": 3}]
+    text = summary(r)
+    assert "every step 0..1 lies inside it, but 3 sampled trajectories leave" in text
+    assert "step None" not in text

@@ -284,6 +284,40 @@ def test_cert_callback_bad_input():
         CertCallback("pendulum", 10, box, system=get_system("pendulum"))
 
 
+def test_counts_from_numpy_or_written_2e4_are_taken():
+    """`every=np.int64(...)` (from a NumPy schedule) and `every=2e4` (as SB3 takes
+    `total_timesteps`) are whole numbers of steps; they used to be refused as not positive."""
+    import numpy as np
+
+    box = {"theta": (0, 1), "theta_dot": (0, 0)}
+    cert = CertCallback(
+        "pendulum", 10, box, horizon=np.int32(2), every=np.int64(300), budget_s=np.float32(5)
+    )
+    assert (cert.every, cert.horizon, cert.config.budget_s) == (300, 2, 5.0)
+    assert type(cert.every) is int and type(cert.horizon) is int
+    assert CertCallback("pendulum", 10, box, every=2e4).every == 20_000
+    assert CertCallback("pendulum", 10, box, worker_nice=np.int64(3)).worker_nice == 3
+    with pytest.raises(ValueError, match="every must be a positive number of steps, got 2.5"):
+        CertCallback("pendulum", 10, box, every=2.5)
+    with pytest.raises(ValueError, match="every must be a positive number of steps, got True"):
+        CertCallback("pendulum", 10, box, every=True)
+
+
+def test_the_default_config_is_split_yaml():
+    """The default light config is conf/verify/split.yaml (with 200 samples and no bars),
+    mode included: ReachConfig's own default mode moved to tight, and the callback's with it."""
+    from pathlib import Path
+
+    from omegaconf import OmegaConf
+
+    split = OmegaConf.load(Path(__file__).parents[1] / "conf" / "verify" / "split.yaml")
+    config = CertCallback("pendulum", 10, BOX).config
+    for key, value in split.items():
+        if key != "defaults":
+            assert getattr(config, key) == value, key
+    assert (config.n_samples, config.progress) == (200, False)
+
+
 def test_a_model_that_cannot_drive_the_env_stops_before_training():
     model = tiny_ppo(make_env("pendulum", image_size=12))
     box = {"theta": (0, 1), "theta_dot": (0, 0)}
@@ -292,6 +326,26 @@ def test_a_model_that_cannot_drive_the_env_stops_before_training():
     cartpole = {"x": (0, 0), "x_dot": (0, 0), "theta": (0, 0), "theta_dot": (0, 0)}
     with pytest.raises(ValueError, match="the model has box actions but 'cartpole' has discrete"):
         model.learn(64, callback=CertCallback("cartpole", 12, cartpole))
+
+
+def test_a_model_on_normalised_observations_is_refused():
+    """VecNormalize's default (norm_obs=True) feeds the policy normalised pixels; verifying
+    the rendered ones would verify another closed loop. Rewards only (norm_obs=False) is fine."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    box = {"theta": (0.7, 0.71), "theta_dot": (0, 0)}
+    for norm_obs in (True, False):
+        venv = DummyVecEnv([lambda: make_env("pendulum", image_size=10)])
+        venv = VecNormalize(venv, norm_obs=norm_obs)
+        model = tiny_ppo(venv, center=make_env("pendulum", image_size=10))
+        with_capture(model)
+        cert = CertCallback("pendulum", 10, box, horizon=1, every=64, figure=False)
+        if norm_obs:
+            with pytest.raises(ValueError, match=r"normalises observations .*norm_obs=False"):
+                model.learn(64, callback=cert)
+        else:
+            model.learn(64, callback=cert)
+            assert [r["failed"] for r in cert.results] == [False]
 
 
 def test_progress_prints_the_end_once(capsys):

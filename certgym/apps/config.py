@@ -78,6 +78,13 @@ def _int(value, name: str, least: int = 1) -> int:
     return value
 
 
+def _flag(value, name: str) -> bool:
+    """true or false, or an AppError naming `name` and the value (`bool("no")` is True)."""
+    if not isinstance(value, bool):
+        raise AppError(f"{name} must be true or false, got {value!r}")
+    return value
+
+
 def _positive(value, name: str) -> float:
     """A finite number > 0, or an AppError naming `name` and the value."""
     ok = isinstance(value, (int, float)) and not isinstance(value, bool)
@@ -269,16 +276,24 @@ def env_parts(spec: EnvSpec, randomize: bool = False) -> EnvParts:
     return _as_parts(out, target, spec.image_size)
 
 
-def reach_config(section, where: str, **extra):
+def reach_config(section, where: str, own: tuple = (), **extra):
     """A `ReachConfig` from a config section (`verify`, `train.cert`): the keys ReachConfig
-    knows (others are the app's own), then `extra`; a bad value is an AppError naming
-    `<where>.<key>`. Torch-free."""
+    knows, then `extra`; `own` names the section's keys that are the app's (`train.cert.every`).
+    A bad value, or a key that is neither, is an AppError naming `<where>.<key>`. Torch-free."""
     from certgym.reach.config import ReachConfig
 
     values = _plain(section) if section is not None else {}
-    if "alpha_crown" in values and "alpha" not in values:  # its earlier name
+    if "alpha_crown" in values:  # its earlier name; every preset sets `alpha`, so it must win
         values["alpha"] = values.pop("alpha_crown")
-    kwargs = {k: v for k, v in values.items() if k in ReachConfig.keys()}
+    known = ReachConfig.keys()
+    unknown = [k for k in values if k not in known and k not in own]
+    if unknown:
+        # a misspelt option (+verify.max_cell=64) would otherwise run with the preset's value
+        raise AppError(
+            f"{where}.{unknown[0]}: unknown option (value {values[unknown[0]]!r}); the options "
+            f"are {sorted(known + tuple(own))}"
+        )
+    kwargs = {k: v for k, v in values.items() if k in known}
     kwargs.update(extra)
     try:
         return ReachConfig(**kwargs)

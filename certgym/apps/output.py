@@ -59,8 +59,20 @@ def explain_property(p: dict, result, angle: bool) -> str:
             f"{p['variable']} = {val} at step {c['step']} (a real counterexample)"
         )
     t = p.get("lost_at")
-    box = np.asarray(result.boxes)[t, k] if t is not None else None
-    where = f" ({_interval(box[0], box[1], angle)})" if box is not None else ""
+    if t is None:  # every box so far lies inside: the sets are unsound, or the run was cut
+        done = p.get("verified_until", T)
+        inside = f"{head}: unknown: the reachable box of every step 0..{done} lies inside it"
+        if p.get("unsound"):
+            return (
+                f"{inside}, but {p['unsound']} sampled trajectories leave the reachable sets, "
+                "so they are not sound and verify nothing"
+            )
+        return (
+            f"{inside}, but the run stopped before its horizon (the time budget: more "
+            "verify.budget_s, or none, may decide it)"
+        )
+    box = np.asarray(result.boxes)[t, k]
+    where = f" ({_interval(box[0], box[1], angle)})"
     return (
         f"{head}: unknown: the reachable box left it at step {t}{where}, and none of the "
         f"{result.n_samples} sampled trajectories did; the bound may be loose (try more "
@@ -99,6 +111,7 @@ def summary(result, angles=None) -> str:
     lines.append(
         f"escapes: {result.escapes} of {result.n_samples} sampled closed-loop trajectories "
         "leave the reachable sets (the soundness check: must be 0)"
+        + ("; FAILED: these sets are not sound" if result.escapes else "")
     )
     if result.properties:
         lines.append(f"properties over steps 0..{boxes.shape[0] - 1}:")

@@ -19,6 +19,7 @@ from certgym.apps.config import (
     VerifyJob,
     _abs,
     _box_from,
+    _flag,
     _int,
     _load_policy,
     _plain,
@@ -112,6 +113,13 @@ def verify(cfg: DictConfig, run_dir: Path, job: VerifyJob | None = None, model=N
         str(run_dir / f) for f in ("reach.json", "reach.png", "samples.npz", logname)
     )
     _emit(text + f"\nwrote {written}", run_dir, logname)
+    if result.escapes:  # the files stay, to look into; the job is a failure
+        raise AppError(
+            f"the soundness check failed: {result.escapes} of {result.n_samples} sampled "
+            "closed-loop trajectories leave the reachable sets, so they certify nothing; the "
+            "verifier's model of the loop is not the real one (most often a System whose step "
+            f"differs from the env's); the trajectories are in {run_dir / 'samples.npz'}"
+        )
     write_job_record(
         run_dir,
         {
@@ -138,7 +146,13 @@ def _verify_row(result, angles) -> dict:
     }
     for p in result.properties:
         s = p["status"]
-        row[f"prop {p['variable']}"] = s + (f"@{p['lost_at']}" if s == "unknown" else "")
+        if "lost_at" in p and s == "unknown":  # where the box left it
+            s += f"@{p['lost_at']}"
+        elif p.get("unsound"):  # inside, but sampled trajectories escape the sets
+            s += f" (unsound: {p['unsound']} escapes)"
+        elif "verified_until" in p:  # inside, until a time budget stopped the run
+            s += f" (in to {p['verified_until']})"
+        row[f"prop {p['variable']}"] = s
     for k, n in enumerate(result.state_names):
         w = float(b[k, 1] - b[k, 0])
         row[f"width {n}"] = f"{math.degrees(w):.3g}°" if n in angles else f"{w:.4g}"
@@ -182,11 +196,18 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     spec = env_spec(cfg)
     size = spec.image_size
     ppo = _plain(cfg.env.ppo)
-    n_envs = int(ppo.pop("n_envs"))
+    n_envs = _int(ppo.pop("n_envs", 1), "env.ppo.n_envs")
+    for key in ("n_steps", "batch_size", "n_epochs"):  # counts SB3 would take as they come
+        if key in ppo:
+            _int(ppo[key], f"env.ppo.{key}", 2 if key == "batch_size" else 1)
     # rewards scaled by a running estimate of the return's spread (SB3's VecNormalize on the
     # rewards only): training's business, the actor (and so what is verified) is unchanged
-    norm_reward = bool(ppo.pop("norm_reward", False))
+    norm_reward = _flag(ppo.pop("norm_reward", False), "env.ppo.norm_reward")
     total = _int(cfg.train.total_timesteps, "train.total_timesteps")
+    seed = _int(cfg.seed, "seed", 0)
+    # read after training, when a bad value would cost the trained model
+    eval_episodes = _int(cfg.train.eval_episodes, "train.eval_episodes", 0)
+    tensorboard = _flag(cfg.train.tensorboard, "train.tensorboard")
     checkpoint_every = _int(cfg.train.get("checkpoint_every", 0), "train.checkpoint_every", 0)
     resume = cfg.train.get("resume")
     if resume is not None:
@@ -205,7 +226,15 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     if cert_every:
         cert_horizon = _int(cert.horizon, "train.cert.horizon")
         cert_samples = _int(cert.n_samples, "train.cert.n_samples")
-    randomize = bool(cfg.train.randomize)
+        cert_background = _flag(cert.get("background", False), "train.cert.background")
+        cert_cfg = reach_config(
+            cert,
+            "train.cert",
+            own=("every", "horizon", "background"),
+            n_samples=cert_samples,
+            progress=False,
+        )
+    randomize = _flag(cfg.train.randomize, "train.randomize")
     if randomize and not spec.nuisance:
         raise AppError("train.randomize=true needs a nuisance box (env.nuisance)")
     pixel_scale = cfg.policy.get("pixel_scale")
@@ -223,6 +252,12 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
 
     if cert_every and spec.state_names is not None:
         cert_box, cert_props = cert_checks(spec.state_names)
+    reset_options = _plain(cfg.env.get("reset_options")) or None
+    if reset_options is not None and not isinstance(reset_options, dict):
+        raise AppError(
+            "env.reset_options must map reset() options to values, e.g. "
+            f"{{x_init: 1.0, y_init: 1.0}}, got {reset_options!r}"
+        )
     max_steps = cfg.env.get("max_episode_steps")
     if max_steps is not None:
         max_steps = _int(max_steps, "env.max_episode_steps")
@@ -247,7 +282,6 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     first = env_parts(spec)  # the verified parts; the factory is checked before training
     if cert_every and spec.state_names is None:
         cert_box, cert_props = cert_checks(tuple(first.scene.state_names))
-    reset_options = _plain(cfg.env.get("reset_options")) or None
 
     def with_options(env):
         return ResetOptions(env, reset_options) if reset_options else env
@@ -261,7 +295,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
             spec.name,
             n_envs,
             image_size=size,
-            seed=int(cfg.seed),
+            seed=seed,
             nuisance=spec.nuisance,
             randomize=randomize,
             reset_options=reset_options,
@@ -272,7 +306,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         def factory(rank):
             def make():
                 env = with_options(env_parts(spec, randomize=randomize).env)
-                env.reset(seed=int(cfg.seed) + rank)
+                env.reset(seed=seed + rank)
                 return Monitor(limited(env))
 
             return make
@@ -307,7 +341,6 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
             if spec.builtin
             else dict(env=first.env, scene=first.scene, system=first.system)
         )
-        cert_cfg = reach_config(cert, "train.cert", n_samples=cert_samples, progress=False)
         try:
             callbacks.append(
                 CertCallback(
@@ -319,7 +352,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                     properties=cert_props,
                     nuisance=spec.nuisance if spec.builtin else None,
                     budget_s=cert.get("budget_s"),
-                    background=bool(cert.get("background", False)),
+                    background=cert_background,
                     verbose=1,
                 )
             )
@@ -338,7 +371,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
             )
         )
     run_dir.mkdir(parents=True, exist_ok=True)
-    tb = str(run_dir / "tb") if cfg.train.tensorboard else None
+    tb = str(run_dir / "tb") if tensorboard else None
     done = 0
     if resume:
         # the checkpoint's policy (its architecture with it), optimizer state and PPO
@@ -359,16 +392,19 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                 f"train.total_timesteps is {total}"
             )
     else:
-        model = PPO(
-            "MlpPolicy",
-            venv,
-            seed=int(cfg.seed),
-            device=cfg.device,
-            verbose=0,
-            policy_kwargs=kwargs,
-            tensorboard_log=tb,
-            **ppo,
-        )
+        try:
+            model = PPO(
+                "MlpPolicy",
+                venv,
+                seed=seed,
+                device=cfg.device,
+                verbose=0,
+                policy_kwargs=kwargs,
+                tensorboard_log=tb,
+                **ppo,
+            )
+        except (TypeError, ValueError, AssertionError) as err:  # an unknown or bad env.ppo key
+            raise AppError(f"env.ppo: {err}") from err
     print(
         f"training {spec.name} at {size} px for {total} steps ({cfg.policy.preset} actor)"
         + (f", from {done} in {resume}" if resume else ""),
@@ -382,7 +418,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     env = limited(with_options(env_parts(spec).env))
     if not isinstance(env, gym.Env):  # pragma: no cover (the factory's env is checked above)
         raise AppError("env.factory: the env is not a gymnasium.Env")
-    seeds = [int(cfg.seed) + 1000 + k for k in range(int(cfg.train.eval_episodes))]
+    seeds = [seed + 1000 + k for k in range(eval_episodes)]
     returns = episode_returns(model, env, seeds)
     report = {
         "env": spec.name,

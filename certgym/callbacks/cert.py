@@ -14,6 +14,7 @@ import contextlib
 import dataclasses
 import math
 import multiprocessing as mp
+import numbers
 import pickle
 import sys
 import warnings
@@ -60,9 +61,9 @@ class CertCallback(BaseCallback):
         initial_box: {state variable: (lo, hi)}, or (n_x, 2) in the scene's state order.
         horizon: T.
         every: interval in environment steps (the first run happens after `every` steps).
-        config: the `ReachConfig` (by default a light one, as conf/verify/split.yaml: 16 cells,
-            3 cuts per step, no finer-grid try (`fine_cells=0`), 200 samples, no progress
-            bars).
+        config: the `ReachConfig` (by default a light one, as conf/verify/split.yaml and the
+            train app's `train.cert`: symbolic cells, 16 of them, 3 cuts per step, no
+            finer-grid try (`fine_cells=0`); 200 samples, no progress bars).
         properties, nuisance: as in `certgym.reach.reach`.
         figure: log the reachable-set figure `cert/reach` (TensorBoard).
         verbose: 1 prints a line per run (and per skipped or failed run) to stderr.
@@ -115,10 +116,16 @@ class CertCallback(BaseCallback):
         worker_nice: int = WORKER_NICE,
     ):
         super().__init__(verbose)
-        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
-            raise ValueError(f"CertCallback: every must be a positive number of steps, got {every}")
-        if isinstance(horizon, bool) or not isinstance(horizon, int):
+        count = _whole(every)
+        if count is None or count < 1:
+            raise ValueError(
+                f"CertCallback: every must be a positive number of steps, got {every!r}"
+            )
+        every = count
+        steps = _whole(horizon)
+        if steps is None:
             raise ValueError(f"CertCallback: horizon must be an integer, got {horizon!r}")
+        horizon = steps
         if horizon < 1:
             raise ValueError(f"CertCallback: horizon must be >= 1, got {horizon}")
         for flag, value in (
@@ -160,15 +167,21 @@ class CertCallback(BaseCallback):
 
         # THE RUN
         if config is None:  # light enough to run during training (conf/verify/split.yaml)
+            # every key split.yaml sets, mode too: ReachConfig's own default mode is tight
             config = ReachConfig(
-                max_cells=16, split_depth=3, fine_cells=0, n_samples=200, progress=False
+                mode="symbolic",
+                max_cells=16,
+                split_depth=3,
+                fine_cells=0,
+                n_samples=200,
+                progress=False,
             )
         if not isinstance(config, ReachConfig):
             raise TypeError(
                 f"CertCallback: config must be a ReachConfig, got {type(config).__name__}"
             )
         if budget_s is not None:
-            ok = isinstance(budget_s, (int, float)) and not isinstance(budget_s, bool)
+            ok = isinstance(budget_s, numbers.Real) and not isinstance(budget_s, (bool, np.bool_))
             if not ok or not math.isfinite(budget_s) or budget_s <= 0:
                 raise ValueError(
                     "CertCallback: budget_s must be a positive number of seconds (or None), got "
@@ -187,11 +200,12 @@ class CertCallback(BaseCallback):
             )
         self.figure, self.background, self.raise_errors = figure, background, raise_errors
         self.start_method = start_method
-        if isinstance(worker_nice, bool) or not isinstance(worker_nice, int) or worker_nice < 0:
+        nice = _whole(worker_nice)
+        if nice is None or nice < 0:
             raise ValueError(
                 f"CertCallback: worker_nice must be an integer >= 0, got {worker_nice!r}"
             )
-        self.worker_nice = worker_nice
+        self.worker_nice = nice
         self.results: list[dict] = []
         self.last_result = None  # the latest successful run's ReachResult
         self.skipped = 0
@@ -429,6 +443,18 @@ class CertCallback(BaseCallback):
 
 
 # ---------------------------------------------------------------------------- checks
+def _whole(v) -> int | None:
+    """`v` as an int if it is a whole number (NumPy's integers, and 2e4 as SB3's
+    `total_timesteps` takes it, included), else None."""
+    if isinstance(v, (bool, np.bool_)):
+        return None
+    if isinstance(v, numbers.Integral):
+        return int(v)
+    if isinstance(v, float) and math.isfinite(v) and v.is_integer():
+        return int(v)
+    return None
+
+
 def _pair(v, what: str, finite: bool) -> tuple[float, float]:
     try:
         lo, hi = (float(t) for t in v)
@@ -550,6 +576,14 @@ def _check_model(model, system, env) -> str:
         raise ValueError(
             f"CertCallback: the model has {action} actions but {system.name!r} has "
             f"{system.action} ones"
+        )
+    vecnorm = model.get_vec_normalize_env()
+    if vecnorm is not None and vecnorm.norm_obs:
+        # the policy acts on normalised observations, the verification on the rendered ones
+        raise ValueError(
+            "CertCallback: the model's env normalises observations (VecNormalize with "
+            "norm_obs=True), so the verified closed loop would not be the trained one; use "
+            "VecNormalize(..., norm_obs=False) (rewards only, as the train app does)"
         )
     got, want = model.observation_space.shape, env.observation_space.shape
     if got != want:
