@@ -20,7 +20,7 @@ import math
 import gymnasium as gym
 from gymnasium.envs.classic_control import AcrobotEnv, CartPoleEnv, PendulumEnv
 
-from certgym.scene.builtin import VELOCITIES, canonical_name, make_scene
+from certgym.scene.builtin import STATE_NAMES, VELOCITIES, canonical_name, make_scene
 from certgym.scene.scene import Scene
 from certgym.wrappers import EntityLayerObservation
 
@@ -77,6 +77,13 @@ def make_env(
         scene = make_scene(name, image_size, nuisance)
     elif not isinstance(scene, Scene):
         raise TypeError(f"make_env: scene must be a Scene, got {scene!r}")
+    elif tuple(scene.state_names) != STATE_NAMES[name]:
+        # Another env's scene would read this env's state vector in its own order (Acrobot's
+        # angles as CartPole's x and theta) and draw a wrong picture without any error.
+        raise ValueError(
+            f"make_env: scene {scene.name!r} has the state {tuple(scene.state_names)}, not "
+            f"{name}'s {STATE_NAMES[name]}; build it with make_scene({name!r}, ...)"
+        )
     vel = VELOCITIES[name] if velocities else ()
     bounds = VELOCITY_BOUNDS[name] if velocities else None
     return EntityLayerObservation(

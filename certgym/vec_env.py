@@ -77,7 +77,9 @@ class BatchedVecEnv(DummyVecEnv):
     Everything else is `DummyVecEnv`'s: `reset`, `step` (with `terminal_observation` and
     `TimeLimit.truncated` in the infos and the automatic reset), `seed`, `set_options`,
     `get_attr`, `env_method`, `render`. Until `close()`, the envs in `self.envs` defer their
-    rendering to this VecEnv: stepped on their own, they return a zero placeholder.
+    rendering to this VecEnv: stepped on their own, they return a zero placeholder (through
+    `env_method` they draw their own observations, as under `DummyVecEnv`). After `close()`
+    it steps and resets as `DummyVecEnv` does, each env drawing its own image.
 
     Example:
         >>> from certgym.envs import make_env
@@ -94,8 +96,13 @@ class BatchedVecEnv(DummyVecEnv):
         super().__init__(env_fns)
         self._layers = [_observation_layer(env, i) for i, env in enumerate(self.envs)]
         self._queue: list = []
+        self._closed = False
+        self._defer(True)
+
+    def _defer(self, on: bool) -> None:
+        """Make the envs record their observations for this VecEnv (on) or draw them."""
         for layer in self._layers:
-            layer._deferred = self._queue
+            layer._deferred = self._queue if on else None
 
     def _record(self, i: int, before: int) -> int:
         """The queue slot of env i's observation, after one step or reset of it."""
@@ -130,6 +137,8 @@ class BatchedVecEnv(DummyVecEnv):
         return out
 
     def step_wait(self):
+        if self._closed:  # the envs draw their own images again: DummyVecEnv's loop is exact
+            return super().step_wait()
         # DummyVecEnv.step_wait, with the observations made after the loop.
         self._queue.clear()
         slots, terminal = [0] * self.num_envs, {}
@@ -160,11 +169,24 @@ class BatchedVecEnv(DummyVecEnv):
         )
 
     def close(self) -> None:
-        for layer in self._layers:  # the envs render for themselves again
-            layer._deferred = None
+        self._closed = True
+        self._defer(False)  # the envs render for themselves again
         super().close()
 
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs):
+        if self._closed:
+            return super().env_method(method_name, *method_args, indices=indices, **method_kwargs)
+        # Called on their own (`env_method("reset", seed=3)`), the envs return what they
+        # observe, as under DummyVecEnv, not the placeholder the batched step replaces.
+        self._defer(False)
+        try:
+            return super().env_method(method_name, *method_args, indices=indices, **method_kwargs)
+        finally:
+            self._defer(True)
+
     def reset(self):
+        if self._closed:
+            return super().reset()
         self._queue.clear()
         slots = []
         for i, env in enumerate(self.envs):
@@ -212,7 +234,7 @@ def make_vec_env(
         velocities: append the velocity components to the image.
         render_mode: None or "rgb_array".
         render_scale: integer upscale of the rendered pictures.
-        max_episode_steps: the time limit; default Gymnasium's for the env.
+        max_episode_steps: the time limit (integer >= 1); default Gymnasium's for the env.
         monitor: wrap each env in SB3's `Monitor` (episode return and length in the infos).
         vec_env_cls: `BatchedVecEnv` (default), `DummyVecEnv` or `SubprocVecEnv`.
 
@@ -231,7 +253,17 @@ def make_vec_env(
         raise TypeError(f"make_vec_env: seed must be an integer or None, got {seed!r}")
     if reset_options is not None and not isinstance(reset_options, dict):
         raise TypeError(f"make_vec_env: reset_options must be a dict, got {reset_options!r}")
-    limit = MAX_STEPS[name] if max_episode_steps is None else max_episode_steps
+    if max_episode_steps is not None and (
+        isinstance(max_episode_steps, bool)
+        or not isinstance(max_episode_steps, (int, np.integer))
+        or max_episode_steps < 1
+    ):
+        raise ValueError(
+            "make_vec_env: max_episode_steps must be an integer >= 1 or None, got "
+            f"{max_episode_steps!r}"
+        )
+    # An int: Gymnasium's TimeLimit refuses numpy integers.
+    limit = MAX_STEPS[name] if max_episode_steps is None else int(max_episode_steps)
     scene = make_scene(name, image_size, nuisance)
 
     def factory(rank: int):

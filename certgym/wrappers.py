@@ -33,7 +33,22 @@ RENDER_MODES = ("rgb_array",)
 
 
 def _default_state(env: gym.Env) -> np.ndarray:
-    return np.asarray(env.unwrapped.state, dtype=np.float64)
+    try:
+        state = env.unwrapped.state
+    except AttributeError:
+        raise AttributeError(
+            f"EntityLayerObservation: {type(env.unwrapped).__name__} has no `state`; pass "
+            "state_fn=(env -> state vector) for an env that keeps its state elsewhere (and "
+            "get_state/set_state to its System)"
+        ) from None
+    return np.asarray(state, dtype=np.float64)
+
+
+def _is_pair(x) -> bool:
+    try:
+        return not isinstance(x, str) and len(x) == 2
+    except TypeError:  # a number, a 0-d array
+        return False
 
 
 class EntityLayerObservation(gym.ObservationWrapper):
@@ -83,6 +98,11 @@ class EntityLayerObservation(gym.ObservationWrapper):
         if not isinstance(scene, Scene):
             raise TypeError(f"EntityLayerObservation: scene must be a Scene, got {scene!r}")
         super().__init__(env)
+        if isinstance(velocities, str):  # tuple() would split it into letters
+            raise TypeError(
+                "EntityLayerObservation: velocities must be a sequence of state names, got "
+                f"{velocities!r} (write ({velocities!r},))"
+            )
         self.scene = scene
         self.velocities = tuple(velocities)
         unknown = [v for v in self.velocities if v not in scene.state_names]
@@ -115,6 +135,10 @@ class EntityLayerObservation(gym.ObservationWrapper):
                 f"EntityLayerObservation: render_scale must be an integer >= 1, got "
                 f"{render_scale!r}"
             )
+        if state_fn is not None and not callable(state_fn):
+            raise TypeError(
+                f"EntityLayerObservation: state_fn must be a function of the env, got {state_fn!r}"
+            )
         self.flatten, self.randomize = flatten, randomize
         self.state_fn = state_fn or _default_state
         self._render_mode = render_mode
@@ -129,11 +153,21 @@ class EntityLayerObservation(gym.ObservationWrapper):
         if velocity_bounds is None:
             vlo, vhi = np.full(k, -np.inf), np.full(k, np.inf)
         else:
+            if not _is_pair(velocity_bounds):
+                raise ValueError(
+                    "EntityLayerObservation: velocity_bounds must be a pair (low, high), got "
+                    f"{velocity_bounds!r}"
+                )
             vlo, vhi = (np.asarray(b, dtype=np.float64).reshape(-1) for b in velocity_bounds)
             if vlo.shape != (k,) or vhi.shape != (k,):
                 raise ValueError(
                     f"EntityLayerObservation: velocity_bounds need {k} values each, got "
                     f"{vlo.shape[0]} and {vhi.shape[0]}"
+                )
+            if not (vlo <= vhi).all():  # (Box's own message lists the whole image's bounds)
+                raise ValueError(
+                    f"EntityLayerObservation: velocity_bounds low {vlo.tolist()} exceeds high "
+                    f"{vhi.tolist()} for {self.velocities}"
                 )
         if flatten:
             low = np.concatenate([np.zeros(3 * N * N), vlo]).astype(np.float32)
@@ -157,6 +191,10 @@ class EntityLayerObservation(gym.ObservationWrapper):
 
     def sample_nuisance(self, n: int = 1) -> np.ndarray:
         """n draws from the scene's nuisance box, shape (n, n_w), from the env's `np_random`."""
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+            raise ValueError(
+                f"EntityLayerObservation.sample_nuisance: n must be an integer >= 0, got {n!r}"
+            )
         lo = np.array([self.scene.nuisance[k][0] for k in self.scene.nuisance_names])
         hi = np.array([self.scene.nuisance[k][1] for k in self.scene.nuisance_names])
         return lo + self.np_random.random((n, len(lo))) * (hi - lo)

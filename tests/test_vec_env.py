@@ -155,6 +155,39 @@ def test_user_built_stack_and_shared_or_separate_scenes():
     assert env.step(np.zeros(1, dtype=np.float32))[0][:300].max() == 1.0  # draws itself again
 
 
+@pytest.mark.parametrize("name", ["cartpole", "pendulum", "acrobot"])
+def test_env_method_returns_the_envs_own_observations(name):
+    """`env_method("reset", seed=...)` and `env_method("step", a)` give what DummyVecEnv's
+    envs give (not the batched step's zero placeholder), and the VecEnv batches again after."""
+    kw = dict(n_envs=2, image_size=8, seed=4, nuisance=NUISANCE, randomize=True)
+    dummy = make_vec_env(name, vec_env_cls=DummyVecEnv, **kw)
+    batched = make_vec_env(name, **kw)
+    assert same_bits(dummy.reset(), batched.reset())
+    a = [venv.env_method("reset", seed=7, indices=[1]) for venv in (dummy, batched)]
+    assert same_bits(a[0][0][0], a[1][0][0]) and a[1][0][0][:192].any()
+    action = dummy.action_space.sample()
+    b = [venv.env_method("step", action, indices=0) for venv in (dummy, batched)]
+    assert same_bits(b[0][0][0], b[1][0][0]) and b[1][0][0][:192].any()
+    for t in range(5):
+        actions = np.stack([action, action])
+        assert_same_step(dummy.step(actions), batched.step(actions), t)
+
+
+def test_closed_vec_env_steps_and_resets_as_dummy_vec_env():
+    """After `close()`, DummyVecEnv's classic-control envs still step and reset; so do ours,
+    drawing their own images (no 'made 0 observations' error)."""
+    kw = dict(n_envs=2, image_size=8, seed=0, max_episode_steps=5)
+    dummy = make_vec_env("cartpole", vec_env_cls=DummyVecEnv, **kw)
+    batched = make_vec_env("cartpole", **kw)
+    assert same_bits(dummy.reset(), batched.reset())
+    for venv in (dummy, batched):
+        venv.close()
+    for t in range(8):  # through the 5-step limit's reset
+        actions = np.array([t % 2, 1])
+        assert_same_step(dummy.step(actions), batched.step(actions), t)
+    assert same_bits(dummy.reset(), batched.reset())
+
+
 def test_bad_envs_and_arguments_are_named():
     with pytest.raises(TypeError, match="BatchedVecEnv: env 0 has no EntityLayerObservation"):
         BatchedVecEnv([lambda: gym.make("CartPole-v1")])
@@ -174,6 +207,13 @@ def test_bad_envs_and_arguments_are_named():
         make_vec_env("pendulum", n_envs=1, reset_options=[0.1])
     with pytest.raises(ValueError, match="unknown environment 'pong'"):
         make_vec_env("pong", n_envs=1)
+    for bad in (0, 5.0):
+        with pytest.raises(ValueError, match=f"max_episode_steps must be an integer >= 1 .*{bad}"):
+            make_vec_env("pendulum", n_envs=1, image_size=8, max_episode_steps=bad)
+    # a numpy integer (e.g. from a config array) is a time limit like any other
+    venv = make_vec_env("pendulum", n_envs=1, image_size=8, max_episode_steps=np.int64(2))
+    venv.reset()
+    assert not venv.step(np.zeros((1, 1), np.float32))[2][0] and venv.step(np.zeros((1, 1)))[2][0]
 
 
 @pytest.mark.slow

@@ -235,10 +235,28 @@ def test_wrapper_bad_input_is_named():
         env.observe(np.zeros((2, 2)), out=np.zeros((2, 300)))
     with pytest.raises(TypeError, match="make_env: scene must be a Scene"):
         make_env("pendulum", scene="pendulum")
+    # another env's scene: Acrobot's 4 angles would be drawn as CartPole's x and theta
+    with pytest.raises(ValueError, match="make_env: scene 'CartPole-v1' has the state"):
+        make_env("acrobot", velocities=False, scene=make_scene("cartpole", 10))
+    with pytest.raises(ValueError, match="scene 'Pendulum-v1' has the state .* not cartpole's"):
+        make_env("cartpole", scene=make_scene("pendulum", 10))
+    # one name, not a sequence: tuple() would have read it as the letters t, h, e, ...
+    with pytest.raises(TypeError, match="velocities must be a sequence of state names, got 'th"):
+        EntityLayerObservation(FakeEnv(), scene, velocities="theta_dot")
+    with pytest.raises(ValueError, match="sample_nuisance: n must be an integer >= 0, got -1"):
+        make_env("pendulum", image_size=10, nuisance={"brightness": (0, 0.1)}).sample_nuisance(-1)
     with pytest.raises(ValueError, match="velocity_bounds need 1 values each"):
         EntityLayerObservation(
             FakeEnv(), scene, velocities=("theta_dot",), velocity_bounds=([0, 1], [1, 2])
         )
+    with pytest.raises(ValueError, match=r"velocity_bounds must be a pair \(low, high\), got 5"):
+        EntityLayerObservation(FakeEnv(), scene, velocities=("theta_dot",), velocity_bounds=5)
+    with pytest.raises(ValueError, match=r"velocity_bounds low \[1.0\] exceeds high \[-1.0\]"):
+        EntityLayerObservation(
+            FakeEnv(), scene, velocities=("theta_dot",), velocity_bounds=([1], [-1])
+        )
+    with pytest.raises(TypeError, match="state_fn must be a function of the env, got 3"):
+        EntityLayerObservation(FakeEnv(), scene, state_fn=3)
     with pytest.raises(ValueError, match="unknown environment 'pong'"):
         make_env("pong")
     with pytest.raises(gym.error.Error):
