@@ -40,6 +40,8 @@ def policy(tmp_path_factory):
     report = train(cfg, d / "run")
     assert (d / "run" / "model.zip").exists() and (d / "run" / "train.json").exists()
     assert report["eval_episodes"] == 1 and report["pixel_scale"] == 0.5
+    # 512 steps asked for; PPO runs whole rollouts of 4 envs x 1024 steps
+    assert report["timesteps"] == 512 and report["trained_timesteps"] == 4096
     return out
 
 

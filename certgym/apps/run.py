@@ -424,6 +424,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         "env": spec.name,
         "image_size": size,
         "timesteps": total,
+        # what PPO ran: it finishes the rollout that passes `total` (n_envs x n_steps a round)
+        "trained_timesteps": int(model.num_timesteps),
         "preset": cfg.policy.preset,
         "activation": kwargs["activation_fn"].__name__,
         "pixel_scale": float(kwargs["features_extractor_kwargs"]["scale"][0]),
