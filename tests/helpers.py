@@ -107,6 +107,8 @@ def exact_forward(module: nn.Module, x: torch.Tensor) -> list:
                     getattr(m, k).detach().double().reshape(-1).expand(n).tolist()
                     for k in ("scale", "shift", "pre_shift")
                 )
+                if m.divisor is not None:  # x / divisor first, exactly
+                    v = [a / mpmath.mpf(m.divisor) for a in v]
                 v = [
                     (a + mpmath.mpf(pi)) * mpmath.mpf(si) + mpmath.mpf(ti)
                     for a, si, ti, pi in zip(v, s, t, p, strict=True)

@@ -140,9 +140,10 @@ class _Input:
         base = base[:, :F_]
         self.wb = base @ W.t() + b  # (B, h)
         # what rounding can have moved the fused constants by: W s and t (a few roundings per
-        # entry), then F-term dot products
+        # entry), then F-term dot products; and a divided Affine's s, one more rounding each
+        nd = sum(isinstance(p, AffineOp) and p.divided for p in pre)
         Wabs = op.W.abs() * s.abs()
-        self.wb_err = gamma(F_ + 2 * len(pre) + 4) * (
+        self.wb_err = gamma(F_ + 2 * len(pre) + 4 + nd) * (
             base.abs() @ Wabs.t() + op.W.abs() @ tm + (0.0 if op.b is None else op.b.abs())
         )
         self.xb = x.bounds  # LinearBounds (B, K)
@@ -155,6 +156,8 @@ class _Input:
         self.h = op.W.shape[0]
         Wabs = self.Wa.abs()
         va = (Wabs @ mx[..., None])[..., 0]  # (B, h): |Wa| |x|
+        if nd:  # the bounded features' columns of W s carry the divided s's roundings too
+            self.wb_err = self.wb_err + gamma(nd) * va
         # per unit of |lam| at the fused layer's output, all that `substitute` can lose: the
         # product lam Wa and its offset (|lam_k| <= |lam| |Wa|), the input's [A | b]
         # substitution, and the fused constants

@@ -36,29 +36,42 @@ def gamma(n: int) -> float:
 
 
 class Clamp(nn.Module):
-    """`clamp(x, low, high)` with constant (per-element) limits: SB3's action clip."""
+    """`clamp(x, low, high)` with constant (per-element) limits: SB3's action clip.
 
-    def __init__(self, low, high):
+    The limits are kept in `dtype` (float32 by default; float64 for a float64 action space)
+    and the clip is computed in the wider of it and the input's dtype, as `np.clip` does: a
+    float32 action clipped to a float64 bound such as 0.7 is that float64 bound, not the
+    float32 number nearest to it (which may lie on the other side of it)."""
+
+    def __init__(self, low, high, dtype: torch.dtype = torch.float32):
         super().__init__()
-        self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32).reshape(-1))
-        self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32).reshape(-1))
+        self.register_buffer("low", torch.as_tensor(low, dtype=dtype).reshape(-1))
+        self.register_buffer("high", torch.as_tensor(high, dtype=dtype).reshape(-1))
 
     def forward(self, x: Tensor) -> Tensor:
-        return torch.minimum(torch.maximum(x, self.low.to(x.dtype)), self.high.to(x.dtype))
+        dt = torch.promote_types(x.dtype, self.low.dtype)
+        return torch.minimum(torch.maximum(x.to(dt), self.low.to(dt)), self.high.to(dt))
 
 
 class Affine(nn.Module):
-    """`(x + pre_shift) * scale + shift` with constant (per-element) tensors: image
-    normalisation, or `CenteredExtractor`'s `(x - reference) * scale`, computed in the same
-    order so that the float32 module matches SB3's bit for bit."""
+    """`(x / divisor + pre_shift) * scale + shift` with constant (per-element) tensors and an
+    optional constant `divisor` (None: no division): SB3's image normalisation
+    (`Affine(divisor=255.0)`, `obs / 255.0`), or `CenteredExtractor`'s
+    `(x - reference) * scale`, computed in the same order so that the float32 module matches
+    SB3's bit for bit."""
 
-    def __init__(self, scale=1.0, shift=0.0, pre_shift=0.0):
+    def __init__(self, scale=1.0, shift=0.0, pre_shift=0.0, divisor: float | None = None):
         super().__init__()
         self.register_buffer("scale", torch.as_tensor(scale, dtype=torch.float32))
         self.register_buffer("shift", torch.as_tensor(shift, dtype=torch.float32))
         self.register_buffer("pre_shift", torch.as_tensor(pre_shift, dtype=torch.float32))
+        self.divisor = None if divisor is None else float(divisor)
 
     def forward(self, x: Tensor) -> Tensor:
+        if self.divisor is not None:
+            # a division, as SB3 writes it: the product with the float32 nearest 1/255 rounds
+            # differently for about half of the 256 pixel values
+            x = x / self.divisor
         return (x + self.pre_shift.to(x.dtype)) * self.scale.to(x.dtype) + self.shift.to(x.dtype)
 
 
@@ -230,11 +243,22 @@ class IdentityOp(Op):
 
 
 class AffineOp(Op):
+    """`Affine` as x s + t. With a divisor, s = scale / divisor is a float64 quotient within
+    one unit roundoff of the exact one (`divided`): the op's fan and terms count it as one
+    more rounding, and a fused input adds it to its constants' (`certgym.policy.inputs`)."""
+
     def __init__(self, m: Affine, in_shape):
         super().__init__(in_shape)
-        self.s = m.scale.detach().to(DTYPE)
+        scale = m.scale.detach().to(DTYPE)
         # (x + p) s + t = x s + (p s + t); the product of two float32 numbers is exact in float64
-        self.t = m.pre_shift.detach().to(DTYPE) * self.s + m.shift.detach().to(DTYPE)
+        self.t = m.pre_shift.detach().to(DTYPE) * scale + m.shift.detach().to(DTYPE)
+        self.divided = m.divisor is not None
+        self.s = scale / m.divisor if self.divided else scale
+        self.fan = 2 if self.divided else 1
+
+    @property
+    def terms(self) -> int:
+        return math.prod(self.out_shape) + (2 if self.divided else 1)
 
     def forward(self, x):
         return x * self.s + self.t

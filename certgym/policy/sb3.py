@@ -19,9 +19,17 @@ What `predict(deterministic=True)` does for an `ActorCriticPolicy` (SB3 >= 2): p
 observation (`obs.float()`, divided by 255 for uint8 image spaces when `normalize_images`),
 apply the actor's features extractor (`Flatten` for `MlpPolicy`, `NatureCNN` for
 `CnnPolicy`, or `CenteredExtractor`), `mlp_extractor.policy_net`, `action_net`, then take the
-distribution's mode: the mean for Box actions, clipped to the action bounds (`np.clip`); the
-argmax of the logits for Discrete actions. The extracted module ends with the clip for Box
-actions and with the logits for Discrete ones.
+distribution's mode: the mean for Box actions, clipped to the action bounds (`np.clip`, in
+float64 for a float64 action space); for Discrete actions the argmax of the float32
+probabilities (the softmax of the logits), which is the argmax of the logits except where two
+top logits are within float32 rounding of each other (a tie of the probabilities goes to the
+first index; the reach loop's `float32_margin` keeps such cells undecided). The extracted
+module ends with the clip for Box actions and with the logits for Discrete ones.
+
+Only that computation is modelled, so `extract_actor` refuses (by name) what would change it:
+non-Box observations (SB3 one-hot encodes Discrete ones), a policy or features extractor or
+`mlp_extractor` whose class overrides a method of that path (e.g. sb3-contrib's recurrent or
+maskable policies), and squashed gSDE actions.
 """
 
 from __future__ import annotations
@@ -32,7 +40,12 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from stable_baselines3.common.preprocessing import is_image_space
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor, NatureCNN
+from stable_baselines3.common.torch_layers import (
+    BaseFeaturesExtractor,
+    FlattenExtractor,
+    MlpExtractor,
+    NatureCNN,
+)
 from torch import nn
 
 from certgym.policy.layers import Affine, Clamp
@@ -139,7 +152,9 @@ def extract_actor(model) -> nn.Sequential:
 
     For Box actions its output is the action `predict(obs, deterministic=True)` returns; for
     Discrete actions it is the logits, whose argmax is that action. Weights are copies (float32,
-    as in the model); CROWN converts them to float64.
+    as in the model); CROWN converts them to float64. Its input is laid out as the policy's
+    observation space (channels first where SB3 transposed a channels-last uint8 image env;
+    `predict` transposes such observations itself).
 
     Example:
         >>> import gymnasium as gym
@@ -150,6 +165,11 @@ def extract_actor(model) -> nn.Sequential:
         torch.Size([1, 2])
     """
     policy = getattr(model, "policy", model)
+    from stable_baselines3.common.distributions import (
+        CategoricalDistribution,
+        DiagGaussianDistribution,
+        StateDependentNoiseDistribution,
+    )
     from stable_baselines3.common.policies import ActorCriticPolicy
 
     if not isinstance(policy, ActorCriticPolicy):
@@ -159,32 +179,82 @@ def extract_actor(model) -> nn.Sequential:
         )
     if isinstance(policy.observation_space, spaces.Dict):
         raise ValueError("extract_actor: Dict observations (MultiInputPolicy) are not supported")
+    if not isinstance(policy.observation_space, spaces.Box):
+        raise ValueError(
+            f"extract_actor: {type(policy.observation_space).__name__} observations are not "
+            "supported (SB3 one-hot encodes discrete ones); only Box observations are"
+        )
     if policy.squash_output:
         raise ValueError("extract_actor: squash_output=True (tanh-squashed gSDE) is not supported")
+    # a subclass may change what predict computes: the methods on its path must be SB3's own
+    _same_methods(policy, ActorCriticPolicy, _PREDICT_PATH)
+    kind = action_kind(model)
+    dists = (DiagGaussianDistribution, StateDependentNoiseDistribution, CategoricalDistribution)
+    if type(policy.action_dist) not in dists:
+        raise ValueError(
+            f"extract_actor: unsupported action distribution {type(policy.action_dist).__name__}"
+        )
     layers: list[nn.Module] = []
     if policy.normalize_images and is_image_space(policy.observation_space):
-        layers.append(Affine(1.0 / 255.0, 0.0))
+        layers.append(Affine(divisor=255.0))  # SB3's `obs.float() / 255.0`
     fe = policy.pi_features_extractor
     if isinstance(fe, FlattenExtractor):
+        _same_methods(fe, FlattenExtractor, ("forward",))
         layers.append(nn.Flatten())
     elif isinstance(fe, CenteredExtractor):
+        _same_methods(fe, CenteredExtractor, ("forward",))
         sc = fe.scale.detach().clone()  # (x - reference) * scale, as the extractor computes it
         layers += [nn.Flatten(), Affine(sc, 0.0, -fe.reference.detach().clone())]
     elif isinstance(fe, NatureCNN):
+        _same_methods(fe, NatureCNN, ("forward",))
         layers += list(fe.cnn) + list(fe.linear)
     else:
         raise ValueError(
             f"extract_actor: unsupported features extractor {type(fe).__name__}; supported are "
             "FlattenExtractor (MlpPolicy), CenteredExtractor and NatureCNN (CnnPolicy)"
         )
-    layers += list(policy.mlp_extractor.policy_net)
+    mlp = policy.mlp_extractor
+    if not isinstance(mlp, MlpExtractor):
+        raise ValueError(
+            f"extract_actor: unsupported mlp_extractor {type(mlp).__name__}; only SB3's "
+            "MlpExtractor (net_arch) is supported"
+        )
+    _same_methods(mlp, MlpExtractor, ("forward_actor",))
+    layers += list(mlp.policy_net)
     layers.append(policy.action_net)
-    if action_kind(model) == "box":
-        layers.append(Clamp(policy.action_space.low, policy.action_space.high))
+    if kind == "box":
+        space = policy.action_space
+        # np.clip of float32 actions to the space's bounds computes in this dtype (float64 for
+        # a float64 space: the clipped action is then the float64 bound itself)
+        wide = np.result_type(np.float32, space.low.dtype, space.high.dtype) == np.float64
+        layers.append(Clamp(space.low, space.high, torch.float64 if wide else torch.float32))
     actor = nn.Sequential(*copy.deepcopy(layers)).eval()
     for p in actor.parameters():
         p.requires_grad_(False)
     return actor
+
+
+# the methods `predict(deterministic=True)` goes through on an ActorCriticPolicy
+_PREDICT_PATH = (
+    "predict",
+    "_predict",
+    "obs_to_tensor",
+    "extract_features",
+    "get_distribution",
+    "_get_action_dist_from_latent",
+)
+
+
+def _same_methods(obj, base: type, names) -> None:
+    """Raise ValueError, naming them, where `obj`'s class overrides any of `base`'s methods
+    `names` (their own code is not modelled)."""
+    changed = [n for n in names if getattr(type(obj), n) is not getattr(base, n)]
+    if changed:
+        raise ValueError(
+            f"extract_actor: {type(obj).__name__} overrides {base.__name__}."
+            f"{', '.join(changed)}, which predict(deterministic=True) calls; only SB3's own "
+            "computation is modelled"
+        )
 
 
 def episode_returns(model, env, seeds) -> list[float]:

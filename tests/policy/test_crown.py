@@ -128,6 +128,36 @@ def test_logit_differences_from_a_specification_matrix():
     assert (diff.lower()[:, 0] > naive_lo + 1e-9).any()
 
 
+def test_divided_affine_is_bounded_soundly():
+    """`Affine(divisor=255.0)` (SB3's image normalisation) before a centring Affine and the
+    first Linear: CROWN from a sparse input (the affines fused into the Linear, s = 1 / 255
+    rounded in float64) and from the dense one bounds the network soundly, alike; the float32
+    module divides exactly as `x / 255.0` does."""
+    g = torch.Generator().manual_seed(4)
+    box = random_box(2, g, 0.8, batch=3)
+    B, F, K = 3, 30, 6
+    base = 255.0 * torch.rand(B, F, generator=g, dtype=DTYPE)
+    index = torch.stack([torch.randperm(F, generator=g)[:K] for _ in range(B)])
+    sparse = ObservationBounds(base, index, random_affine(box, K, g, scale=20.0, offset=100.0))
+    ref = torch.rand(F, generator=g)
+    module = nn.Sequential(
+        nn.Flatten(), Affine(divisor=255.0), Affine(0.5, 0.0, -ref), *mlp(F, [12], "relu", 4)
+    )
+    x = torch.arange(256, dtype=torch.float32)
+    assert torch.equal(module[1](x), x / 255.0)
+    net = Network(module, (F,))
+    a, b = crown(net, sparse), crown(net, sparse.dense())
+    assert torch.allclose(a.lower(), b.lower(), atol=1e-9)
+    assert torch.allclose(a.upper(), b.upper(), atol=1e-9)
+    z = sample_box(box, 300, g)
+    v = sample_inside(sparse.dense(), z, g)
+    y = net(v.reshape(-1, F)).reshape(B, z.shape[1], -1)
+    for out in (a, b):
+        L, U = out.evaluate(z)
+        assert (L <= y).all() and (y <= U).all()
+        assert (out.lo[:, None] <= y).all() and (y <= out.hi[:, None]).all()
+
+
 def test_sparse_observation_input_matches_dense():
     """The fused sparse input (only bounded features touch the first layer) gives the same
     bounds as the dense input."""

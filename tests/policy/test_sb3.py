@@ -13,7 +13,7 @@ import pytest
 import torch
 from gymnasium import spaces
 from helpers import assert_network_sound, random_affine, random_box, sample_box, sample_inside
-from stable_baselines3 import PPO
+from stable_baselines3 import A2C, PPO
 from torch import nn
 
 from certgym.bounds import DTYPE, Box
@@ -228,3 +228,188 @@ def test_centered_actor_equals_predict(name):
         assert (np.abs(action) == env.action_space.high).any()  # the clip is exercised
     else:
         assert np.array_equal(out.argmax(-1).numpy(), action)
+
+
+class SpaceEnv(gym.Env):
+    """An environment with the given spaces, observations drawn from the observation space."""
+
+    def __init__(self, observation_space, action_space):
+        self.observation_space, self.action_space = observation_space, action_space
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+def _crown_sound(actor, obs, g, width=0.05):
+    """CROWN's bounds on `actor` from dense LinearBounds around the observation `obs` hold, at
+    tolerance 0, at sampled points between the input's lower and upper functions (the float64
+    network, which `Network` evaluates); returns the bounds."""
+    shape = tuple(obs.shape)
+    n = math.prod(shape)
+    box = random_box(2, g, width)
+    centre = torch.as_tensor(obs, dtype=DTYPE).reshape(1, n)
+    x = (random_affine(box, n, g, scale=0.01, slack=0.5) + centre).reshape((box.batch,) + shape)
+    net = Network(actor, shape)
+    out = crown(net, x)
+    z = sample_box(box, 64, g)
+    v = sample_inside(x, z, g)
+    B, m = v.shape[:2]
+    y = net(v.reshape((B * m,) + shape)).reshape(B, m, -1)
+    L, U = out.evaluate(z)
+    assert (L <= y).all() and (y <= U).all()
+    assert (out.lo[:, None] <= y).all() and (y <= out.hi[:, None]).all()
+    return out
+
+
+def test_uint8_normalisation_divides_as_sb3_does():
+    """SB3 divides uint8 images by 255; a product with the float32 nearest 1/255 rounds 126 of
+    the 256 pixel values differently, which the actor's outputs then show. The extracted actor
+    divides: its actions equal predict's bit for bit, and CROWN on it is sound."""
+    space = spaces.Box(0, 255, (3, 8, 8), np.uint8)
+    act = spaces.Box(-1e3, 1e3, (2,), np.float32)  # wide: no action is clipped
+    model = PPO("MlpPolicy", SpaceEnv(space, act), device="cpu", seed=0, n_steps=64)
+    with torch.no_grad():
+        for p in model.policy.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    actor = extract_actor(model)
+    pixels = torch.arange(256, dtype=torch.float32)
+    assert torch.equal(actor[0](pixels), pixels / 255.0)
+    obs = np.random.default_rng(0).integers(0, 256, (1000,) + space.shape).astype(np.uint8)
+    action, _ = model.predict(obs, deterministic=True)
+    assert np.array_equal(actor(torch.as_tensor(obs).float()).numpy(), action)
+    _crown_sound(actor, obs[0].astype(np.float64), torch.Generator().manual_seed(0), width=2.0)
+
+
+def test_float64_action_bounds_clip_exactly():
+    """SB3 clips the float32 mean to a float64 action space's bounds in float64: a saturated
+    action is the bound itself (0.7), not the float32 nearest it (0.69999999 < 0.7). The
+    extracted actor clips alike, and CROWN's bounds contain predict's clipped actions."""
+    obs_space = spaces.Box(-1.0, 1.0, (6,), np.float32)
+    act = spaces.Box(np.array([-0.7, 0.1]), np.array([0.7, 2.3]), dtype=np.float64)
+    model = PPO("MlpPolicy", SpaceEnv(obs_space, act), device="cpu", seed=0, n_steps=64)
+    with torch.no_grad():
+        for p in model.policy.parameters():
+            p.add_(0.5 * torch.randn_like(p))
+        model.policy.action_net.bias.add_(torch.tensor([3.0, 3.0]))  # most actions at high
+    actor = extract_actor(model)
+    obs = np.random.default_rng(0).uniform(-1, 1, (1000, 6)).astype(np.float32)
+    action, _ = model.predict(obs, deterministic=True)
+    assert action.dtype == np.float64 and (action == act.high).any()
+    assert np.array_equal(actor(torch.as_tensor(obs)).numpy(), action)
+    g = torch.Generator().manual_seed(0)
+    at_high = obs[(action == act.high).all(1)][:3]
+    assert len(at_high) == 3
+    for o in at_high:
+        out = _crown_sound(actor, o.astype(np.float64), g, width=1e-3)
+        a = torch.as_tensor(model.predict(o, deterministic=True)[0])
+        assert (out.lower() <= a).all() and (a <= out.upper()).all()
+
+
+def test_non_box_observations_are_refused():
+    """SB3 one-hot encodes Discrete and MultiDiscrete observations; the actor does not model
+    that, so only Box observations are taken."""
+    for space in (spaces.Discrete(5), spaces.MultiDiscrete([3, 2]), spaces.MultiBinary(4)):
+        model = PPO("MlpPolicy", SpaceEnv(space, spaces.Discrete(2)), device="cpu", n_steps=64)
+        with pytest.raises(ValueError, match=f"{type(space).__name__} observations"):
+            extract_actor(model)
+
+
+def test_overrides_of_the_predict_path_are_refused():
+    """A policy, features extractor or mlp_extractor of a subclass that changes what predict
+    computes is refused by name, not modelled as SB3's own."""
+    from stable_baselines3.common.policies import ActorCriticPolicy
+    from stable_baselines3.common.torch_layers import FlattenExtractor
+
+    class Doubled(FlattenExtractor):
+        def forward(self, observations):
+            return 2.0 * super().forward(observations)
+
+    class Flipped(ActorCriticPolicy):
+        def _predict(self, observation, deterministic=False):
+            return 1 - super()._predict(observation, deterministic)
+
+    class Actor(nn.Module):  # SB3's documented custom network: policy_net, value_net
+        def __init__(self, n):
+            super().__init__()
+            self.latent_dim_pi = self.latent_dim_vf = 4
+            self.policy_net = nn.Sequential(nn.Linear(n, 4), nn.ReLU())
+            self.value_net = nn.Sequential(nn.Linear(n, 4), nn.ReLU())
+
+        def forward_actor(self, features):
+            return self.policy_net(-features)
+
+        def forward_critic(self, features):
+            return self.value_net(features)
+
+        def forward(self, features):
+            return self.forward_actor(features), self.forward_critic(features)
+
+    class Custom(ActorCriticPolicy):
+        def _build_mlp_extractor(self):
+            self.mlp_extractor = Actor(self.features_dim)
+
+    env = make_env("cartpole", image_size=8)
+    cases = [
+        ("MlpPolicy", {"features_extractor_class": Doubled}, "Doubled overrides"),
+        (Flipped, {}, "Flipped overrides ActorCriticPolicy._predict"),
+        (Custom, {}, "unsupported mlp_extractor Actor"),
+    ]
+    for policy, kw, message in cases:
+        model = PPO(policy, env, policy_kwargs={**policy_kwargs("tiny"), **kw}, device="cpu")
+        with pytest.raises(ValueError, match=message):
+            extract_actor(model)
+
+
+CONFIGS = {
+    "ppo-list-relu": (PPO, "cartpole", {"net_arch": [16, 8], "activation_fn": nn.ReLU}),
+    "a2c-dict-tanh": (A2C, "pendulum", {"net_arch": {"pi": [16], "vf": [8]}}),
+    "ppo-leaky-unshared": (
+        PPO,
+        "acrobot",
+        {"activation_fn": nn.LeakyReLU, "share_features_extractor": False},
+    ),
+    "a2c-sigmoid-no-ortho": (
+        A2C,
+        "cartpole",
+        {"net_arch": [8, 8], "activation_fn": nn.Sigmoid, "ortho_init": False},
+    ),
+    "ppo-sde-relu": (PPO, "pendulum", {"net_arch": [16], "activation_fn": nn.ReLU}),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_configurations_equal_predict_and_bound_soundly(name):
+    """Across algorithms, net_arch forms, activations, unshared extractors, ortho_init and
+    gSDE (on envs with their velocity features), the extracted actor's actions are predict's
+    on 1000 observations (bit for bit; Discrete: the same action), and CROWN on it is sound."""
+    algo, env_name, kw = CONFIGS[name]
+    env = make_env(env_name, image_size=8)
+    sde = {"use_sde": True} if "sde" in name else {}
+    model = algo("MlpPolicy", env, policy_kwargs=kw, device="cpu", seed=0, n_steps=64, **sde)
+    with torch.no_grad():
+        for p in model.policy.parameters():
+            p.add_(0.5 * torch.randn_like(p))
+    actor = extract_actor(model)
+    obs = _random_obs(env, 1000, seed=2)
+    action, _ = model.predict(obs, deterministic=True)
+    out = actor(torch.as_tensor(obs))
+    if isinstance(env.action_space, spaces.Box):
+        assert np.array_equal(out.numpy(), action)
+    else:
+        assert np.array_equal(out.argmax(-1).numpy(), action)
+    _crown_sound(actor, obs[0].astype(np.float64), torch.Generator().manual_seed(1))
+
+
+@pytest.mark.parametrize("act", [nn.ELU, nn.GELU, nn.SiLU])
+def test_unsupported_activations_are_refused_by_name(act):
+    """CROWN has no relaxation for ELU, GELU or SiLU: the actor's Network is refused, naming
+    the layer, rather than bounded as something else."""
+    env = make_env("cartpole", image_size=8)
+    kw = {"net_arch": [8], "activation_fn": act}
+    model = PPO("MlpPolicy", env, policy_kwargs=kw, device="cpu", n_steps=64)
+    with pytest.raises(ValueError, match=f"Unsupported layer for CROWN: {act.__name__}"):
+        Network(extract_actor(model), env.observation_space.shape)
