@@ -55,6 +55,9 @@ def main(argv=None) -> int:
     except (AppError, ValueError, TypeError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:  # --out in a folder that cannot be made or written
+        print(f"error: cannot write --out {args.out}: {err}", file=sys.stderr)
+        return 2
     print(f"saved {path}")
     return 0
 

@@ -209,6 +209,8 @@ def _reach_job(cfg, run_dir: Path, bench: dict) -> dict:
         "observation_mode": job.reach.observation_mode,
         "policy": policy,
         "T": res.horizon_done,
+        "horizon": job.horizon,
+        "stopped": res.stopped or None,  # why the run ended before its horizon (a time budget)
         "escapes": res.escapes,
         "n_samples": res.n_samples,
         "observation_s": t.get("observation", 0.0) / T,
@@ -219,11 +221,7 @@ def _reach_job(cfg, run_dir: Path, bench: dict) -> dict:
         "final_cells": (res.cells_per_step or [None])[-1],
         "slack_upper_T": res.slackness_upper[-1],
         "slack_lower_T": res.slackness_lower[-1],
-        "properties": {
-            p["variable"]: p["status"]
-            + (f"@{p['lost_at']}" if p["status"] == "unknown" and "lost_at" in p else "")
-            for p in res.properties
-        },
+        "properties": {p["variable"]: _verdict(p) for p in res.properties},
         "state_names": list(res.state_names),
         "angles": list(angles),
         "final_box": b[-1].tolist(),
@@ -231,6 +229,24 @@ def _reach_job(cfg, run_dir: Path, bench: dict) -> dict:
         "slackness_lower": list(res.slackness_lower),
         "cells_per_step": list(res.cells_per_step),
     }
+
+
+def _verdict(p: dict) -> str:
+    """A property record in a word: its status, where the box left it (`@k`) or, for a run
+    a time budget stopped, the step it held to."""
+    s = p["status"]
+    if s == "unknown" and "lost_at" in p:
+        return f"{s}@{p['lost_at']}"
+    if "verified_until" in p:
+        return f"{s} (in to step {p['verified_until']})"
+    return s
+
+
+def _steps(r) -> str:
+    """The T column: the steps done, and the horizon when a time budget stopped the run."""
+    if r.get("stopped"):
+        return f"{r['T']} of {r.get('horizon', '?')} (stopped)"
+    return str(r["T"])
 
 
 # ---------------------------------------------------------------------------- the collection
@@ -288,11 +304,17 @@ def _header(title: str, exp: str, rs: list, extra: list[str]) -> list[str]:
         if loads
         else ""
     )
+    made = (
+        f"`python verify/benchmark.py -m experiment={exp}` ({len(rs)} jobs; conf/"
+        f"experiment/{exp}.yaml)"
+        if exp in MAKERS
+        else f"a multirun of `python verify/benchmark.py` ({len(rs)} jobs, no experiment: "
+        "each job's overrides are in the sweep's summary.md)"
+    )
     return [
         f"# {title}",
         "",
-        f"Made by `python verify/benchmark.py -m experiment={exp}` ({len(rs)} jobs; conf/"
-        f"experiment/{exp}.yaml). Machine: {_machine()}; torch threads per job: {threads}." + load,
+        f"Made by {made}. Machine: {_machine()}; torch threads per job: {threads}." + load,
         "",
         *extra,
     ]
@@ -437,7 +459,8 @@ def _reach_table(exp, rs, sweep_dir, out, title=None, extra=None) -> list[Path]:
             "`escapes` counts sampled closed-loop trajectories (the real renderer, SB3 policy and",
             "Gymnasium step) leaving the reachable sets; it must be 0. Widths are of the final",
             "union box (angles in degrees). `untrained`: no policy is shipped at that size, so",
-            "an untrained actor of the same architecture stands in.",
+            "an untrained actor of the same architecture stands in. `T`: the steps verified",
+            "(`k of T (stopped)`: a time budget, `verify.budget_s`, ended the run early).",
             "",
             "| env | px | setting | policy | T | final widths | properties | slack+ at T | "
             "slack- at T | cells at T | s/step | obs s | policy s | dyn s | escapes |",
@@ -452,7 +475,7 @@ def _reach_table(exp, rs, sweep_dir, out, title=None, extra=None) -> list[Path]:
         props = ", ".join(f"{k}: {v}" for k, v in r.get("properties", {}).items())
         lines.append(
             f"| {ENV_LABEL.get(r['env'], r['env'])} | {r['px']} | {r.get('setting')} | "
-            f"{r.get('policy')} | {r['T']} | {_fmt_width(r)} | {props} | "
+            f"{r.get('policy')} | {_steps(r)} | {_fmt_width(r)} | {props} | "
             f"{r['slack_upper_T']:.4g} | {r['slack_lower_T']:.4g} | {r.get('final_cells')} | "
             f"{r['step_s']:.3f} | {r['observation_s']:.3f} | {r['policy_s']:.3f} | "
             f"{r['dynamics_s']:.3f} | {r['escapes']} / {r['n_samples']} |"
@@ -472,12 +495,16 @@ def _reach_sets(exp, rs, sweep_dir, out) -> list[Path]:
 
     rs = [r for r in rs if r["kind"] == "reach"]
     envs, settings = _envs(rs), _settings(rs)
-    panels = {
-        (r.get("setting"), ENV_LABEL.get(r["env"], r["env"])): _load(sweep_dir, r) for r in rs
-    }
-    cols = [ENV_LABEL.get(e, e) for e in envs]
-    inv = {ENV_LABEL.get(e, e): e for e in envs}
     sizes = sorted({r["px"] for r in rs})
+
+    def col_of(e, px):  # a column per env, or per env and size when the sweep has several
+        label = ENV_LABEL.get(e, e)
+        return label if len(sizes) == 1 else f"{label}, {px} px"
+
+    panels = {(r.get("setting"), col_of(r["env"], r["px"])): _load(sweep_dir, r) for r in rs}
+    ran = {(r["env"], r["px"]) for r in rs}
+    cols = [col_of(e, px) for e in envs for px in sizes if (e, px) in ran]
+    inv = {col_of(e, px): e for e in envs for px in sizes}
 
     def pair(col):
         e = inv[col]

@@ -66,7 +66,11 @@ def scene_figure(scene: Scene, state, nuisance=None, title: str | None = None):
 
 
 def save_figure(fig, path) -> Path:
+    """Write `fig` to `path` (a PNG where the name has no suffix, as matplotlib does), creating
+    its folder, close it, and return the path written."""
     path = Path(path)
+    if not path.suffix:
+        path = path.with_name(path.name + ".png")
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -156,11 +160,17 @@ def _pieces(lo: float, hi: float, wrapped: bool) -> list[tuple[float, float]]:
     return [(lo, np.pi), (-np.pi, hi - 2 * np.pi)]
 
 
+# drawn coordinates are cut to this magnitude, so that a huge box's width (and its angles in
+# degrees) stay finite: matplotlib leaves out a patch of infinite width altogether
+_FAR = np.finfo(float).max / 8
+
+
 def _rectangles(ax, box, i, j, wrap, scale, **style) -> None:
     """Variables i, j of a box (n_x, 2) as rectangles (two or four for arcs that pass pi)."""
     for x0, x1 in _pieces(*box[i], wrap[0]):
         for y0, y1 in _pieces(*box[j], wrap[1]):
-            (x0, x1), (y0, y1) = (x0 * scale[0], x1 * scale[0]), (y0 * scale[1], y1 * scale[1])
+            x0, x1 = np.clip(np.multiply((x0, x1), scale[0]), -_FAR, _FAR)
+            y0, y1 = np.clip(np.multiply((y0, y1), scale[1]), -_FAR, _FAR)
             ax.add_patch(matplotlib.patches.Rectangle((x0, y0), x1 - x0, y1 - y0, **style))
 
 
@@ -206,7 +216,8 @@ def reach_panel(ax, result, i: int, j: int, angles=(), properties=None, cells=Fa
             if v0 - 0.5 * span <= v <= v1 + 0.5 * span:  # near the view: draw it
                 (ax.axvline if axis == "x" else ax.axhline)(v, color="red", ls="--", lw=1.0)
             else:
-                off.append(f"{names[k]} {'>=' if lim == lo else '<='} {v:.3g}")
+                unit = "°" if scale != 1.0 else ""  # the axis' unit: degrees for angles
+                off.append(f"{names[k]} {'>=' if lim == lo else '<='} {v:.3g}{unit}")
     if off:
         ax.text(
             0.02,
@@ -254,8 +265,10 @@ def reach_figure(
     for ax, (i, j) in zip(axes[0], pairs, strict=False):
         reach_panel(ax, result, i, j, angles, properties, cells, cmap)
     sm = matplotlib.cm.ScalarMappable(cmap=cmap, norm=matplotlib.colors.Normalize(0, T))
-    fig.colorbar(sm, ax=axes[0, len(pairs) - 1], label="step")
+    bar = fig.colorbar(sm, ax=axes[0, len(pairs) - 1], label="step")
+    bar.set_ticks(matplotlib.ticker.MaxNLocator(integer=True))  # steps are whole numbers
     ax = axes[0, -1]
+    ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
     steps = np.arange(T + 1)
     ax.plot(steps, result.slackness_upper[: T + 1], "o-", label="upper slackness")
     ax.plot(steps, result.slackness_lower[: T + 1], "s-", label="lower slackness")
@@ -329,6 +342,7 @@ def slackness_figure(series: dict, title: str = ""):
             ax.plot(steps, up, "-o", color=c, ms=3, label=f"{label} upper")
             ax.plot(steps, lo, "--s", color=c, ms=3, label=f"{label} lower")
         ax.set_title(g)
+        ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
         ax.set_xlabel("step (horizon)")
         ax.set_ylabel("slackness, Eq. (slack)")
         ax.set_yscale("symlog", linthresh=1e-3)

@@ -9,7 +9,9 @@ summary, lets the benchmark app join the records into its tables and figures
 (`collect=true`), and exits with status 2 naming the failed jobs, if any.
 
 Every app writes its job's record through `certgym.apps.write_job_record`; a failed job
-records its one-line error instead of stopping the sweep. `sweep_speed` times the benchmark
+records its one-line error instead of stopping the sweep. A rerun into an existing sweep
+directory is summarised over its own jobs: the records an earlier run left there, and this one
+did not write again, are left out. `sweep_speed` times the benchmark
 app's `sweep` experiment under each launcher, one after another, and writes
 results/sweep_speed.md (`python verify/benchmark.py 'sweep_speed=[serial,serial:1,joblib,ray]'`).
 Torch-free.
@@ -30,9 +32,31 @@ from certgym.apps.config import AppError, _plain
 _META = ("app", "status", "error", "started", "finished", "pid", "job", "overrides", "host", "load")
 
 
+NO_RECORD = (
+    "no job record: the job stopped before writing its job.json (killed, or an unexpected "
+    "error); see the log in its directory"
+)
+
+
+def _unrecorded(job_dir: Path) -> dict:
+    """The record of a job Hydra started in `job_dir` (its .hydra/ is there) that wrote none."""
+    import yaml
+
+    rec: dict = {"status": "error", "error": NO_RECORD}
+    try:
+        rec["overrides"] = list(yaml.safe_load((job_dir / ".hydra/overrides.yaml").read_text()))
+        num = yaml.safe_load((job_dir / ".hydra/hydra.yaml").read_text())["hydra"]["job"]["num"]
+        if isinstance(num, int):
+            rec["job"] = num
+    except (OSError, yaml.YAMLError, KeyError, TypeError):
+        pass
+    return rec
+
+
 def read_records(sweep_dir) -> list[dict]:
     """The `job.json` of every job under `sweep_dir` (any depth), sorted by job number then
-    path; each gets `dir`, its job directory relative to the sweep."""
+    path; each gets `dir`, its job directory relative to the sweep. A job directory Hydra
+    started (it holds .hydra/overrides.yaml) without a job.json is a failed job (`NO_RECORD`)."""
     sweep_dir = Path(sweep_dir)
     out = []
     for p in sorted(sweep_dir.rglob("job.json")):
@@ -42,6 +66,10 @@ def read_records(sweep_dir) -> list[dict]:
             rec = {"status": "error", "error": f"unreadable job record {p}: {err}"}
         rec["dir"] = str(p.parent.relative_to(sweep_dir))
         out.append(rec)
+    for p in sorted(sweep_dir.rglob(".hydra/overrides.yaml")):
+        job_dir = p.parent.parent
+        if job_dir != sweep_dir and not (job_dir / "job.json").exists():
+            out.append({**_unrecorded(job_dir), "dir": str(job_dir.relative_to(sweep_dir))})
 
     def key(r):
         j = r.get("job")
@@ -55,24 +83,40 @@ def _cell(v) -> str:
         return ""
     if isinstance(v, float):
         return f"{v:.4g}"
-    return str(v).replace("|", "\\|")
+    return " ".join(str(v).split("\n")).replace("|", "\\|")  # one table row per job
 
 
 def _scalar(v) -> bool:
     return v is None or isinstance(v, (str, int, float, bool))
 
 
+def _columns(r: dict) -> dict:
+    """A record's table columns: its scalars, and each dict of scalars (the benchmark's
+    `properties`) as one column per key, `properties theta`."""
+    out = {}
+    for k, v in r.items():
+        if k in _META or k == "dir":
+            continue
+        if _scalar(v):
+            out[k] = v
+        elif isinstance(v, dict) and all(_scalar(x) for x in v.values()):
+            out.update({f"{k} {sub}": x for sub, x in v.items()})
+    return out
+
+
 def summary_table(records: list[dict]) -> str:
     """A markdown table: job, overrides, status, the job's wall seconds, then every scalar
-    column of the records (in order of first appearance); a failed job shows its error."""
+    column of the records (in order of first appearance; a dict of scalars, one column per
+    key); a failed job shows its error."""
     cols: list[str] = []
-    for r in records:
-        for k, v in r.items():
-            if k not in _META and k != "dir" and _scalar(v) and k not in cols:
+    rows = [_columns(r) for r in records]
+    for row in rows:
+        for k in row:
+            if k not in cols:
                 cols.append(k)
     head = ["job", "overrides", "status", "job s", *cols]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in records:
+    for r, cells in zip(records, rows, strict=True):
         secs = None
         if isinstance(r.get("started"), (int, float)) and isinstance(
             r.get("finished"), (int, float)
@@ -86,7 +130,7 @@ def summary_table(records: list[dict]) -> str:
             _cell(" ".join(r.get("overrides") or [])),
             _cell(status),
             _cell(None if secs is None else round(secs, 2)),
-            *[_cell(r.get(c)) for c in cols],
+            *[_cell(cells.get(c)) for c in cols],
         ]
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
@@ -121,6 +165,20 @@ def write_summary(sweep_dir, records: list[dict] | None = None) -> tuple[Path, P
     return md, js
 
 
+def _record_stamps(sweep_dir: Path) -> dict[Path, tuple[int, int]]:
+    """{path: (inode, mtime in ns)} of every job.json and job's .hydra/overrides.yaml under
+    `sweep_dir`: a file written again (job records are replaced atomically) gets a new stamp."""
+    out = {}
+    files = [*sweep_dir.rglob("job.json"), *sweep_dir.rglob(".hydra/overrides.yaml")]
+    for p in files if sweep_dir.is_dir() else ():
+        try:
+            st = p.stat()
+        except OSError:
+            continue
+        out[p] = (st.st_ino, st.st_mtime_ns)
+    return out
+
+
 class SweepSummary(Callback):
     """Hydra callback: at the end of a multirun, `summary.md`/`summary.json` in the sweep
     directory, then (with `collect`) the benchmark's tables and figures; exits with status 2
@@ -133,10 +191,38 @@ class SweepSummary(Callback):
 
     def __init__(self, collect: bool = False) -> None:
         self.collect = collect
+        self._before: dict[Path, tuple[int, int]] = {}
+
+    def on_multirun_start(self, config, **kwargs) -> None:
+        # the records an earlier run left in this sweep directory (a rerun into it): the
+        # summary leaves out those this run does not write again
+        self._before = _record_stamps(Path(str(config.hydra.sweep.dir)))
 
     def on_multirun_end(self, config, **kwargs) -> None:
         sweep_dir = Path(str(config.hydra.sweep.dir))
-        records = read_records(sweep_dir)
+        records, stale = [], 0
+        now = _record_stamps(sweep_dir)
+
+        def unchanged(p: Path) -> bool:
+            return p in self._before and now.get(p) == self._before[p]
+
+        for r in read_records(sweep_dir):
+            job_dir = sweep_dir / r["dir"]
+            started = not unchanged(job_dir / ".hydra" / "overrides.yaml")
+            if r.get("error") != NO_RECORD and unchanged(job_dir / "job.json"):
+                if started and (job_dir / ".hydra").is_dir():  # this run's job wrote none
+                    records.append({**_unrecorded(job_dir), "dir": r["dir"]})
+                else:
+                    stale += 1
+            elif r.get("error") == NO_RECORD and not started:
+                stale += 1
+            else:
+                records.append(r)
+        if stale:
+            print(
+                f"sweep summary: left out {stale} job record(s) of an earlier run in {sweep_dir}",
+                file=sys.stderr,
+            )
         md, js = write_summary(sweep_dir, records)
         print(f"sweep summary: {md} and {js.name}", file=sys.stderr)
         if self.collect:
@@ -145,11 +231,16 @@ class SweepSummary(Callback):
             out = config.get("out") or sweep_dir
             for path in collect(sweep_dir, out, records=records):
                 print(f"wrote {path}", file=sys.stderr)
-        failed = [r for r in records if r.get("status") != "ok"]
-        if failed:
-            names = "; ".join(f"job {r.get('job', r['dir'])}: {r.get('error', '')}" for r in failed)
-            print(f"error: {len(failed)} of {len(records)} jobs failed ({names})", file=sys.stderr)
-            sys.exit(2)
+        exit_if_failed(records)
+
+
+def exit_if_failed(records: list[dict]) -> None:
+    """Name the failed jobs of a sweep on stderr and exit with status 2, if there are any."""
+    failed = [r for r in records if r.get("status") != "ok"]
+    if failed:
+        names = "; ".join(f"job {r.get('job', r['dir'])}: {r.get('error', '')}" for r in failed)
+        print(f"error: {len(failed)} of {len(records)} jobs failed ({names})", file=sys.stderr)
+        sys.exit(2)
 
 
 # ------------------------------------------------------------------------- launcher timing
@@ -229,6 +320,7 @@ def sweep_speed(cfg) -> dict:
         rows.append(
             {
                 "launcher": name,
+                "threads_asked": threads,
                 "threads": sorted({r.get("threads") for r in ok}),
                 "returncode": proc.returncode,
                 "jobs": len(ok),
@@ -240,9 +332,12 @@ def sweep_speed(cfg) -> dict:
                 "command": " ".join(["python", "verify/benchmark.py", *cmd[2:]]),
             }
         )
-    base = next((r["wall_s"] for r in rows if r["launcher"] == "serial"), None)
-    base1 = next(
-        (r["wall_s"] for r in rows if r["launcher"] == "serial" and r["threads"] == [1]), None
+    # the baselines: serial with torch's own threads, and serial on one thread (as asked
+    # with `serial:1`, or as it ran), wherever they are in the list
+    serial = [r for r in rows if r["launcher"] == "serial" and r["returncode"] == 0]
+    base = next((r["wall_s"] for r in serial if r["threads_asked"] is None), None)
+    base1 = next((r["wall_s"] for r in serial if r["threads_asked"] == 1), None) or next(
+        (r["wall_s"] for r in serial if r["threads"] == [1]), None
     )
     for r in rows:
         ok = r["returncode"] == 0

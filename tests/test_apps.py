@@ -664,3 +664,27 @@ def test_the_summary_gives_degrees_and_explains_each_verdict():
     text = summary(r)
     assert "every step 0..1 lies inside it, but 3 sampled trajectories leave" in text
     assert "step None" not in text
+
+
+def test_a_job_that_raises_unexpectedly_is_recorded_in_a_multirun(tmp_path, monkeypatch, capsys):
+    """In a multirun any job's exception (a user's env that raises, say) becomes its job
+    record, so the sweep's summary still comes; alone, it raises as Python gives it."""
+    import types
+
+    from hydra.core.hydra_config import HydraConfig
+
+    from certgym.apps import output
+
+    def job(cfg, run_dir):
+        raise RuntimeError("the env broke")
+
+    hc = types.SimpleNamespace(runtime=types.SimpleNamespace(output_dir=str(tmp_path)))
+    monkeypatch.setattr(HydraConfig, "get", staticmethod(lambda: hc))
+    monkeypatch.setattr(output, "in_multirun", lambda: True)
+    assert output.run_app(job, OmegaConf.create({}), "verify") is None
+    rec = json.loads((tmp_path / "job.json").read_text())
+    assert rec["status"] == "error" and rec["error"] == "RuntimeError: the env broke"
+    assert "Traceback" in capsys.readouterr().err
+    monkeypatch.setattr(output, "in_multirun", lambda: False)
+    with pytest.raises(RuntimeError, match="the env broke"):
+        output.run_app(job, OmegaConf.create({}), "verify")

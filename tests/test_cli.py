@@ -54,3 +54,20 @@ def test_scene_command_writes_to_the_working_directory_by_default(tmp_path, monk
     assert rc == 0
     assert (tmp_path / "scene_pendulum_10px.png").is_file()
     assert "saved scene_pendulum_10px.png" in capsys.readouterr().out
+
+
+def test_scene_command_reports_the_file_it_writes(tmp_path, capsys):
+    """An --out without a suffix is saved as a PNG, as matplotlib does: the message names the
+    file written (x.png), not the name given."""
+    rc = main(["scene", *"--env pendulum --size 8 --out".split(), str(tmp_path / "x")])
+    assert rc == 0
+    assert (tmp_path / "x.png").is_file() and not (tmp_path / "x").exists()
+    assert f"saved {tmp_path / 'x.png'}" in capsys.readouterr().out
+
+
+def test_scene_command_names_an_out_it_cannot_write(tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    out = tmp_path / "file" / "x.png"  # a folder under a file
+    rc = main(["scene", *"--env pendulum --size 8 --out".split(), str(out)])
+    assert rc == 2
+    assert f"error: cannot write --out {out}" in capsys.readouterr().err

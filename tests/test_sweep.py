@@ -36,7 +36,212 @@ def test_summary_lists_every_job_in_order_with_its_columns(tmp_path):
     assert "| 2 | x=2 | error: horizon must be an integer >= 1 |" in table
     md, js = write_summary(tmp_path, recs)
     assert "3 jobs, 1 failed" in md.read_text()
+    lines = summary_table(
+        [{"job": 0, "dir": "0", "status": "error", "error": "bad:\nfull_key: env"}]
+    )
+    assert lines.splitlines()[2] == "| 0 |  | error: bad: full_key: env |  |"
     assert len(json.loads(js.read_text())["jobs"]) == 3
+
+
+def test_a_rerun_into_a_sweep_dir_summarises_only_its_own_jobs(tmp_path, capsys):
+    """An earlier run's jobs 0 to 2 are in the directory; the rerun has jobs 0 and 1 only:
+    its summary (and exit status) leave out the earlier job 2 and its failure."""
+    from omegaconf import OmegaConf
+
+    from certgym.sweep import SweepSummary
+
+    for k in range(3):
+        _job(tmp_path, k, app="verify", status="error" if k == 2 else "ok", error="old")
+    config = OmegaConf.create({"hydra": {"sweep": {"dir": str(tmp_path)}}})
+    cb = SweepSummary()
+    cb.on_multirun_start(config)
+    for k in range(2):
+        rec = {"job": k, "overrides": [f"y={k}"], "app": "verify", "status": "ok"}
+        path = tmp_path / str(k) / "job.json"
+        tmp = path.with_name("job.json.tmp")
+        tmp.write_text(json.dumps(rec))
+        tmp.replace(path)  # as write_job_record does
+    cb.on_multirun_end(config)  # no failed job of this run: no exit
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert [(r["job"], r["overrides"]) for r in summary["jobs"]] == [(0, ["y=0"]), (1, ["y=1"])]
+    assert "2 jobs, 0 failed" in (tmp_path / "summary.md").read_text()
+    assert "left out 1 job record(s) of an earlier run" in capsys.readouterr().err
+
+
+def _reach_record(**kw) -> dict:
+    rec = dict(
+        app="benchmark",
+        status="ok",
+        experiment="sweep",
+        kind="reach",
+        env="pendulum",
+        px=8,
+        setting="quick",
+        policy="untrained",
+        T=3,
+        horizon=3,
+        stopped=None,
+        state_names=["theta", "theta_dot"],
+        angles=["theta"],
+        final_box=[[0.0, 0.1], [0.0, 0.5]],
+        properties={"theta": "verified", "theta_dot": "unknown@2"},
+        slack_upper_T=0.5,
+        slack_lower_T=0.25,
+        final_cells=4,
+        step_s=0.1,
+        observation_s=0.01,
+        policy_s=0.02,
+        dynamics_s=0.03,
+        escapes=0,
+        n_samples=20,
+    )
+    return {**rec, **kw}
+
+
+def test_a_run_stopped_by_its_time_budget_says_so_in_the_tables(tmp_path):
+    """Job 1 stopped after 1 of 3 steps: its properties held only to step 1, and both the
+    summary and the experiment's table say so, beside job 0, which ran to its horizon."""
+    from certgym.benchmark import _verdict
+
+    p = {"variable": "theta", "bounds": [-1, 1], "status": "unknown", "verified_until": 1}
+    assert _verdict(p) == "unknown (in to step 1)"
+    assert _verdict({"status": "unknown", "lost_at": 2}) == "unknown@2"
+    assert _verdict({"status": "verified"}) == "verified"
+    sweep = tmp_path / "sweep"
+    _job(sweep, 0, **_reach_record())
+    budget = "the time budget (0.5 s) after 1 of 3 steps"
+    props = {"theta": _verdict(p), "theta_dot": "unknown (in to step 1)"}
+    _job(sweep, 1, **_reach_record(px=10, T=1, stopped=budget, properties=props))
+    table = summary_table(read_records(sweep))
+    head = table.splitlines()[0]
+    assert "| stopped |" in head and "| properties theta | properties theta_dot |" in head
+    assert "| verified | unknown@2 |" in table.splitlines()[2]
+    assert f"| {budget} |" in table.splitlines()[3]
+    assert "| unknown (in to step 1) | unknown (in to step 1) |" in table.splitlines()[3]
+    collect(sweep, tmp_path / "out")
+    md = (tmp_path / "out" / "sweep.md").read_text()
+    assert "| Pendulum | 8 | quick | untrained | 3 | theta" in md
+    assert "| Pendulum | 10 | quick | untrained | 1 of 3 (stopped) | theta" in md
+    assert "theta: unknown (in to step 1)" in md
+    assert "Made by `python verify/benchmark.py -m experiment=sweep` (2 jobs;" in md
+    # a sweep of no experiment names none
+    for k in (0, 1):
+        rec = json.loads((sweep / str(k) / "job.json").read_text())
+        (sweep / str(k) / "job.json").write_text(json.dumps({**rec, "experiment": "adhoc"}))
+    collect(sweep, tmp_path / "out")
+    md = (tmp_path / "out" / "adhoc.md").read_text()
+    assert "experiment=adhoc" not in md and "a multirun of `python verify/benchmark.py`" in md
+
+
+def test_the_reach_set_figure_keeps_every_image_size_of_a_sweep(tmp_path, monkeypatch):
+    """reach_sets run at two sizes: one column per env and size, no panel drawn over another."""
+    import numpy as np
+
+    import certgym.plotting
+
+    sweep, seen = tmp_path / "sweep", {}
+    for k, (px, setting) in enumerate([(8, "paper"), (8, "split"), (10, "paper"), (10, "split")]):
+        _job(sweep, k, **_reach_record(experiment="reach_sets", px=px, setting=setting))
+        box = [[0.0, 0.1 * (k + 1)], [0.0, 0.5]]
+        rec = {"state_names": ["theta", "theta_dot"], "boxes": [box], "initial_box": box}
+        (sweep / str(k) / "reach.json").write_text(json.dumps({**rec, "cell_boxes": [[box]]}))
+        np.savez(sweep / str(k) / "samples.npz", samples=np.zeros((1, 2, 2)))
+
+    def grid(panels, rows, cols, *args, **kwargs):
+        seen.update(panels=panels, rows=rows, cols=cols)
+        return certgym.plotting.plt.figure()
+
+    monkeypatch.setattr(certgym.plotting, "reach_grid_figure", grid)
+    collect(sweep, tmp_path / "out")
+    assert seen["cols"] == ["Pendulum, 8 px", "Pendulum, 10 px"]
+    assert seen["rows"] == ["paper", "split"]
+    widths = {k: v.boxes[0][0][1] for k, v in seen["panels"].items()}
+    assert widths == pytest.approx(
+        {
+            ("paper", "Pendulum, 8 px"): 0.1,
+            ("split", "Pendulum, 8 px"): 0.2,
+            ("paper", "Pendulum, 10 px"): 0.3,
+            ("split", "Pendulum, 10 px"): 0.4,
+        }
+    )
+
+
+def _started_only(sweep: Path, num: int, overrides: list[str]) -> None:
+    """A job directory as Hydra leaves it when the job dies before writing its record."""
+    d = sweep / str(num) / ".hydra"
+    d.mkdir(parents=True)
+    (d / "overrides.yaml").write_text("".join(f"- {o}\n" for o in overrides))
+    (d / "hydra.yaml").write_text(f"hydra:\n  job:\n    num: {num}\n")
+
+
+def test_collect_summarises_the_sweep_and_names_a_job_that_left_no_record(tmp_path, capsys):
+    """`collect=DIR` on a sweep whose job 1 was killed (its .hydra/ is there, no job.json):
+    summary.md and the tables are written, the job is named as failed and the exit is 2."""
+    import importlib.util
+
+    from omegaconf import OmegaConf
+
+    from certgym.sweep import NO_RECORD
+
+    sweep = tmp_path / "sweep"
+    _job(sweep, 0, **_reach_record())
+    _started_only(sweep, 1, ["env=acrobot", "image_size=10"])
+    recs = read_records(sweep)
+    assert [(r["job"], r["status"]) for r in recs] == [(0, "ok"), (1, "error")]
+    assert recs[1]["overrides"] == ["env=acrobot", "image_size=10"] and recs[1]["dir"] == "1"
+    spec = importlib.util.spec_from_file_location("benchmark_app", ROOT / "verify/benchmark.py")
+    app = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(app)
+    cfg = OmegaConf.create(
+        {"collect": str(sweep), "out": str(tmp_path / "out"), "sweep_speed": None}
+    )
+    with pytest.raises(SystemExit) as err:
+        app.job(cfg, tmp_path / "run")
+    assert err.value.code == 2
+    md = (sweep / "summary.md").read_text()
+    assert (
+        "2 jobs, 1 failed" in md and f"| 1 | env=acrobot image_size=10 | error: {NO_RECORD}" in md
+    )
+    assert (tmp_path / "out" / "sweep.md").exists()
+    assert f"error: 1 of 2 jobs failed (job 1: {NO_RECORD})" in capsys.readouterr().err
+
+
+def test_a_rerun_leaves_out_an_earlier_runs_unrecorded_job(tmp_path):
+    """A job directory an earlier run left without a record is not this run's failure."""
+    from omegaconf import OmegaConf
+
+    from certgym.sweep import SweepSummary
+
+    _started_only(tmp_path, 1, ["x=1"])
+    config = OmegaConf.create({"hydra": {"sweep": {"dir": str(tmp_path)}}})
+    cb = SweepSummary()
+    cb.on_multirun_start(config)
+    _job(tmp_path, 0, app="verify", status="ok")
+    cb.on_multirun_end(config)  # would exit with 2 if it counted the earlier job 1
+    assert "1 jobs, 0 failed" in (tmp_path / "summary.md").read_text()
+
+
+def test_a_rerun_job_that_writes_no_record_is_not_taken_for_its_old_one(tmp_path):
+    """Job 0 has an earlier run's record; this run starts it again (Hydra rewrites its
+    .hydra/) and it writes none: it is a failure of this run, not the old success."""
+    from omegaconf import OmegaConf
+
+    from certgym.sweep import NO_RECORD, SweepSummary
+
+    _started_only(tmp_path, 0, ["x=0"])
+    old = {"job": 0, "overrides": ["x=0"], "app": "verify", "status": "ok"}
+    (tmp_path / "0" / "job.json").write_text(json.dumps(old))
+    config = OmegaConf.create({"hydra": {"sweep": {"dir": str(tmp_path)}}})
+    cb = SweepSummary()
+    cb.on_multirun_start(config)
+    tmp = tmp_path / "0" / ".hydra" / "new.yaml"
+    tmp.write_text("- x=0\n")
+    tmp.replace(tmp_path / "0" / ".hydra" / "overrides.yaml")  # Hydra starts the job again
+    with pytest.raises(SystemExit) as err:
+        cb.on_multirun_end(config)
+    assert err.value.code == 2
+    (rec,) = json.loads((tmp_path / "summary.json").read_text())["jobs"]
+    assert rec["error"] == NO_RECORD and rec["job"] == 0
 
 
 def test_concurrency_counts_overlapping_jobs():
@@ -47,6 +252,44 @@ def test_concurrency_counts_overlapping_jobs():
     ]
     assert concurrency(recs) == 2
     assert concurrency([{"started": 0, "finished": 1}, {"started": 1, "finished": 2}]) == 1
+
+
+def test_sweep_speed_compares_with_serial_wherever_it_is_listed(tmp_path, monkeypatch):
+    """`serial:1` listed before `serial`: the speed-ups are still against serial with torch's
+    own threads (and the 1-thread column against `serial:1`). The sweeps are faked: each
+    writes two job records and takes a set time on a fake clock."""
+    import subprocess as sp
+    import time
+
+    from omegaconf import OmegaConf
+
+    from certgym.sweep import sweep_speed
+
+    seconds = {"serial_1t": 12.0, "serial": 8.0, "joblib": 4.0}
+    clock, real_run = [0.0], sp.run
+
+    def fake_run(cmd, **kwargs):
+        dirs = [a.split("=", 1)[1] for a in cmd if str(a).startswith("hydra.sweep.dir=")]
+        if not dirs:  # not a sweep (the machine's description)
+            return real_run(cmd, **kwargs)
+        d = Path(dirs[0])
+        threads = 1 if d.name != "serial" else 2
+        for k in range(2):
+            _job(d, k, app="benchmark", status="ok", threads=threads, started=0, finished=1)
+        clock[0] += seconds[d.name]
+        return sp.CompletedProcess(cmd, 0)
+
+    monkeypatch.setattr(sp, "run", fake_run)
+    monkeypatch.setattr(time, "perf_counter", lambda: clock[0])
+    cfg = OmegaConf.create(
+        {"sweep_speed": ["serial:1", "serial", "joblib"], "sweep_args": [], "out": str(tmp_path)}
+    )
+    one, serial, joblib = sweep_speed(cfg)["rows"]
+    assert serial["speedup"] == 1.0 and one["speedup"] == 8.0 / 12.0
+    assert joblib["speedup"] == 2.0 and joblib["speedup_1t"] == 3.0
+    md = (tmp_path / "sweep_speed.md").read_text()
+    assert "| joblib | 2 | [1] | 4.0 | 2.0 |" in md and "| 2.00x | 3.00x |" in md
+    assert "Here that ceiling is 2 x 8.0 / 12.0 = 1.33x." in md
 
 
 def test_sweep_speed_launchers_are_checked():

@@ -26,10 +26,13 @@ def job(cfg: DictConfig, run_dir):
     # MODES: join a finished sweep, time launchers, or run one job
     if cfg.collect:
         from certgym.benchmark import collect, read_collect_dir
+        from certgym.sweep import exit_if_failed, read_records, write_summary
 
         sweep = read_collect_dir(cfg.collect)
-        for path in collect(sweep, cfg.out or sweep):
+        records = read_records(sweep)
+        for path in [*write_summary(sweep, records), *collect(sweep, cfg.out or sweep, records)]:
             print(f"wrote {path}")
+        exit_if_failed(records)
         return None
     if cfg.sweep_speed:
         from certgym.sweep import sweep_speed

@@ -10,6 +10,7 @@ import math
 import os
 import sys
 import time
+import traceback
 from pathlib import Path
 
 import numpy as np
@@ -201,16 +202,26 @@ def run_app(fn, cfg: DictConfig, app: str):
             raise AppError(
                 f"{key} is not set (??? in the config): give it on the command line"
             ) from err
-    except AppError as err:
-        print(f"error: {err}", file=sys.stderr)
+    except Exception as err:  # noqa: BLE001 (a multirun records any job's failure)
+        bad_input = isinstance(err, AppError)
         if not in_multirun():
+            if not bad_input:
+                raise  # an unexpected error: its traceback, as Python gives it
+            print(f"error: {err}", file=sys.stderr)
             sys.exit(2)
+        # in a multirun the sweep goes on and its summary names this job; an unexpected
+        # error (a user's env that raises, say) is recorded by its type and message, with its
+        # traceback on stderr
+        if bad_input:
+            print(f"error: {err}", file=sys.stderr)
+        else:
+            traceback.print_exc(file=sys.stderr)
         write_job_record(
             run_dir,
             {
                 "app": app,
                 "status": "error",
-                "error": str(err),
+                "error": str(err) if bad_input else f"{type(err).__name__}: {err}",
                 "started": started,
                 "finished": time.time(),
             },
