@@ -146,7 +146,7 @@ def write_summary(sweep_dir, records: list[dict] | None = None) -> tuple[Path, P
     lines = [
         f"# Sweep summary: {sweep_dir}",
         "",
-        f"{len(records)} jobs, {len(failed)} failed"
+        f"{len(records)} job{'' if len(records) == 1 else 's'}, {len(failed)} failed"
         + (
             f"; {max(ends) - min(starts):.1f} s from the first start to the last end"
             if starts and ends

@@ -218,7 +218,7 @@ def test_a_rerun_leaves_out_an_earlier_runs_unrecorded_job(tmp_path):
     cb.on_multirun_start(config)
     _job(tmp_path, 0, app="verify", status="ok")
     cb.on_multirun_end(config)  # would exit with 2 if it counted the earlier job 1
-    assert "1 jobs, 0 failed" in (tmp_path / "summary.md").read_text()
+    assert "1 job, 0 failed" in (tmp_path / "summary.md").read_text()
 
 
 def test_a_rerun_job_that_writes_no_record_is_not_taken_for_its_old_one(tmp_path):
