@@ -320,7 +320,10 @@ def test_a_real_multirun():
         (["env.ppo.n_envs=0"], "env.ppo.n_envs must be an integer >= 1, got 0"),
         (["env.ppo.n_envs=two"], "env.ppo.n_envs must be an integer >= 1, got 'two'"),
         (["env.ppo.n_steps=-5"], "env.ppo.n_steps must be an integer >= 1, got -5"),
-        (["+env.ppo.n_step=32"], "env.ppo: .*unexpected keyword argument 'n_step'"),
+        (
+            ["+env.ppo.n_step=32"],
+            "PPO from env.ppo and policy: .*unexpected keyword argument 'n_step'",
+        ),
         # read after training: a bad value would lose the trained model
         (["train.eval_episodes=ten"], "train.eval_episodes must be an integer >= 0, got 'ten'"),
         (["train.tensorboard=yes"], "train.tensorboard must be true or false, got 'yes'"),

@@ -327,7 +327,7 @@ def test_discrete_inputs_of_the_wrong_length_are_named(spin):
         inputs=(-1.0, 1.0),
         wrapped=("theta",),
     )
-    with pytest.raises(ValueError, match=r"inputs"):
+    with pytest.raises(ValueError, match=r"System has 2 inputs"):
         reach(model, scene, 2, SPIN_BOX, config=QUICK, system=two, env=env)
 
 
@@ -377,8 +377,29 @@ def test_an_action_wrapper_beneath_the_observation_wrapper_is_refused(zoom):
     # the sampled check steps env.unwrapped, which the System models: the wrapper's halving
     # would be in neither the bounds nor the check (before: 0 escapes, and boxes the deployed
     # loop leaves from the corner (2.0, 0)), so the run is refused
-    with pytest.raises(ValueError, match=r"action wrapper _Half"):
+    with pytest.raises(ValueError, match=r"wrapper _Half beneath"):
         reach(_model(env), scene, 4, box, config=QUICK, system=system, env=env)
+
+
+class _HalfStep(__import__("gymnasium").Wrapper):
+    """The same halving written as a plain Wrapper's step: not an ActionWrapper, as harmful."""
+
+    def step(self, action):
+        return self.env.step(0.5 * np.asarray(action))
+
+
+def test_only_wrappers_that_pass_the_step_through_may_sit_beneath(zoom):
+    (scene, system, _), _ = zoom
+    gym = __import__("gymnasium")
+    box = {"depth": (2.0, 2.4), "v": (0.0, 0.0)}
+    env = EntityLayerObservation(_HalfStep(userenv.Zoom()), scene, ("v",))
+    with pytest.raises(ValueError, match=r"wrapper _HalfStep beneath"):
+        reach(_model(env), scene, 1, box, config=QUICK, system=system, env=env)
+    # Gymnasium's bookkeeping wrappers change neither the action nor the state
+    inner = gym.wrappers.OrderEnforcing(gym.wrappers.TimeLimit(userenv.Zoom(), 50))
+    env = EntityLayerObservation(inner, scene, ("v",))
+    r = reach(_model(env), scene, 1, box, config=QUICK, system=system, env=env)
+    assert r.escapes == 0
 
 
 def test_an_env_without_unwrapped_state_is_named():

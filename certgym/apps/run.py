@@ -404,7 +404,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                 **ppo,
             )
         except (TypeError, ValueError, AssertionError) as err:  # an unknown or bad env.ppo key
-            raise AppError(f"env.ppo: {err}") from err
+            raise AppError(f"building PPO from env.ppo and policy: {err}") from err
     print(
         f"training {spec.name} at {size} px for {total} steps ({cfg.policy.preset} actor)"
         + (f", from {done} in {resume}" if resume else ""),

@@ -178,18 +178,32 @@ def _check_actions(pol, system, env) -> None:
 
 def _check_chain(env) -> None:
     """The sampled check steps the innermost env (`env.unwrapped`, set to each state through
-    the System), which is what the System models; an ActionWrapper between it and the
-    observation wrapper would change the action in the real loop and in neither of them."""
+    the System), which is what the System models; a wrapper between it and the observation
+    wrapper that changes the action or the step would be in the real loop and in neither of
+    them. So only wrappers known to pass the action and the state through unchanged may sit
+    there (Gymnasium's bookkeeping ones and SB3's Monitor), and wrappers that leave `step`
+    alone."""
     import gymnasium as gym
+    from gymnasium.wrappers import (
+        OrderEnforcing,
+        PassiveEnvChecker,
+        RecordEpisodeStatistics,
+        TimeLimit,
+    )
+    from stable_baselines3.common.monitor import Monitor
 
+    through = (TimeLimit, OrderEnforcing, PassiveEnvChecker, RecordEpisodeStatistics, Monitor)
     inner = getattr(env, "env", None)
     while isinstance(inner, gym.Wrapper):
-        if isinstance(inner, gym.ActionWrapper):
+        kind = type(inner)
+        changes = isinstance(inner, gym.ActionWrapper) or kind.step is not gym.Wrapper.step
+        if changes and not isinstance(inner, through):
             raise ValueError(
-                f"reach: the env has the action wrapper {type(inner).__name__} beneath its "
-                "observation wrapper; the System models env.unwrapped's step, so the "
-                "verified loop would not be the deployed one: make the action change part of "
-                "the env itself (and of its System)"
+                f"reach: the env has the wrapper {kind.__name__} beneath its observation "
+                "wrapper, which may change the action or the step; the System models "
+                "env.unwrapped's step, so the verified loop would not be the deployed one: make "
+                "the change part of the env itself (and of its System), or drop the wrapper "
+                "(SB3 already clips a Box action to the action space)"
             )
         inner = inner.env
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 from helpers import assert_network_sound, random_affine, random_box, sample_box, sample_inside
@@ -151,11 +153,12 @@ def test_divided_affine_is_bounded_soundly():
     assert torch.allclose(a.upper(), b.upper(), atol=1e-9)
     z = sample_box(box, 300, g)
     v = sample_inside(sparse.dense(), z, g)
-    y = net(v.reshape(-1, F)).reshape(B, z.shape[1], -1)
+    # against the module itself in float64 (and the exact network where float64 cannot
+    # decide), not Network's own model of it: a wrong model of the divisor would show
+    with torch.no_grad():
+        y = copy.deepcopy(module).double()(v.reshape(-1, F)).reshape(B, z.shape[1], -1)
     for out in (a, b):
-        L, U = out.evaluate(z)
-        assert (L <= y).all() and (y <= U).all()
-        assert (out.lo[:, None] <= y).all() and (y <= out.hi[:, None]).all()
+        assert_network_sound(module, v, y, out, z)
 
 
 def test_sparse_observation_input_matches_dense():

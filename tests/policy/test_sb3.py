@@ -246,8 +246,9 @@ class SpaceEnv(gym.Env):
 
 def _crown_sound(actor, obs, g, width=0.05):
     """CROWN's bounds on `actor` from dense LinearBounds around the observation `obs` hold, at
-    tolerance 0, at sampled points between the input's lower and upper functions (the float64
-    network, which `Network` evaluates); returns the bounds."""
+    tolerance 0, at sampled points between the input's lower and upper functions: against the
+    actor module itself run in float64 (not `Network`'s own model of it), entries float64
+    cannot decide by the exact network (`assert_network_sound`); returns the bounds."""
     shape = tuple(obs.shape)
     n = math.prod(shape)
     box = random_box(2, g, width)
@@ -258,10 +259,9 @@ def _crown_sound(actor, obs, g, width=0.05):
     z = sample_box(box, 64, g)
     v = sample_inside(x, z, g)
     B, m = v.shape[:2]
-    y = net(v.reshape((B * m,) + shape)).reshape(B, m, -1)
-    L, U = out.evaluate(z)
-    assert (L <= y).all() and (y <= U).all()
-    assert (out.lo[:, None] <= y).all() and (y <= out.hi[:, None]).all()
+    with torch.no_grad():
+        y = copy.deepcopy(actor).double()(v.reshape((B * m,) + shape)).reshape(B, m, -1)
+    assert_network_sound(actor, v, y, out, z)
     return out
 
 
