@@ -101,7 +101,7 @@ def _reach_record(**kw) -> dict:
 def test_a_run_stopped_by_its_time_budget_says_so_in_the_tables(tmp_path):
     """Job 1 stopped after 1 of 3 steps: its properties held only to step 1, and both the
     summary and the experiment's table say so, beside job 0, which ran to its horizon."""
-    from certgym.benchmark import _verdict
+    from certgym.benchmark.jobs import _verdict
 
     p = {"variable": "theta", "bounds": [-1, 1], "status": "unknown", "verified_until": 1}
     assert _verdict(p) == "unknown (in to step 1)"
