@@ -165,6 +165,16 @@ def write_summary(sweep_dir, records: list[dict] | None = None) -> tuple[Path, P
     return md, js
 
 
+def summarised_dirs(sweep_dir) -> set[str] | None:
+    """The job directories (relative to the sweep) that the sweep's own summary counted
+    (summary.json, written at the end of its multirun), or None where there is none."""
+    try:
+        jobs = json.loads((Path(sweep_dir) / "summary.json").read_text())["jobs"]
+        return {str(j["dir"]) for j in jobs}
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def _record_stamps(sweep_dir: Path) -> dict[Path, tuple[int, int]]:
     """{path: (inode, mtime in ns)} of every job.json and job's .hydra/overrides.yaml under
     `sweep_dir`: a file written again (job records are replaced atomically) gets a new stamp."""

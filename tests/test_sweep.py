@@ -206,6 +206,28 @@ def test_collect_summarises_the_sweep_and_names_a_job_that_left_no_record(tmp_pa
     assert f"error: 1 of 2 jobs failed (job 1: {NO_RECORD})" in capsys.readouterr().err
 
 
+def test_collect_joins_the_jobs_the_multirun_counted(tmp_path, capsys):
+    """`collect=DIR` on a reused sweep dir: job 1's failed record is an earlier run's, which
+    the multirun's own summary left out; collect leaves it out too (no exit 2)."""
+    import importlib.util
+
+    from omegaconf import OmegaConf
+
+    sweep = tmp_path / "sweep"
+    _job(sweep, 0, **_reach_record())
+    _job(sweep, 1, app="benchmark", status="error", error="an earlier run's failure")
+    write_summary(sweep, [r for r in read_records(sweep) if r["dir"] == "0"])
+    spec = importlib.util.spec_from_file_location("benchmark_app", ROOT / "verify/benchmark.py")
+    app = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(app)
+    cfg = OmegaConf.create(
+        {"collect": str(sweep), "out": str(tmp_path / "out"), "sweep_speed": None}
+    )
+    app.job(cfg, tmp_path / "run")  # would exit with 2 if it counted job 1
+    assert "1 job, 0 failed" in (sweep / "summary.md").read_text()
+    assert "earlier run" not in capsys.readouterr().err
+
+
 def test_a_rerun_leaves_out_an_earlier_runs_unrecorded_job(tmp_path):
     """A job directory an earlier run left without a record is not this run's failure."""
     from omegaconf import OmegaConf

@@ -26,10 +26,13 @@ def job(cfg: DictConfig, run_dir):
     # MODES: join a finished sweep, time launchers, or run one job
     if cfg.collect:
         from certgym.benchmark import collect, read_collect_dir
-        from certgym.sweep import exit_if_failed, read_records, write_summary
+        from certgym.sweep import exit_if_failed, read_records, summarised_dirs, write_summary
 
         sweep = read_collect_dir(cfg.collect)
         records = read_records(sweep)
+        own = summarised_dirs(sweep)
+        if own is not None:  # the jobs the multirun counted (a reused dir keeps older ones)
+            records = [r for r in records if r["dir"] in own]
         for path in [*write_summary(sweep, records), *collect(sweep, cfg.out or sweep, records)]:
             print(f"wrote {path}")
         exit_if_failed(records)
