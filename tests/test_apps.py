@@ -212,7 +212,8 @@ def test_a_run_the_budget_stops_is_summed_up_and_recorded(policy, tmp_path):
     result = verify(cfg, tmp_path)
     assert result.horizon_done < 3
     job = json.loads((tmp_path / "job.json").read_text())
-    assert job["status"] == "ok" and job["T"] == result.horizon_done
+    assert job["status"] == "ok" and job["T"] == result.horizon_done and job["horizon"] == 3
+    assert job["stopped"].startswith("the time budget")
     assert job["prop theta_dot"] == f"unknown (in to {result.horizon_done})"
     log = (tmp_path / "verify.log").read_text()
     assert "stopped early: the time budget" in log

@@ -140,6 +140,8 @@ def _verify_row(result, angles) -> dict:
         "env": result.env,
         "px": result.image_size,
         "T": result.horizon_done,
+        "horizon": result.horizon,
+        "stopped": getattr(result, "stopped", "") or None,  # why T < horizon, if it is
         "mode": result.mode,
         "cells": (result.cells_per_step or [None])[-1],
         "escapes": f"{result.escapes}/{result.n_samples}",
