@@ -202,6 +202,21 @@ def test_crown_on_cnn_policy_actor_is_sound(name):
     assert (out.upper() > out.lower()).all()  # the inputs really vary
 
 
+def _equals_predict(model, env, n: int, seed: int):
+    """The extracted actor's actions are predict's on n random observations, bit for bit
+    (Box: the clipped actions; Discrete: the argmax of the logits); returns the actor, the
+    observations and predict's actions."""
+    actor = extract_actor(model)
+    obs = _random_obs(env, n, seed=seed)
+    action, _ = model.predict(obs, deterministic=True)
+    out = actor(torch.as_tensor(obs))
+    if isinstance(env.action_space, spaces.Box):
+        assert np.array_equal(out.numpy(), action)
+    else:
+        assert np.array_equal(out.argmax(-1).numpy(), action)
+    return actor, obs, action
+
+
 @pytest.mark.parametrize("name", ["pendulum", "cartpole", "acrobot"])
 def test_centered_actor_equals_predict(name):
     """Through CenteredExtractor (reference subtracted, pixels and velocities scaled), the
@@ -219,15 +234,9 @@ def test_centered_actor_equals_predict(name):
     with torch.no_grad():
         for p in model.policy.parameters():
             p.add_(0.3 * torch.randn_like(p))
-    actor = extract_actor(model)
-    obs = _random_obs(env, 256, seed=1)
-    action, _ = model.predict(obs, deterministic=True)
-    out = actor(torch.as_tensor(obs))
+    actor, _, action = _equals_predict(model, env, 256, seed=1)
     if isinstance(env.action_space, spaces.Box):
-        assert np.array_equal(out.numpy(), action)  # the clipped actions, bitwise
         assert (np.abs(action) == env.action_space.high).any()  # the clip is exercised
-    else:
-        assert np.array_equal(out.argmax(-1).numpy(), action)
 
 
 class SpaceEnv(gym.Env):
@@ -393,14 +402,7 @@ def test_configurations_equal_predict_and_bound_soundly(name):
     with torch.no_grad():
         for p in model.policy.parameters():
             p.add_(0.5 * torch.randn_like(p))
-    actor = extract_actor(model)
-    obs = _random_obs(env, 1000, seed=2)
-    action, _ = model.predict(obs, deterministic=True)
-    out = actor(torch.as_tensor(obs))
-    if isinstance(env.action_space, spaces.Box):
-        assert np.array_equal(out.numpy(), action)
-    else:
-        assert np.array_equal(out.argmax(-1).numpy(), action)
+    actor, obs, _ = _equals_predict(model, env, 1000, seed=2)
     _crown_sound(actor, obs[0].astype(np.float64), torch.Generator().manual_seed(1))
 
 
