@@ -44,6 +44,9 @@ class Deployed:
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         if self._model is not None:
+            policy = getattr(self._model, "policy", self._model)  # (a replica holds a policy)
+            if _plain_predict(policy, obs):
+                return _predict(policy, obs)
             return self._model.predict(obs, deterministic=True)[0]
         with torch.no_grad():
             out = self.module(torch.as_tensor(obs, dtype=torch.float32))
@@ -70,6 +73,52 @@ class Deployed:
         twin = copy.copy(self)
         twin._model = copied
         return twin
+
+
+def _plain_predict(policy, obs) -> bool:
+    """Whether SB3's `policy.predict(obs, deterministic=True)` is `_predict`'s steps on this
+    batch: a policy that keeps SB3's own `predict` and `obs_to_tensor`, on the CPU, a flat
+    (non-image) Box observation space, and obs a C-contiguous, writeable float32 array of a
+    batch of its shape."""
+    from gymnasium import spaces
+    from stable_baselines3.common.policies import BasePolicy
+    from stable_baselines3.common.preprocessing import is_image_space
+
+    space = getattr(policy, "observation_space", None)
+    return (
+        isinstance(policy, BasePolicy)
+        and type(policy).predict is BasePolicy.predict
+        and type(policy).obs_to_tensor is BasePolicy.obs_to_tensor
+        and policy.device.type == "cpu"
+        and isinstance(space, spaces.Box)
+        and space.dtype == np.float32
+        and not is_image_space(space)
+        and isinstance(obs, np.ndarray)
+        and obs.dtype == np.float32
+        and obs.flags.c_contiguous
+        and obs.flags.writeable  # (torch.from_numpy warns about a read-only array)
+        and obs.shape[1:] == space.shape
+    )
+
+
+def _predict(policy, obs: np.ndarray) -> np.ndarray:
+    """`policy.predict(obs, deterministic=True)[0]` where `_plain_predict` holds: SB3's steps in
+    its order, less the copy of the array that `obs_to_tensor` makes (`np.array(obs)`), which
+    costs about a tenth of the sampled check (the batch's images are megabytes). The tensor
+    shares the array's memory; `_predict` only reads it. The same float32 inputs give the
+    same actions, bit for bit (tests/reach/test_check.py compares them with `predict`)."""
+    from gymnasium import spaces
+
+    policy.set_training_mode(False)
+    with torch.no_grad():
+        actions = policy._predict(torch.from_numpy(obs), deterministic=True)
+    actions = actions.cpu().numpy().reshape((-1, *policy.action_space.shape))
+    if isinstance(policy.action_space, spaces.Box):
+        if policy.squash_output:
+            actions = policy.unscale_action(actions)
+        else:
+            actions = np.clip(actions, policy.action_space.low, policy.action_space.high)
+    return actions
 
 
 def _check_float32(policy) -> None:

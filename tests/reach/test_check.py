@@ -142,18 +142,19 @@ def test_ctrl_c_while_the_sampled_check_waits_for_a_group_stops_it(monkeypatch):
 
     def step_batch(env, x, actions):
         calls.append(len(x))
-        if len(x) == 18:  # the pool's group
-            time.sleep(0.05)
+        if len(x) == 18 and calls.count(18) >= 5:  # the pool's group, held in its 5th step
+            deadline = time.monotonic() + 30  # until the signal is sent (not by the load)
+            while not fired and time.monotonic() < deadline:
+                time.sleep(0.005)
+            time.sleep(0.2)  # (time for the calling thread to take the signal)
         return system.step_batch(env, x, actions)
 
-    def fire():  # a real SIGINT once this thread's group has done all 20 steps, while the
-        # pool's has 5 or more to go (0.25 s or more: never after `simulate` returned)
+    def fire():  # a real SIGINT once this thread's group has done all 20 steps
         while calls.count(12) < 20:
             time.sleep(0.005)
         time.sleep(0.02)
-        if calls.count(18) < 15:
-            fired.append(calls.count(18))
-            os.kill(os.getpid(), signal.SIGINT)
+        fired.append(calls.count(18))
+        os.kill(os.getpid(), signal.SIGINT)
 
     broken = dataclasses.replace(system, step_batch=step_batch)
     box = np.array(BOXES[name])
@@ -166,8 +167,8 @@ def test_ctrl_c_while_the_sampled_check_waits_for_a_group_stops_it(monkeypatch):
             check.simulate(Deployed(tiny_policy(name), None), broken, env, x0, 20, None)
     finally:
         torch.set_num_threads(before)
-    assert fired and fired[0] < 19  # the pool's group was still running...
-    assert calls.count(18) <= fired[0] + 1  # ...and did at most the step it was in
+    assert fired == [5]  # the pool's group was still running...
+    assert calls.count(18) <= 6  # ...and did at most the step after the one it was in
 
 
 def test_the_sampled_checks_progress_line_counts_every_step(monkeypatch, capsys):
@@ -271,6 +272,40 @@ def test_a_replica_of_the_deployed_policy_acts_alike_on_its_own_policy():
     assert np.array_equal(twin.act(obs), model.predict(obs, deterministic=True)[0])
     net = Deployed(pol.module, "discrete")
     assert net.replica() is net
+
+
+@pytest.mark.parametrize("name", ["cartpole", "pendulum"])
+def test_the_deployed_policy_acts_as_predict_without_its_copy(name):
+    """`Deployed.act` runs SB3's `predict` steps on the batch itself, without the copy that
+    `obs_to_tensor` makes: the same actions, bit for bit, as `predict` (continuous ones clipped
+    to the action space: the actor is scaled up so that many are); an array it would have
+    to copy (read-only, not contiguous, float64) goes through `predict` itself."""
+    from certgym.reach import deployed
+    from certgym.reach.step import Deployed
+
+    model = tiny_policy(name)
+    env = make_env(name, image_size=SIZE)
+    box = np.array(BOXES[name])
+    x = box[:, 0] + np.random.default_rng(5).random((300, len(box))) * (box[:, 1] - box[:, 0])
+    obs = env.observe(x)
+    if name == "pendulum":  # means spread about 0, many beyond the space's [-2, 2]
+        policy = model.policy
+        with torch.no_grad():
+            policy.action_net.weight.mul_(1000.0)
+            mean = policy.get_distribution(torch.from_numpy(obs)).distribution.mean
+            policy.action_net.bias.sub_(mean.median())
+    pol = Deployed(model, None)
+    assert deployed._plain_predict(model.policy, obs)
+    want = model.predict(obs, deterministic=True)[0]
+    assert np.array_equal(pol.act(obs), want) and np.array_equal(pol.replica().act(obs), want)
+    if name == "pendulum":
+        assert (np.abs(want) == 2.0).any() and (np.abs(want) < 2.0).any()
+    frozen = obs.copy()
+    frozen.flags.writeable = False
+    strided = np.repeat(obs, 2, axis=0)[::2]
+    for other in (frozen, strided, obs.astype(np.float64)):
+        assert not deployed._plain_predict(model.policy, other)
+        assert np.array_equal(pol.act(other), want)
 
 
 def test_a_policy_that_cannot_be_deep_copied_is_replicated_or_run_on_one_thread(monkeypatch):
