@@ -109,7 +109,8 @@ def _predict(policy, obs: np.ndarray) -> np.ndarray:
     same actions, bit for bit (tests/reach/test_check.py compares them with `predict`)."""
     from gymnasium import spaces
 
-    policy.set_training_mode(False)
+    if any(m.training for m in policy.modules()):  # (predict's first step: a no-op, and
+        policy.set_training_mode(False)  # not a cheap one, once every module is in eval mode)
     with torch.no_grad():
         actions = policy._predict(torch.from_numpy(obs), deterministic=True)
     actions = actions.cpu().numpy().reshape((-1, *policy.action_space.shape))
