@@ -45,7 +45,7 @@ class Deployed:
     def act(self, obs: np.ndarray) -> np.ndarray:
         if self._model is not None:
             policy = getattr(self._model, "policy", self._model)  # (a replica holds a policy)
-            if _plain_predict(policy, obs):
+            if _plain_predict(self._model, policy, obs):
                 return _predict(policy, obs)
             return self._model.predict(obs, deterministic=True)[0]
         with torch.no_grad():
@@ -75,18 +75,20 @@ class Deployed:
         return twin
 
 
-def _plain_predict(policy, obs) -> bool:
-    """Whether SB3's `policy.predict(obs, deterministic=True)` is `_predict`'s steps on this
-    batch: a policy that keeps SB3's own `predict` and `obs_to_tensor`, on the CPU, a flat
-    (non-image) Box observation space, and obs a C-contiguous, writeable float32 array of a
-    batch of its shape."""
+def _plain_predict(model, policy, obs) -> bool:
+    """Whether SB3's `model.predict(obs, deterministic=True)` is `_predict`'s steps on this
+    batch: a model (or policy) and policy that keep SB3's own `predict` (an algorithm's is its
+    policy's) and `obs_to_tensor`, on the CPU, a flat (non-image) Box observation space, and
+    obs a C-contiguous, writeable float32 array of a batch of its shape."""
     from gymnasium import spaces
+    from stable_baselines3.common.base_class import BaseAlgorithm
     from stable_baselines3.common.policies import BasePolicy
     from stable_baselines3.common.preprocessing import is_image_space
 
     space = getattr(policy, "observation_space", None)
     return (
-        isinstance(policy, BasePolicy)
+        (model is policy or type(model).predict is BaseAlgorithm.predict)
+        and isinstance(policy, BasePolicy)
         and type(policy).predict is BasePolicy.predict
         and type(policy).obs_to_tensor is BasePolicy.obs_to_tensor
         and policy.device.type == "cpu"

@@ -279,7 +279,10 @@ def test_the_deployed_policy_acts_as_predict_without_its_copy(name):
     """`Deployed.act` runs SB3's `predict` steps on the batch itself, without the copy that
     `obs_to_tensor` makes: the same actions, bit for bit, as `predict` (continuous ones clipped
     to the action space: the actor is scaled up so that many are); an array it would have
-    to copy (read-only, not contiguous, float64) goes through `predict` itself."""
+    to copy (read-only, not contiguous, float64), or a model with a predict of its own, goes
+    through `predict` itself."""
+    import copy
+
     from certgym.reach import deployed
     from certgym.reach.step import Deployed
 
@@ -295,7 +298,7 @@ def test_the_deployed_policy_acts_as_predict_without_its_copy(name):
             mean = policy.get_distribution(torch.from_numpy(obs)).distribution.mean
             policy.action_net.bias.sub_(mean.median())
     pol = Deployed(model, None)
-    assert deployed._plain_predict(model.policy, obs)
+    assert deployed._plain_predict(model, model.policy, obs)
     want = model.predict(obs, deterministic=True)[0]
     assert np.array_equal(pol.act(obs), want) and np.array_equal(pol.replica().act(obs), want)
     if name == "pendulum":
@@ -304,8 +307,12 @@ def test_the_deployed_policy_acts_as_predict_without_its_copy(name):
     frozen.flags.writeable = False
     strided = np.repeat(obs, 2, axis=0)[::2]
     for other in (frozen, strided, obs.astype(np.float64)):
-        assert not deployed._plain_predict(model.policy, other)
+        assert not deployed._plain_predict(model, model.policy, other)
         assert np.array_equal(pol.act(other), want)
+    # an algorithm whose own predict is not SB3's is called as it is
+    mine = copy.copy(model)
+    mine.__class__ = type("Mine", (type(model),), {"predict": lambda self, o, **kw: (-want, None)})
+    assert np.array_equal(Deployed(mine, None).act(obs), -want)
 
 
 def test_a_policy_that_cannot_be_deep_copied_is_replicated_or_run_on_one_thread(monkeypatch):
