@@ -29,7 +29,7 @@ def main(argv=None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     sc = sub.add_parser("scene", help="save a PNG of a scene and its entity layers")
     sc.add_argument("--env", required=True, help="cartpole, pendulum, acrobot (or a Gymnasium id)")
-    sc.add_argument("--size", type=int, default=100, help="image side in pixels (>= 8)")
+    sc.add_argument("--size", type=int, default=100, help="image side in pixels (8 to 4096)")
     sc.add_argument("--state", type=float, nargs="+", help="the state vector (default: an example)")
     sc.add_argument("--out", default=None, help="PNG path (default: ./scene_<env>_<size>px.png)")
     args = parser.parse_args(argv)

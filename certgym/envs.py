@@ -54,7 +54,7 @@ def make_env(
 
     Args:
         env: "cartpole", "pendulum", "acrobot" or their Gymnasium ids.
-        image_size: image side in pixels (integer >= 8).
+        image_size: image side in pixels (an integer from 8 to 4096).
         velocities: append the state's velocity components after the image.
         flatten: a flat observation (for `MlpPolicy`) or, with `velocities=False`, a
             (3, N, N) image.

@@ -183,6 +183,7 @@ def test_verify_writes_reach_json_and_png(policy, tmp_path):
         ),
         (["+env.properties.omega=[0,1]"], "env.properties.omega: unknown state variable"),
         (["image_size=7"], "image_size must be an integer >= 8, got 7"),
+        (["image_size=100000"], "image_size must be an integer <= 4096, got 100000"),
         (["env.initial_box.theta=[0.1]"], r"env.initial_box.theta must be \[lo, hi\] of two"),
     ],
 )

@@ -27,6 +27,11 @@ def test_scene_command_saves_a_png(tmp_path, capsys):
         ),
         (["--env", "pendulum", "--size", "7"], "image_size must be at least 8 pixels, got 7"),
         (
+            ["--env", "cartpole", "--size", "100000"],
+            "image_size must be at most 4096 pixels, got 100000 (one float32 RGB image of that "
+            "side alone needs 112 GiB)",
+        ),
+        (
             ["--env", "pendulum", "--state", "nan", "0"],
             "error: --state must be finite numbers, got theta=nan",
         ),

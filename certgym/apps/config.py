@@ -14,6 +14,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from certgym.options import IMAGE_SIZE_MAX, IMAGE_SIZE_MIN
 from certgym.utils import limit_threads
 
 # The built-in environments, torch-free (tests check these against certgym.scene.builtin,
@@ -194,7 +195,9 @@ class EnvSpec(NamedTuple):
 
 def env_spec(cfg: DictConfig) -> EnvSpec:
     """Check `env` and `image_size` of an app config (torch-free)."""
-    size = _int(cfg.image_size, "image_size", 8)
+    size = _int(cfg.image_size, "image_size", IMAGE_SIZE_MIN)
+    if size > IMAGE_SIZE_MAX:
+        raise AppError(f"image_size must be an integer <= {IMAGE_SIZE_MAX}, got {size!r}")
     factory = cfg.env.get("factory")
     nuisance = _nuisance_from(cfg.env.get("nuisance"))
     angles = cfg.env.get("angles")

@@ -1,4 +1,4 @@
-"""Built-in scenes for CartPole-v1, Pendulum-v1 and Acrobot-v1, at any integer size >= 8.
+"""Built-in scenes for CartPole-v1, Pendulum-v1 and Acrobot-v1, at any size from 8 to 4096 px.
 
 Holds `cartpole_scene`, `pendulum_scene`, `acrobot_scene`, their registry `SCENES`,
 `make_scene` (look-up by name or Gymnasium id; `canonical_name` and `ALIASES` map

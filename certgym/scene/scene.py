@@ -33,6 +33,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from certgym.bounds import DTYPE
+from certgym.options import IMAGE_SIZE_MAX, IMAGE_SIZE_MIN
 from certgym.scene.sprites import as_sprite
 from certgym.scene.transforms import Pose, apply, camera_pose, compose, inverse_map
 
@@ -190,8 +191,16 @@ def check_size(size, where: str = "Scene") -> int:
             size = int(size)
         else:
             raise TypeError(f"{where}: image_size must be an integer, got {size!r}")
-    if size < 8:
-        raise ValueError(f"{where}: image_size must be at least 8 pixels, got {size}")
+    if size < IMAGE_SIZE_MIN:
+        raise ValueError(
+            f"{where}: image_size must be at least {IMAGE_SIZE_MIN} pixels, got {size}"
+        )
+    if size > IMAGE_SIZE_MAX:
+        gib = 12 * size * size / 2**30
+        raise ValueError(
+            f"{where}: image_size must be at most {IMAGE_SIZE_MAX} pixels, got {size} (one "
+            f"float32 RGB image of that side alone needs {gib:.3g} GiB)"
+        )
     return size
 
 
@@ -199,7 +208,7 @@ class Scene:
     """A background and entities, back to front, rendered at `size` x `size` pixels.
 
     Args:
-        size: image side in pixels (integer >= 8).
+        size: image side in pixels (an integer from 8 to 4096).
         state_names: names of the state vector's components, in order.
         entities: the layers, back to front; a parent must precede its children.
         background: RGB colour in [0, 1].

@@ -236,6 +236,10 @@ def test_support_is_where_bilinear_sampling_can_be_nonzero(w, h, seed, empty):
 def test_bad_image_sizes_are_named():
     with pytest.raises(ValueError, match="at least 8 pixels, got 7"):
         make_scene("pendulum", 7)
+    with pytest.raises(ValueError, match="at most 4096 pixels, got 4097"):
+        make_scene("acrobot", 4097)
+    with pytest.raises(ValueError, match="at most 4096 pixels, got 100000 .* 112 GiB"):
+        Scene(100000, ["x"], [])
     with pytest.raises(TypeError, match="must be an integer, got 10.5"):
         make_scene("pendulum", 10.5)
     with pytest.raises(TypeError, match="must be an integer, got '25'"):
