@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -44,6 +45,43 @@ def _compose(app, overrides):
 def test_the_launcher_folder_holds_exactly_these():
     names = sorted(p.stem for p in (ROOT / "conf/hydra/launcher").glob("*.yaml"))
     assert names == sorted(LAUNCHERS)
+
+
+def test_every_plugin_launcher_names_its_plugin_and_every_module_is_the_configs():
+    from certgym.apps.config import LAUNCHER_PLUGINS
+
+    assert sorted(LAUNCHER_PLUGINS) == sorted(set(LAUNCHERS) - {"serial"})
+    for name, (module, _, _) in LAUNCHER_PLUGINS.items():
+        assert LAUNCHERS[name].startswith(module + ".")
+
+
+@pytest.mark.parametrize("prefix", ["", "+"])
+def test_a_launcher_without_its_plugin_is_one_line_not_hydras_traceback(
+    prefix, monkeypatch, capsys
+):
+    """`hydra/launcher=submitit_local` without hydra-submitit-launcher: Hydra fails with a
+    traceback before any app code runs, so the scripts check first (`check_launcher`) and stop
+    with one line naming the plugin and its extra; installed plugins and other arguments
+    pass."""
+    import importlib.util
+
+    from certgym.apps import check_launcher
+
+    real = importlib.util.find_spec
+    gone = "hydra_plugins.hydra_submitit_launcher"
+    monkeypatch.setattr(importlib.util, "find_spec", lambda m: None if m == gone else real(m))
+    with pytest.raises(SystemExit) as err:
+        check_launcher(["env=pendulum", f"{prefix}hydra/launcher=submitit_local", "-m"])
+    assert err.value.code == 2
+    assert capsys.readouterr().err == (
+        "error: hydra/launcher=submitit_local needs Hydra's hydra-submitit-launcher plugin, "
+        'which is not installed: pip install -e ".[slurm]"\n'
+    )
+    check_launcher(["hydra/launcher=serial", "hydra/launcher=joblib", "env=pendulum"])
+    assert capsys.readouterr().err == ""
+    for script in ("verify/verify.py", "train/train.py", "verify/benchmark.py"):
+        text = (ROOT / script).read_text()
+        assert re.search(r'"__main__":\n    check_launcher\(\).*\n    main\(\)', text), script
 
 
 @pytest.mark.parametrize("app", ["verify_app", "train_app", "benchmark_app"])

@@ -13,7 +13,7 @@ shipping (the actor as trained; critic and optimizer state zeroed). A multirun w
 import hydra
 from omegaconf import DictConfig
 
-from certgym.apps import run_app, train
+from certgym.apps import check_launcher, run_app, train
 
 
 @hydra.main(config_path="../conf", config_name="train_app", version_base=None)
@@ -22,4 +22,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    check_launcher()  # (a missing launcher plugin: one line, not Hydra's traceback)
     main()

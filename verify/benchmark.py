@@ -19,7 +19,7 @@ command behind every table and figure.
 import hydra
 from omegaconf import DictConfig
 
-from certgym.apps import run_app
+from certgym.apps import check_launcher, run_app
 
 
 def job(cfg: DictConfig, run_dir):
@@ -52,4 +52,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    check_launcher()  # (a missing launcher plugin: one line, not Hydra's traceback)
     main()

@@ -16,7 +16,7 @@ line, `error: ...`, before torch is imported.
 import hydra
 from omegaconf import DictConfig
 
-from certgym.apps import run_app, verify
+from certgym.apps import check_launcher, run_app, verify
 
 
 @hydra.main(config_path="../conf", config_name="verify_app", version_base=None)
@@ -25,4 +25,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    check_launcher()  # (a missing launcher plugin: one line, not Hydra's traceback)
     main()

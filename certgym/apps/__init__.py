@@ -5,8 +5,9 @@ reachability analysis and write reach.json, reach.png, samples.npz and verify.lo
 (PPO on a pixel environment, with the checks a user needs), `EnvParts` and `env_parts` (the
 scene, system and wrapped env of a built-in environment, or of a user's through the config
 entry `env.factory`, a Hydra `_target_`), `reach_config` (a `ReachConfig` from a config
-section), `summary` (the text a person reads) and `load_reach` (a run directory's result, for
-figures). All of them take a composed Hydra config and a run directory, so tests call them
+section), `summary` (the text a person reads), `load_reach` (a run directory's result, for
+figures) and `check_launcher` (a launcher plugin the command line asks for, checked before
+Hydra starts). All of them take a composed Hydra config and a run directory, so tests call them
 through `hydra.compose` and the scripts stay thin.
 
 This module imports neither torch nor the heavy parts of certgym: for the built-in
@@ -35,6 +36,7 @@ from certgym.apps.config import (
     EnvSpec,
     VerifyJob,
     builtin_env_parts,
+    check_launcher,
     check_verify,
     env_parts,
     env_spec,
@@ -62,6 +64,7 @@ __all__ = [
     "EnvSpec",
     "VerifyJob",
     "builtin_env_parts",
+    "check_launcher",
     "check_verify",
     "env_parts",
     "env_spec",

@@ -1,8 +1,9 @@
 """The apps' configuration, checked before torch is imported: the built-in environments' names,
 `AppError`, `EnvParts` and `env_parts` (the scene, system and wrapped env of a built-in
 environment, or of a user's through `env.factory`), the checks of boxes, properties, nuisance,
-sizes and threads, `reach_config` (a `ReachConfig` from a config section) and `check_verify`
-(a verify job, every input checked)."""
+sizes and threads, `reach_config` (a `ReachConfig` from a config section), `check_verify`
+(a verify job, every input checked) and `check_launcher` (the launcher plugin a command line
+asks for)."""
 
 from __future__ import annotations
 
@@ -318,6 +319,41 @@ def auto_threads() -> int | None:
         if isinstance(c, int) and not isinstance(c, bool) and c >= 1:
             return c
     return None
+
+
+# hydra/launcher=<name> (conf/hydra/launcher/): the plugin package each needs, and its extra
+LAUNCHER_PLUGINS = {
+    "joblib": ("hydra_plugins.hydra_joblib_launcher", "hydra-joblib-launcher", "joblib"),
+    "ray": ("hydra_plugins.hydra_ray_launcher", "hydra-ray-launcher", "ray"),
+    "submitit_local": ("hydra_plugins.hydra_submitit_launcher", "hydra-submitit-launcher", "slurm"),
+    "submitit_slurm": ("hydra_plugins.hydra_submitit_launcher", "hydra-submitit-launcher", "slurm"),
+}
+
+
+def check_launcher(argv: list[str] | None = None) -> None:
+    """Stop with one line, `error: ...` (exit status 2), when the command line (default
+    sys.argv) picks a launcher of conf/hydra/launcher/ whose Hydra plugin is not installed:
+    Hydra would fail with a traceback ("Unknown plugin class") before any app code runs. The
+    apps' scripts call it before Hydra starts. Torch-free."""
+    import importlib.util
+    import sys
+
+    for arg in sys.argv[1:] if argv is None else argv:
+        key, _, name = arg.lstrip("+~").partition("=")
+        if key != "hydra/launcher" or name not in LAUNCHER_PLUGINS:
+            continue
+        module, package, extra = LAUNCHER_PLUGINS[name]
+        try:
+            found = importlib.util.find_spec(module) is not None
+        except ImportError:  # (hydra_plugins itself missing)
+            found = False
+        if not found:
+            print(
+                f"error: hydra/launcher={name} needs Hydra's {package} plugin, which is not "
+                f'installed: pip install -e ".[{extra}]"',
+                file=sys.stderr,
+            )
+            raise SystemExit(2)
 
 
 def check_threads(cfg) -> int | None:
