@@ -59,10 +59,10 @@ def test_every_plugin_launcher_names_its_plugin_and_every_module_is_the_configs(
 def test_a_launcher_without_its_plugin_is_one_line_not_hydras_traceback(
     prefix, monkeypatch, capsys
 ):
-    """`hydra/launcher=submitit_local` without hydra-submitit-launcher: Hydra fails with a
-    traceback before any app code runs, so the scripts check first (`check_launcher`) and stop
-    with one line naming the plugin and its extra; installed plugins and other arguments
-    pass."""
+    """A multirun with `hydra/launcher=submitit_local` and without hydra-submitit-launcher:
+    Hydra fails with a traceback before any app code runs, so the scripts check first
+    (`check_launcher`) and stop with one line naming the plugin and its extra; installed
+    plugins, single runs and Hydra's --cfg, --help and --info pass."""
     import importlib.util
 
     from certgym.apps import check_launcher
@@ -70,14 +70,22 @@ def test_a_launcher_without_its_plugin_is_one_line_not_hydras_traceback(
     real = importlib.util.find_spec
     gone = "hydra_plugins.hydra_submitit_launcher"
     monkeypatch.setattr(importlib.util, "find_spec", lambda m: None if m == gone else real(m))
-    with pytest.raises(SystemExit) as err:
-        check_launcher(["env=pendulum", f"{prefix}hydra/launcher=submitit_local", "-m"])
-    assert err.value.code == 2
-    assert capsys.readouterr().err == (
-        "error: hydra/launcher=submitit_local needs Hydra's hydra-submitit-launcher plugin, "
-        'which is not installed: pip install -e ".[slurm]"\n'
-    )
-    check_launcher(["hydra/launcher=serial", "hydra/launcher=joblib", "env=pendulum"])
+    for pick, run in [
+        (f"{prefix}hydra/launcher=submitit_local", "-m"),
+        (f"{prefix}hydra/launcher='submitit_local'", "--multirun"),
+        (f"{prefix}hydra/launcher@hydra.launcher=submitit_local", "hydra.mode=MULTIRUN"),
+    ]:
+        with pytest.raises(SystemExit) as err:
+            check_launcher(["env=pendulum", pick, run])
+        assert err.value.code == 2
+        assert capsys.readouterr().err == (
+            "error: hydra/launcher=submitit_local needs Hydra's hydra-submitit-launcher "
+            'plugin, which is not installed: pip install -e ".[slurm]"\n'
+        )
+    # a single run and Hydra's own looks at the config never start the launcher
+    for extra in ([], ["-m", "--cfg", "hydra"], ["-m", "--help"], ["-m", "--info=all"]):
+        check_launcher(["env=pendulum", "hydra/launcher=submitit_local", *extra])
+    check_launcher(["-m", "hydra/launcher=serial", "hydra/launcher=joblib", "env=pendulum"])
     assert capsys.readouterr().err == ""
     for script in ("verify/verify.py", "train/train.py", "verify/benchmark.py"):
         text = (ROOT / script).read_text()

@@ -331,16 +331,25 @@ LAUNCHER_PLUGINS = {
 
 
 def check_launcher(argv: list[str] | None = None) -> None:
-    """Stop with one line, `error: ...` (exit status 2), when the command line (default
+    """Stop with one line, `error: ...` (exit status 2), when a multirun command line (default
     sys.argv) picks a launcher of conf/hydra/launcher/ whose Hydra plugin is not installed:
-    Hydra would fail with a traceback ("Unknown plugin class") before any app code runs. The
-    apps' scripts call it before Hydra starts. Torch-free."""
+    Hydra would fail with a traceback ("Unknown plugin class") before any app code runs. A
+    single run, and Hydra's `--cfg`, `--help`, `--info` and shell completion, never start the
+    launcher, so they pass. The apps' scripts call it before Hydra starts. Torch-free."""
     import importlib.util
     import sys
 
-    for arg in sys.argv[1:] if argv is None else argv:
+    args = sys.argv[1:] if argv is None else list(argv)
+    looks = {"-c", "--cfg", "-h", "--help", "--hydra-help", "-i", "--info"}
+    looks |= {"-sc", "--shell-completion"}
+    if any(a.split("=")[0] in looks for a in args):
+        return
+    if not any(a in ("-m", "--multirun") or a.lstrip("+") == "hydra.mode=MULTIRUN" for a in args):
+        return
+    for arg in args:
         key, _, name = arg.lstrip("+~").partition("=")
-        if key != "hydra/launcher" or name not in LAUNCHER_PLUGINS:
+        name = name.strip("'\"")  # (Hydra's quoted values)
+        if key.split("@")[0] != "hydra/launcher" or name not in LAUNCHER_PLUGINS:
             continue
         module, package, extra = LAUNCHER_PLUGINS[name]
         try:

@@ -117,15 +117,17 @@ def simulate(
         a, b = groups[k][0], groups[k][-1]
         mine, live = pols[k], envs[k]
         spans = [slice(c - a, d - a) for c, d in zip(groups[k][:-1], groups[k][1:], strict=True)]
-        obs = np.empty((b - a, *wrapper.observation_space.shape), dtype=np.float32)
+        # an array of its own per chunk: each starts aligned, as predict's own copy does
+        shape = wrapper.observation_space.shape
+        obs = [np.empty((s.stop - s.start, *shape), dtype=np.float32) for s in spans]
         xs = [x0[a:b]]
         for t in range(horizon):
             if stop.is_set():
                 return None
             x, w = xs[-1], None if nuis is None else nuis[t, a:b]
-            for s in spans:
-                wrapper.observe(x[s], None if w is None else w[s], out=obs[s])
-            actions = np.concatenate([mine.act(obs[s]) for s in spans])
+            for s, o in zip(spans, obs, strict=True):
+                wrapper.observe(x[s], None if w is None else w[s], out=o)
+            actions = np.concatenate([mine.act(o) for o in obs])
             xs.append(_step(system, live, x, actions))
             tick()
         return np.stack(xs)

@@ -62,6 +62,11 @@ class Deployed:
         parameters and its state dict (the same weights, so the same deterministic actions)."""
         if self._model is None:
             return self
+        if not _sb3_predict(self._model):  # (simulate then keeps every state on one thread)
+            raise TypeError(
+                f"Deployed.replica: {type(self._model).__name__} has a predict of its own, "
+                "which a copy of its policy would not call"
+            )
         policy = self._model.policy
         try:
             copied = copy.deepcopy(policy)
@@ -75,22 +80,34 @@ class Deployed:
         return twin
 
 
+def _sb3_predict(obj) -> bool:
+    """Whether an SB3 algorithm's or policy's `predict` is SB3's own (not its class's, nor one
+    set on the object): an algorithm's calls its policy's."""
+    from stable_baselines3.common.base_class import BaseAlgorithm
+    from stable_baselines3.common.policies import BasePolicy
+
+    base = BaseAlgorithm if isinstance(obj, BaseAlgorithm) else BasePolicy
+    return type(obj).predict is base.predict and "predict" not in vars(obj)
+
+
 def _plain_predict(model, policy, obs) -> bool:
     """Whether SB3's `model.predict(obs, deterministic=True)` is `_predict`'s steps on this
-    batch: a model (or policy) and policy that keep SB3's own `predict` (an algorithm's is its
-    policy's) and `obs_to_tensor`, on the CPU, a flat (non-image) Box observation space, and
-    obs a C-contiguous, writeable float32 array of a batch of its shape."""
+    batch: a model (or policy) and policy that keep SB3's own `predict` and `obs_to_tensor`,
+    on the CPU, a flat (non-image) Box observation space, and obs a C-contiguous, writeable,
+    16-byte aligned float32 array of a batch of its shape. (The alignment: torch's products
+    through MKL can round differently for inputs that start elsewhere, and predict's own copy
+    of the array is a fresh, aligned allocation.)"""
     from gymnasium import spaces
-    from stable_baselines3.common.base_class import BaseAlgorithm
     from stable_baselines3.common.policies import BasePolicy
     from stable_baselines3.common.preprocessing import is_image_space
 
     space = getattr(policy, "observation_space", None)
     return (
-        (model is policy or type(model).predict is BaseAlgorithm.predict)
-        and isinstance(policy, BasePolicy)
-        and type(policy).predict is BasePolicy.predict
+        isinstance(policy, BasePolicy)
+        and (model is policy or _sb3_predict(model))
+        and _sb3_predict(policy)
         and type(policy).obs_to_tensor is BasePolicy.obs_to_tensor
+        and "obs_to_tensor" not in vars(policy)
         and policy.device.type == "cpu"
         and isinstance(space, spaces.Box)
         and space.dtype == np.float32
@@ -99,6 +116,7 @@ def _plain_predict(model, policy, obs) -> bool:
         and obs.dtype == np.float32
         and obs.flags.c_contiguous
         and obs.flags.writeable  # (torch.from_numpy warns about a read-only array)
+        and obs.ctypes.data % 16 == 0
         and obs.shape[1:] == space.shape
     )
 

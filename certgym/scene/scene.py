@@ -196,10 +196,11 @@ def check_size(size, where: str = "Scene") -> int:
             f"{where}: image_size must be at least {IMAGE_SIZE_MIN} pixels, got {size}"
         )
     if size > IMAGE_SIZE_MAX:
-        gib = 12 * size * size / 2**30
+        gib = 12 * size * size / 2**30  # (three float32 channels: 12 bytes a pixel)
+        need = f"{gib:.1f}" if gib < 100 else f"{gib:,.0f}"
+        why = f" (one float32 RGB image of that side alone needs {need} GiB)" if gib >= 1 else ""
         raise ValueError(
-            f"{where}: image_size must be at most {IMAGE_SIZE_MAX} pixels, got {size} (one "
-            f"float32 RGB image of that side alone needs {gib:.3g} GiB)"
+            f"{where}: image_size must be at most {IMAGE_SIZE_MAX} pixels, got {size}{why}"
         )
     return size
 

@@ -279,8 +279,9 @@ def test_the_deployed_policy_acts_as_predict_without_its_copy(name):
     """`Deployed.act` runs SB3's `predict` steps on the batch itself, without the copy that
     `obs_to_tensor` makes: the same actions, bit for bit, as `predict` (continuous ones clipped
     to the action space: the actor is scaled up so that many are); an array it would have
-    to copy (read-only, not contiguous, float64), or a model with a predict of its own, goes
-    through `predict` itself."""
+    to copy (read-only, not contiguous, float64, not 16-byte aligned: torch's products can
+    round differently there), or a model with a predict of its own (of its class or set on
+    it), goes through `predict` itself, and such a model has no replica for other threads."""
     import copy
 
     from certgym.reach import deployed
@@ -306,13 +307,20 @@ def test_the_deployed_policy_acts_as_predict_without_its_copy(name):
     frozen = obs.copy()
     frozen.flags.writeable = False
     strided = np.repeat(obs, 2, axis=0)[::2]
-    for other in (frozen, strided, obs.astype(np.float64)):
+    shifted = np.empty(obs.size + 1, dtype=np.float32)[1:].reshape(obs.shape)  # 4 bytes off
+    shifted[:] = obs
+    for other in (frozen, strided, obs.astype(np.float64), shifted):
         assert not deployed._plain_predict(model, model.policy, other)
         assert np.array_equal(pol.act(other), want)
     # an algorithm whose own predict is not SB3's is called as it is
     mine = copy.copy(model)
     mine.__class__ = type("Mine", (type(model),), {"predict": lambda self, o, **kw: (-want, None)})
     assert np.array_equal(Deployed(mine, None).act(obs), -want)
+    with pytest.raises(TypeError, match="Mine has a predict of its own"):
+        Deployed(mine, None).replica()  # (its policy's copy would not call it)
+    set_on = copy.copy(model)
+    set_on.predict = lambda o, **kw: (-want, None)
+    assert np.array_equal(Deployed(set_on, None).act(obs), -want)
 
 
 def test_a_policy_that_cannot_be_deep_copied_is_replicated_or_run_on_one_thread(monkeypatch):
