@@ -7,7 +7,7 @@ import copy
 import pytest
 import torch
 from helpers import assert_network_sound, random_affine, random_box, sample_box, sample_inside
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from torch import nn
 
@@ -208,6 +208,8 @@ def _flat_features(box, n, g, width, centre):
     box_width=st.sampled_from([0.0, 0.3, 3.0]),
     centre=st.sampled_from([0.0, 0.5, 1e3]),
 )
+# (found by CI: the two paths' rounding pads differ by 4e-12 at features near 1000)
+@example(seed=588230, act="tanh", width=1e-9, box_width=3.0, centre=1e3)
 def test_flat_features_enter_the_substitution_by_their_interval(
     seed, act, width, box_width, centre
 ):
@@ -258,8 +260,10 @@ def test_flat_features_enter_the_substitution_by_their_interval(
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(inputs, "_FLAT", -1.0)
         exact = crown(net, sparse)
+    # never tighter than the exact path but for their rounding pads, which grow with the
+    # features' magnitude; within 1e-6 of it
     for a, b in ((out.lower(), exact.lower()), (exact.upper(), out.upper())):
-        assert (a <= b + 1e-12).all() and (b - a <= 1e-6 * (1.0 + centre)).all()
+        assert (a <= b + 1e-12 * (1.0 + centre)).all() and (b - a <= 1e-6 * (1.0 + centre)).all()
 
 
 def test_clamp_affine_identity_layers_sound():

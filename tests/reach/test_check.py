@@ -79,8 +79,9 @@ def test_sampled_check_is_the_real_closed_loop_state_by_state(name, nuisance, th
 def test_a_failing_group_of_the_sampled_check_raises_its_error(failing, monkeypatch):
     """On two threads the check runs two groups of trajectories (12 states on this thread,
     18 on the pool's); when one group's step fails, `simulate` raises that error, the other
-    group stops at its next step (here it is let through its first step only once the
-    failure has happened, and does no second one), and torch's threads are given back."""
+    group stops at its next step (here both groups are in their first step when it fails,
+    the other is let through that step only once the failure has happened, and does no
+    second one), and torch's threads are given back."""
     import dataclasses
     import threading
     import time
@@ -98,7 +99,10 @@ def test_a_failing_group_of_the_sampled_check_raises_its_error(failing, monkeypa
 
     def step_batch(env, x, actions):
         calls.append(len(x))
-        if len(x) == failing:
+        if len(x) == failing:  # once the other group is in its first step too
+            deadline = time.monotonic() + 30
+            while 30 - failing not in calls and time.monotonic() < deadline:
+                time.sleep(0.005)
             failed.set()
             raise ValueError(f"step failed on {failing} states")
         assert failed.wait(timeout=30)
