@@ -22,7 +22,7 @@ and `Clamp` are exact; Hardtanh clamps at its limits rounded to float32, and a l
 multiplies by its slope rounded to float32; `Affine` rounds at most four times per element
 (gamma32(5) is taken); tanh and sigmoid are taken to be within 4 float32 ulps of 1 (8 u32,
 absolute: their values lie in [-1, 1]), which `tests/policy/test_float32.py` checks for torch's
-kernels. The model needs IEEE float32 arithmetic, which `certgym.reach.step` checks before a run
+kernels. The model needs IEEE float32 arithmetic, which `certgym.reach.deployed` checks before a run
 (TF32 or bfloat16 products, subnormals read as 0, NNPACK's Winograd convolutions, and CUDA's
 convolutions and reciprocal divisions are refused). A float32 network's parameters must be
 float32.
@@ -367,10 +367,7 @@ class ActOp(Op):
         if self.f32_model == "smooth":
             return torch.full_like(m, _SMOOTH32 + _FLOOR32)
         if self.f32_model == "leaky":
-            # fl32(x fl32(a)) against a x: |x| |a - fl32(a)| and one rounding of |x fl32(a)|
-            a = self.neg_slope
-            a32 = float(torch.tensor(a, dtype=torch.float32))
-            return (abs(a - a32) + _U32 * abs(a32)) * (1.0 + 1e-9) * m + _FLOOR32
+            return self.slope_err * m + _FLOOR32
         if isinstance(self.f32_model, float):
             return None if self.f32_model == 0.0 else torch.full_like(m, self.f32_model)
         return super().f32_err(m)
@@ -464,9 +461,12 @@ class ClampOp(ActOp):
 def _limits32(m: nn.Hardtanh) -> float:
     """Hardtanh in float32 clamps at its limits rounded to float32: its result is within the
     larger of their rounding errors of the clamp at the exact limits (0: exact)."""
-    return max(
-        abs(float(torch.tensor(v, dtype=torch.float32)) - float(v)) for v in (m.min_val, m.max_val)
-    )
+    return max(abs(_fl32(v) - float(v)) for v in (m.min_val, m.max_val))
+
+
+def _fl32(v) -> float:
+    """v rounded to float32, as torch rounds a Python number it computes with in float32."""
+    return float(torch.tensor(float(v), dtype=torch.float32))
 
 
 def _act(name, kinks=None, f32_model=None):
@@ -481,7 +481,9 @@ def _relu(m, shape):
 
 def _leaky(m, shape):
     op = ActOp(leaky_relu(m.negative_slope), shape, (0.0,), "leaky")
-    op.neg_slope = float(m.negative_slope)
+    op.neg_slope = a = float(m.negative_slope)
+    # fl32(x fl32(a)) against a x: |x| |a - fl32(a)| and one rounding of |x fl32(a)|
+    op.slope_err = (abs(a - _fl32(a)) + _U32 * abs(_fl32(a))) * (1.0 + 1e-9)
     return op
 
 
