@@ -338,7 +338,9 @@ def crown(
     C: Tensor | None = None,
     config: CrownConfig | None = None,
     outer: LinearBounds | None = None,
-) -> LinearBounds:
+    prior: tuple[Tensor, Tensor] | None = None,
+    keep: bool = False,
+):
     """Bounds of `C @ net(x)` as LinearBounds (B, c) in the box variables.
 
     Args:
@@ -350,6 +352,14 @@ def crown(
         config: `CrownConfig` (alpha-CROWN, folding and memory options).
         outer: LinearBounds (B, d) of the input box's d variables in other variables; the
             result is then linear in those (over `outer.box`).
+        prior: known bounds of every activation's input, (lo, hi) each (B, N) (the
+            activations in order, each flattened; what `keep` returns), valid on every input
+            this call's bounds cover: those of a cell that holds this one, such as the cell a
+            bisection cut it from. They are intersected with this call's intervals before
+            each layer's CROWN pass, so a neuron they already show stable (whose relaxation
+            is the activation itself) needs no pass, and every activation's bounds lie
+            inside the prior's.
+        keep: also return the activations' input bounds in that form: (bounds, (lo, hi)).
     """
     config = config or CrownConfig()
     inp = _Input(x, net, outer)
@@ -368,12 +378,27 @@ def crown(
             f"{B}, got {given}"
         )
     p = _Pass(net, inp)
+    acts = [j for j in range(inp.fused, len(net.ops)) if not net.ops[j].affine]
+    sizes = [math.prod(net.ops[j].in_shape) for j in acts]
+    if prior is not None:
+        want = (B, sum(sizes))
+        if len(prior) != 2 or any(tuple(t.shape) != want for t in prior):
+            got = [tuple(t.shape) for t in prior] if isinstance(prior, tuple) else type(prior)
+            raise ValueError(
+                f"crown: prior must be (lo, hi), each {want} (batch, activations' inputs): "
+                f"got {got}"
+            )
+        lo_p, hi_p = (t.split(sizes, 1) for t in prior)
+        prior = {j: (a, b) for j, a, b in zip(acts, lo_p, hi_p, strict=True)}
     # Front to back: interval propagation, where each activation's input bounds are first
     # tightened by a CROWN pass started at that layer (so they are never looser than IBP).
     cur = inp.intervals()  # the input of op `fused`
     for j in range(inp.fused, len(net.ops)):
         op = net.ops[j]
         if not op.affine:
+            if prior is not None:
+                lo, hi = (t.to(cur[0].dtype).reshape(cur[0].shape) for t in prior[j])
+                cur = (torch.maximum(cur[0], lo), torch.minimum(cur[1], hi))
             # only neurons whose relaxation on the interval so far is inexact need CROWN
             need = op.inexact(cur[0], cur[1]).reshape(B, -1)
             lo, hi = _crown_layer(p, j - 1, config.chunk, config.intermediate == "first", need)
@@ -404,4 +429,10 @@ def crown(
         ihi = (Cp @ ohi[..., None] + Cn @ olo[..., None])[..., 0]
         pad = gamma(n_out + 2) * (C.abs() @ _mag(olo, ohi)[..., None])[..., 0] + 1e-300
         ilo, ihi = ilo - pad, ihi + pad
-    return LinearBounds(A[:, :c], b[:, :c], -A[:, c:], -b[:, c:], box, ilo, ihi)
+    out = LinearBounds(A[:, :c], b[:, :c], -A[:, c:], -b[:, c:], box, ilo, ihi)
+    if not keep:
+        return out
+    if not acts:
+        empty = torch.zeros(B, 0, dtype=DTYPE, device=box.device)
+        return out, (empty, empty)
+    return out, tuple(torch.cat([p.pre[j][k].detach() for j in acts], 1) for k in (0, 1))

@@ -88,12 +88,18 @@ class ReachConfig:
             at most 5 120 000 image pixels times grid cells (with the default grid of 32: 64
             cells at 25 and 50 px, 16 at 100 px; with a grid of 64, half that from 50 px),
             since one wide cell's pixel bounds can take 0.2 GB at 25 px.
-            CROWN's bounds do not depend on how the cells are batched, up to float64
-            rounding (alpha-CROWN's stopping rule does: it looks at the batch's summed bound);
-            the reach loop's discrete choices (cuts, merges) can turn such a rounding
-            difference into other boxes, not always slightly: on the main command,
-            batch_cells=128 gave a step-10 theta box 10.7 degrees wide, against 9.7 at 64
-            (both verified, 0 escapes). Compare settings at the same batch_cells.
+            A batch's cells are alike (`Stepper.decide` sorts them by width, or by how many
+            neurons their parents' bounds leave unstable), since a batch pays for its
+            neediest cell's rows and widest footprint. A cell's bounds depend on its batch in
+            two ways: the pixel grid shares its cells out among the pose parameters by the
+            batch's widest cell (`certgym.perception.composite`; on 400 cells of the 50 px
+            run, each alone decided 198 where batched 197), and flat features enter by their
+            interval up to the batch's count (within 1e-4); CROWN itself only to float64
+            rounding (alpha-CROWN's stopping rule looks at the batch's summed bound). The
+            reach loop's discrete choices (cuts, merges) can turn such a difference into other
+            boxes, not always slightly: on the main command, batch_cells=128 gave a step-10
+            theta box 10.7 degrees wide, against 9.7 at 64 (both verified, 0 escapes).
+            Compare settings at the same batch_cells.
         workers, n_workers: "none" (this process), "joblib" (local processes) or "ray" (Ray
             tasks) for the cells of a step, in batches of `batch_cells`.
         progress: progress bars on stderr.

@@ -11,7 +11,8 @@ On a batch of cells, with z the step's variables (each cell's root variables, th
 nuisance):
 1. the pixel bounds are gridded over each cell's concrete state box and are linear in the
    state x and the nuisance w;
-2. CROWN bounds the actor's outputs from them, and substitutes the cell's linear bounds of x in
+2. CROWN bounds the actor's outputs from them (a bisected cell's halves from their parent's
+   activation bounds on, `Decision.pre`), and substitutes the cell's linear bounds of x in
    z at the very end of every backward pass (so a symbolic cell's outputs are linear in its
    initial states, with the signs of the summed coefficients, which is tighter than composing
    pixel by pixel);
@@ -63,6 +64,9 @@ class Decision:
         still possible, the least (margin - lower) / (upper - lower)); 0 where decided, inf
         for continuous actions.
     fresh: (B,) whether CROWN ran on this very cell (else the bounds are its parent's).
+    pre: the bounds of the actor's activation inputs on each cell, (lo, hi) each (B, N)
+        (`crown`'s `keep`; a bisected cell's halves inherit them, and their CROWN passes start
+        from them: `crown`'s `prior`); None where not known.
     """
 
     out: tuple
@@ -72,6 +76,7 @@ class Decision:
     dim: Tensor
     near: Tensor
     fresh: Tensor
+    pre: tuple | None = None
 
     def __getitem__(self, key) -> Decision:
         def take(v):
@@ -182,10 +187,11 @@ class Bounder:
         return LinearBounds.cat([x, w], 1)
 
     def crown(self, job) -> tuple[Decision, float, float]:
-        """job = (cells, full_alpha, grid, ref): the observation bounds (on a pixel grid of
-        `grid` cells per entity) and CROWN on one batch, judged with widths `ref` (see `judge`);
+        """job = (cells, full_alpha, grid, ref, prior): the observation bounds (on a pixel grid
+        of `grid` cells per entity) and CROWN on one batch (from the activations' bounds
+        `prior`, valid on these cells, or None), judged with widths `ref` (see `judge`);
         returns the decision and the seconds of both stages."""
-        cells, full_alpha, grid, ref = job
+        cells, full_alpha, grid, ref, prior = job
         t0 = time.perf_counter()
         Z = cells.variables_box()
         img = observation_bounds(
@@ -200,16 +206,17 @@ class Bounder:
         outer = self._outer(cells, Z)
         cfg = self.full_cfg if full_alpha else self.crown_cfg
         if self.kind == "discrete":
-            out = crown(self.net, obs, C=self.C, config=cfg, outer=outer)
+            out, pre = crown(self.net, obs, self.C, cfg, outer, prior, keep=True)
             raw = (out.lA, out.lb, out.uA, out.ub, out.lo, out.hi)
         else:
-            out = crown(self.net, obs, config=cfg, outer=outer)
+            out, pre = crown(self.net, obs, None, cfg, outer, prior, keep=True)
             m = self.cfg.float32_margin
             pad_l = m * (1.0 + out.lower().abs())
             pad_u = m * (1.0 + out.upper().abs())
             raw = (out.lA, out.lb - pad_l, out.uA, out.ub + pad_u, out.lo - pad_l, out.hi + pad_u)
         dec = self.judge(raw, Z, ref)
         dec.fresh = torch.ones_like(dec.undecided)
+        dec.pre = pre
         return dec, t1 - t0, time.perf_counter() - t1
 
     def judge(self, raw: tuple, Z: Box, ref: Tensor | None = None) -> Decision:
@@ -351,10 +358,8 @@ class Stepper:
         # pixels times grid cells (with the default grid of 32: 256 cells at 25 px, 64 at
         # 50 px, 16 at 100 px, as before), and at most `batch_cells` (default 64: CartPole
         # 25 px, 256 cells, took 1.6 to 1.9 s in batches of 64, 2.1 s in one; at 100 px,
-        # batches of 4 ran about 1.5 times slower than batches of 16). CROWN's bounds are
-        # the same in any batch, to rounding (alpha-CROWN's stopping rule looks at the whole
-        # batch); the loop's discrete choices can still turn a rounding difference into
-        # another cut or merge.
+        # batches of 4 ran about 1.5 times slower than batches of 16). How a cell's bounds
+        # depend on its batch: `ReachConfig.batch_cells`.
         per_cell = self.scene.size**2 * (grid or self.cfg.cells)
         k = min(self.cfg.batch_cells, max(1, GRID_PIXELS_PER_BATCH // per_cell))
         return [slice(s, min(n, s + k)) for s in range(0, n, k)]
@@ -371,9 +376,11 @@ class Stepper:
         """The policy bounds on every cell, from pixel bounds on a grid of `grid` cells per
         entity (default `cfg.cells`). With `inherit` (earlier decisions, one row per cell:
         the parents', or the same cells' own), the inherited bounds are tried first over each
-        cell's own box, and CROWN runs only where they leave the action undecided; then the
-        tighter of the two counts. `ref`: the widths the cuts are judged against (see
-        `Bounder.judge`; default: the hull of these cells)."""
+        cell's own box, and CROWN runs only where they leave the action undecided, starting
+        from the inherited activation bounds (`Decision.pre`: a part's states are its
+        parent's, so its parent's bounds hold on it, and a neuron they show stable needs no
+        pass); then the tighter of the two counts. `ref`: the widths the cuts are judged
+        against (see `Bounder.judge`; default: the hull of these cells)."""
         grid = grid or self.cfg.cells
         Z = cells.variables_box()
         if ref is None:
@@ -382,23 +389,45 @@ class Stepper:
             return self._fresh(cells, full_alpha, grid, ref)
         dec = self.bounder.judge(inherit.out, Z, ref)
         dec.fresh = torch.zeros_like(dec.undecided)
+        dec.pre = inherit.pre  # (a part's states are its parent's: their bounds hold)
         redo = dec.undecided.nonzero()[:, 0]
         if not len(redo):
             return dec
-        new = self._fresh(cells[redo], full_alpha, grid, ref)
+        prior = None if dec.pre is None else tuple(t[redo] for t in dec.pre)
+        new = self._fresh(cells[redo], full_alpha, grid, ref, prior)
         old = tuple(t[redo] for t in dec.out)
         both = new.out[:4] + (torch.maximum(new.out[4], old[4]), torch.minimum(new.out[5], old[5]))
+        pre = new.pre
         new = self.bounder.judge(both, cells[redo].variables_box(), ref)
         new.fresh = torch.ones_like(new.undecided)
+        new.pre = pre
         return _replace(dec, redo, new)
 
-    def _fresh(self, cells: Cells, full_alpha: bool, grid: int, ref: Tensor) -> Decision:
-        """CROWN on every cell, in batches."""
-        jobs = [(cells[s], full_alpha, grid, ref) for s in self._chunks(cells.batch, grid)]
+    def _fresh(self, cells: Cells, full_alpha: bool, grid: int, ref: Tensor, prior=None):
+        """CROWN on every cell, in batches (from the activations' bounds `prior`, one row per
+        cell, or None)."""
+        chunks = self._chunks(cells.batch, grid)
+        order = None
+        if len(chunks) > 1:
+            # alike cells batched together: a batch's CROWN passes take as many rows per cell
+            # as its neediest cell has neurons left unstable (by `prior`, else by IBP, which
+            # grows with the cell), and its pixel bounds as many pixels as its widest
+            # footprint has
+            if prior is None:
+                w = cells.hi - cells.lo
+                key = (w / (w.amax(0) + 1e-300)).sum(1)
+            else:  # (neurons whose input may have either sign: a ReLU network's unstable ones)
+                key = ((prior[0] < 0) & (prior[1] > 0)).sum(1).to(DTYPE)
+            order = torch.argsort(key, stable=True)
+            cells = cells[order]
+            prior = None if prior is None else tuple(t[order] for t in prior)
+        priors = [None if prior is None else tuple(t[s] for t in prior) for s in chunks]
+        jobs = [(cells[s], full_alpha, grid, ref, q) for s, q in zip(chunks, priors, strict=True)]
         parts = self._map(self.bounder.crown, jobs)
         self.t_obs += sum(p[1] for p in parts)
         self.t_pol += sum(p[2] for p in parts)
-        return Decision.cat([p[0] for p in parts])
+        dec = Decision.cat([p[0] for p in parts])
+        return dec if order is None else dec[torch.argsort(order)]
 
     # ------------------------------------------------------------------ the dynamics
     def _per_action(self) -> bool:

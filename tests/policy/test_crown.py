@@ -356,3 +356,53 @@ def test_a_cells_bounds_do_not_depend_on_its_batch(seed):
             strict=True,
         ):
             assert ((a[k] - b).abs() <= 1e-12 * (1.0 + b.abs())).all()
+
+
+def _half(box: Box, bits: int) -> Box:
+    """One half of every box along each variable: the lower half where bit k of `bits` is 0
+    (dyadic corners stay dyadic, so the halves lie inside exactly)."""
+    mid = 0.5 * box.lo + 0.5 * box.hi
+    up_ = torch.tensor([(bits >> k) & 1 for k in range(box.dim)], dtype=torch.bool)
+    return Box(torch.where(up_, mid, box.lo), torch.where(up_, box.hi, mid))
+
+
+@settings(max_examples=30, deadline=None)
+@given(c=case, bits=st.integers(0, 2**12 - 1))
+def test_bounds_kept_on_a_box_start_sound_passes_on_the_boxes_inside_it(c, bits):
+    """`keep` and `prior`: the activations' input bounds kept on a box start the passes on a
+    half of it, and those kept there on a half of the half (the reach loop's bisected cells):
+    every generation's outputs hold at sampled points of its own box (corners included), and
+    its kept bounds lie inside its prior. A prior that is wrong for the box (kept on a far
+    away box) changes the outputs: the prior is used."""
+    g = torch.Generator().manual_seed(c["seed"])
+    box = random_box(c["d"], g, c["width"] + 0.1)
+    x = random_affine(box, 12, g, scale=0.7)
+    module = mlp(12, [10] * c["depth"], c["act"], c["seed"], scale=c["scale"])
+    net = Network(module, (12,))
+    _, pre = crown(net, x, keep=True)
+    assert pre[0].shape == (box.batch, 10 * c["depth"])
+    for gen in range(2):
+        box = _half(box, bits >> (6 * gen))
+        xc = LinearBounds(x.lA, x.lb, x.uA, x.ub, box)  # the same functions, on the half
+        out, kept = crown(net, xc, prior=pre, keep=True)
+        z = sample_box(box, 600, g)
+        v = sample_inside(xc, z, g)
+        y = net(v.reshape(-1, 12)).reshape(box.batch, v.shape[1], -1)
+        assert_network_sound(module, v, y, out, z, None, f"CROWN from the prior, generation {gen}")
+        assert (kept[0] >= pre[0]).all() and (kept[1] <= pre[1]).all()
+        pre = kept
+
+
+def test_a_wrong_prior_is_used_and_a_misshapen_one_is_named():
+    g = torch.Generator().manual_seed(3)
+    box = random_box(3, g, 1.0)
+    x = random_affine(box, 12, g)
+    net = Network(mlp(12, [10, 10], "relu", 3), (12,))
+    plain = crown(net, x)
+    far = Box(box.lo + 50.0, box.hi + 50.0)
+    _, wrong = crown(net, random_affine(far, 12, g, offset=40.0), keep=True)
+    fooled = crown(net, x, prior=wrong)
+    assert not torch.equal(fooled.lo, plain.lo)
+    msg = r"prior must be \(lo, hi\), each \(2, 20\).*got \[\(2, 19\)"
+    with pytest.raises(ValueError, match=msg):
+        crown(net, x, prior=(wrong[0][:, 1:], wrong[1][:, 1:]))

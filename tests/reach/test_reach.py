@@ -315,6 +315,45 @@ def _twelve_cells(name, seed):
     return model, env, stepper, Cells.boxes(lo, hi, none, none, torch.arange(12))
 
 
+@pytest.mark.parametrize("name", ["cartpole", "acrobot"])
+def test_cells_batched_by_likeness_keep_their_own_decisions_and_halves_start_from_them(name):
+    """`Stepper.decide` batches alike cells together (sorted by width, or by the neurons
+    their parents' bounds leave unstable) and gives each decision back in its cell's place:
+    12 nested boxes about one centre, largest first, in batches of 3 decide as in one batch
+    (their widths are proportional, so every batch grids them alike: the same bounds up to
+    the flat features' 1e-4). Halves then start from their parents' activation bounds
+    (`Decision.pre`, inside them), and their outputs still hold the deployed actor."""
+    from certgym.bounds import DTYPE, Box
+    from certgym.reach.cells import Cells, bisect
+
+    model, env, stepper, _ = _twelve_cells(name, 1)
+    box = torch.as_tensor(BOXES[name], dtype=DTYPE)
+    c, r = box.mean(1), 0.5 * (box[:, 1] - box[:, 0])
+    s = torch.linspace(1.0, 0.05, 12, dtype=DTYPE)[:, None]
+    lo, hi = c - s * r, c + s * r
+    none = torch.zeros(12, 0, dtype=DTYPE)
+    cells = Cells.boxes(lo, hi, none, none, torch.arange(12))
+    one = stepper.decide(cells)
+    stepper.cfg.batch_cells = 3
+    try:
+        parts = stepper.decide(cells)
+    finally:
+        stepper.cfg.batch_cells = 64
+    width = (one.out[5] - one.out[4]).abs()
+    for a, b in zip(one.out[4:], parts.out[4:], strict=True):
+        assert ((a - b).abs() <= 1e-6 * (1.0 + a.abs()) + 1e-3 * width).all()
+    halves = bisect(cells, one.dim)
+    kids = stepper.decide(halves, one.twice())
+    assert (kids.pre[0] >= one.twice().pre[0]).all() and (kids.pre[1] <= one.twice().pre[1]).all()
+    z = Box(halves.lo, halves.hi).sample(200, generator=torch.Generator().manual_seed(0))
+    for k in range(halves.batch):
+        obs = env.observe(z[k].numpy())
+        with torch.no_grad():
+            y = stepper.pol.module(torch.as_tensor(obs, dtype=torch.float32)).to(DTYPE)
+        n = y.shape[1]
+        assert ((kids.out[4][k, :n] <= y) & (y <= kids.out[5][k, :n])).all(), f"half {k}"
+
+
 @pytest.mark.parametrize("name, seed", [("cartpole", 1), ("acrobot", 2)])
 def test_finer_grid_try_is_sound_and_never_looser(name, seed):
     """`fine_cells`: a cell's decision on a finer pixel grid, inheriting its coarse one, keeps
