@@ -318,6 +318,8 @@ class Bounder:
 
 # image pixels times pixel-grid cells (`ReachConfig.cells`) per batch of cells
 GRID_PIXELS_PER_BATCH = 5_120_000
+# cells per batch of the dynamics in this process
+DYNAMICS_BATCH = 4096
 
 
 class Stepper:
@@ -363,6 +365,15 @@ class Stepper:
         per_cell = self.scene.size**2 * (grid or self.cfg.cells)
         k = min(self.cfg.batch_cells, max(1, GRID_PIXELS_PER_BATCH // per_cell))
         return [slice(s, min(n, s + k)) for s in range(0, n, k)]
+
+    def _dynamics_chunks(self, n: int):
+        # The dynamics' bounds take a few numbers per cell and are computed row by row, so
+        # in this process every cell goes in one batch (its Python overhead paid once: on
+        # the 50 px CartPole run, batches of 64 spent 5 s of 63 in the dynamics); workers
+        # get the policy's batches, to share them out
+        if self.pool is not None:
+            return self._chunks(n)
+        return [slice(s, min(n, s + DYNAMICS_BATCH)) for s in range(0, n, DYNAMICS_BATCH)]
 
     # ------------------------------------------------------------------ the policy
     def decide(
@@ -446,9 +457,9 @@ class Stepper:
             cell, action = dec.possible.nonzero(as_tuple=True)
             inputs = torch.tensor(self.system.inputs, dtype=DTYPE)[action]
             pairs = self.where_possible(cells[cell], dec[cell], action)
-            jobs = [(pairs[s], ("const", inputs[s])) for s in self._chunks(len(cell))]
+            jobs = [(pairs[s], ("const", inputs[s])) for s in self._dynamics_chunks(len(cell))]
         else:
-            jobs = [(cells[s], self._input_of(dec[s])) for s in self._chunks(cells.batch)]
+            jobs = [(cells[s], self._input_of(dec[s])) for s in self._dynamics_chunks(cells.batch)]
         if not jobs:
             return cells[:0]
         parts = self._map(self.bounder.advance, jobs)

@@ -354,6 +354,23 @@ def test_cells_batched_by_likeness_keep_their_own_decisions_and_halves_start_fro
         assert ((kids.out[4][k, :n] <= y) & (y <= kids.out[5][k, :n])).all(), f"half {k}"
 
 
+@pytest.mark.parametrize("name", ["cartpole", "acrobot"])
+def test_the_dynamics_give_each_cell_the_same_successor_in_any_batch(name, monkeypatch):
+    """The dynamics run on all of a step's cells in one batch in this process
+    (`DYNAMICS_BATCH`): each successor is computed row by row, so batches of 5 give the same
+    floats."""
+    import certgym.reach.step as step_mod
+
+    _, _, stepper, cells = _twelve_cells(name, 1)
+    dec = stepper.decide(cells)
+    whole = stepper.successors(cells, dec)
+    monkeypatch.setattr(step_mod, "DYNAMICS_BATCH", 5)
+    parts = stepper.successors(cells, dec)
+    assert whole.batch == parts.batch > 12  # (some cells go on with both actions)
+    for f in ("lA", "lb", "uA", "ub", "lo", "hi"):
+        assert torch.equal(getattr(whole, f), getattr(parts, f)), f
+
+
 @pytest.mark.parametrize("name, seed", [("cartpole", 1), ("acrobot", 2)])
 def test_finer_grid_try_is_sound_and_never_looser(name, seed):
     """`fine_cells`: a cell's decision on a finer pixel grid, inheriting its coarse one, keeps
