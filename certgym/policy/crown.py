@@ -155,7 +155,7 @@ class _Pass:
     def lines_of(self, j: int):
         if j not in self.lines:
             l, u = self.pre[j]
-            self.lines[j] = self.net.ops[j].relaxation.lines(l, u)
+            self.lines[j] = self.net.ops[j].lines(l, u)
         return self.lines[j]
 
     def back(self, k: int, C: Tensor, stop: int, slopes=None, pre=None):
@@ -193,7 +193,7 @@ class _Pass:
                 kl, bl, ku, bu = op.lines_with(l[:, None], u[:, None], slopes[j])
             elif pre is not None and j in pre:
                 l, u = pre[j]
-                kl, bl, ku, bu = (t[:, None] for t in op.relaxation.lines(l, u))
+                kl, bl, ku, bu = (t[:, None] for t in op.lines(l, u))
             else:
                 kl, bl, ku, bu = (t[:, None] for t in self.lines_of(j))
             lp, ln = flat.clamp(min=0), flat.clamp(max=0)

@@ -4,6 +4,8 @@ outer composition of symbolic reach cells."""
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from helpers import random_affine, random_box, sample_box, sample_inside
@@ -224,6 +226,47 @@ def test_relu_lines_with_slopes_hold_exactly(neg):
         scale = 16 * 2.0**-53 * mag
         assert float(min(hs_l)) - float(bl[i]) <= scale + 1e-299
         assert float(bu[i]) - float(max(hs_u)) <= scale + 1e-299
+
+
+def test_relu_lines_in_closed_form_take_the_tables_slopes_and_hold_exactly():
+    """CROWN's ReLU lines (`ActOp.lines`, closed form) have the slopes the relaxation table's
+    search picks (lower 1, 0 or the chord by the sign of l + u, upper the chord), hold in exact
+    rationals at the corners, the kink and random points of degenerate, tiny, stable,
+    straddling, symmetric, huge and subnormal intervals, and have offsets within the table's
+    by rounding pads; infinite ends go to the table. The interval is relu's, exactly."""
+    from fractions import Fraction
+
+    from certgym.bounds.relax import RELU
+    from certgym.policy.layers import _relu
+
+    op = _relu(torch.nn.ReLU(), (1,))
+    g = torch.Generator().manual_seed(1)
+    base_l = [-1.0, 0.0, 2.0, -3.0, -1e-12, -1e6, -0.3, 5.0, -1e12, 1e-300, -7.0, -2.0, 0.0]
+    base_u = [1.0, 0.0, 3.0, -1.0, 1e-12, 1e7, 1e-300, 5.0, 3e11, 2e-300, 7.0, 2.0, 4.0]
+    rl = torch.randn(40, generator=g, dtype=DTYPE) * 10.0 ** torch.randint(-3, 6, (40,))
+    l = torch.cat([torch.tensor(base_l, dtype=DTYPE), rl])
+    u = torch.cat([torch.tensor(base_u, dtype=DTYPE), rl + torch.rand(40, generator=g) * 5])
+    kl, bl, ku, bu = op.lines(l, u)
+    tl, tbl, tu, tbu = RELU.lines(l, u)
+    assert torch.equal(kl, tl)
+    # (on a narrow interval the table's upper line takes the derivative at the midpoint)
+    wide = (u - l) > 1e-9 * (1.0 + torch.maximum(l.abs(), u.abs()))
+    assert torch.allclose(ku[wide], tu[wide], rtol=1e-15, atol=0)
+    pad = 32 * 2.0**-53 * (l.abs() + u.abs()) + 1e-299  # no looser than the table's
+    assert (bl >= tbl - pad).all() and (bu[wide] <= tbu[wide] + pad[wide]).all()
+    for i in range(len(l)):
+        pts = [l[i], u[i], torch.clamp(torch.zeros((), dtype=DTYPE), l[i], u[i])]
+        pts += list(l[i] + torch.rand(16, generator=g, dtype=DTYPE) * (u[i] - l[i]))
+        for v in pts:
+            v = Fraction(float(min(max(v, l[i]), u[i])))
+            f = max(v, Fraction(0))
+            assert Fraction(float(kl[i])) * v + Fraction(float(bl[i])) <= f, i
+            assert f <= Fraction(float(ku[i])) * v + Fraction(float(bu[i])), i
+    lo, hi = op.interval(l, u)
+    assert torch.equal(lo, torch.relu(l)) and torch.equal(hi, torch.relu(u))
+    inf = torch.tensor([-math.inf, -1.0], dtype=DTYPE), torch.tensor([1.0, math.inf], dtype=DTYPE)
+    for a, b in zip(op.lines(*inf), RELU.lines(*inf), strict=True):
+        assert torch.allclose(a, b, rtol=0, atol=0, equal_nan=True)
 
 
 @pytest.mark.parametrize("n_affine", [2, 3])
