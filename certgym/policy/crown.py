@@ -353,12 +353,14 @@ def crown(
         outer: LinearBounds (B, d) of the input box's d variables in other variables; the
             result is then linear in those (over `outer.box`).
         prior: known bounds of every activation's input, (lo, hi) each (B, N) (the
-            activations in order, each flattened; what `keep` returns), valid on every input
-            this call's bounds cover: those of a cell that holds this one, such as the cell a
-            bisection cut it from. They are intersected with this call's intervals before
-            each layer's CROWN pass, so a neuron they already show stable (whose relaxation
-            is the activation itself) needs no pass, and every activation's bounds lie
-            inside the prior's.
+            activations in order, each flattened; what `keep` returns), valid at every input
+            the result must hold for (for the reach loop: the real observations of the
+            cell's states), such as those kept on a cell that holds this one (the cell a
+            bisection cut it from: its bounds hold at all of its states' observations, though
+            the pixel bounds of the two differ). The result then holds at those inputs.
+            They are intersected with this call's intervals before each layer's CROWN pass,
+            so a neuron they already show stable (whose relaxation is the activation itself)
+            needs no pass, and every activation's bounds lie inside the prior's.
         keep: also return the activations' input bounds in that form: (bounds, (lo, hi)).
     """
     config = config or CrownConfig()
@@ -397,7 +399,10 @@ def crown(
         op = net.ops[j]
         if not op.affine:
             if prior is not None:
-                lo, hi = (t.to(cur[0].dtype).reshape(cur[0].shape) for t in prior[j])
+                lo, hi = (
+                    t.to(device=cur[0].device, dtype=cur[0].dtype).reshape(cur[0].shape)
+                    for t in prior[j]
+                )
                 cur = (torch.maximum(cur[0], lo), torch.minimum(cur[1], hi))
             # only neurons whose relaxation on the interval so far is inexact need CROWN
             need = op.inexact(cur[0], cur[1]).reshape(B, -1)

@@ -393,7 +393,7 @@ class ActOp(Op):
         if not self._plain_relu():
             return self.relaxation.lines(l, u)
         s = l + u
-        if not bool(torch.isfinite(s).all()):  # (the table handles infinite ends)
+        if not bool(torch.isfinite(l.abs() + u.abs()).all()):  # (the table's: huge or infinite)
             return self.relaxation.lines(l, u)
         w = u - l
         flat = w > 0

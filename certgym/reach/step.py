@@ -64,9 +64,10 @@ class Decision:
         still possible, the least (margin - lower) / (upper - lower)); 0 where decided, inf
         for continuous actions.
     fresh: (B,) whether CROWN ran on this very cell (else the bounds are its parent's).
-    pre: the bounds of the actor's activation inputs on each cell, (lo, hi) each (B, N)
-        (`crown`'s `keep`; a bisected cell's halves inherit them, and their CROWN passes start
-        from them: `crown`'s `prior`); None where not known.
+    pre: bounds of the actor's activation inputs on each cell, (lo, hi) each (B, N)
+        (`crown`'s `keep`: the cell's own where CROWN ran on it, else its parent's, which hold
+        on it too); a bisected cell's halves inherit them, and their CROWN passes start from
+        them (`crown`'s `prior`). None for a whole Decision made without them.
     """
 
     out: tuple
@@ -432,7 +433,8 @@ class Stepper:
             order = torch.argsort(key, stable=True)
             cells = cells[order]
             prior = None if prior is None else tuple(t[order] for t in prior)
-        priors = [None if prior is None else tuple(t[s] for t in prior) for s in chunks]
+        # (copies: a slice is a view, and a worker would be sent its whole storage)
+        priors = [None if prior is None else tuple(t[s].clone() for t in prior) for s in chunks]
         jobs = [(cells[s], full_alpha, grid, ref, q) for s, q in zip(chunks, priors, strict=True)]
         parts = self._map(self.bounder.crown, jobs)
         self.t_obs += sum(p[1] for p in parts)

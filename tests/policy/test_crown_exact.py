@@ -264,7 +264,10 @@ def test_relu_lines_in_closed_form_take_the_tables_slopes_and_hold_exactly():
             assert f <= Fraction(float(ku[i])) * v + Fraction(float(bu[i])), i
     lo, hi = op.interval(l, u)
     assert torch.equal(lo, torch.relu(l)) and torch.equal(hi, torch.relu(u))
-    inf = torch.tensor([-math.inf, -1.0], dtype=DTYPE), torch.tensor([1.0, math.inf], dtype=DTYPE)
+    inf = (
+        torch.tensor([-math.inf, -1.0, -1e308], dtype=DTYPE),
+        torch.tensor([1.0, math.inf, 1.7e308], dtype=DTYPE),
+    )  # (infinite ends, and |l| + |u| past float64's range)
     for a, b in zip(op.lines(*inf), RELU.lines(*inf), strict=True):
         assert torch.allclose(a, b, rtol=0, atol=0, equal_nan=True)
 

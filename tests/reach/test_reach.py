@@ -354,6 +354,71 @@ def test_cells_batched_by_likeness_keep_their_own_decisions_and_halves_start_fro
         assert ((kids.out[4][k, :n] <= y) & (y <= kids.out[5][k, :n])).all(), f"half {k}"
 
 
+def test_halves_of_a_relu_actor_skip_the_neurons_their_parents_show_stable(monkeypatch):
+    """With the paper's ReLU actor (sharpened), halves start from their parents' activation
+    bounds: fewer neurons get a CROWN pass than without them, every bound lies inside the
+    parent's, and the logit bounds hold the deployed float32 actor at sampled states of every
+    half (the corners included), in batches of 4."""
+    import importlib
+
+    from certgym.bounds import DTYPE, Box
+    from certgym.dynamics import get_system
+    from certgym.reach.cells import Cells, bisect, partition_box
+    from certgym.reach.step import Deployed, Stepper, hull_widths
+
+    env = make_env("cartpole", image_size=SIZE)
+    model = PPO(
+        "MlpPolicy",
+        env,
+        policy_kwargs=policy_kwargs("paper6", center=env),
+        device="cpu",
+        seed=3,
+        n_steps=64,
+    )
+    with torch.no_grad():
+        for p in model.policy.mlp_extractor.policy_net.parameters():
+            p.mul_(2.0)
+    stepper = Stepper(Deployed(model, None), env.scene, get_system("cartpole"), env, _cfg())
+    stepper.cfg.batch_cells = 4
+    box = np.array(BOXES["cartpole"])
+    clo, chi = partition_box(box[:, 0], box[:, 1], 12)
+    none = torch.zeros(12, 0, dtype=DTYPE)
+    cells = Cells.boxes(
+        torch.as_tensor(clo, dtype=DTYPE),
+        torch.as_tensor(chi, dtype=DTYPE),
+        none,
+        none,
+        torch.arange(12),
+    )
+    parent = stepper.decide(cells)
+    halves, inherit = bisect(cells, parent.dim), parent.twice()
+    ref = hull_widths(halves.variables_box())
+    needed = []
+    crown_mod = importlib.import_module("certgym.policy.crown")  # (not the function)
+    real = crown_mod._crown_layer
+
+    def counting(p, k, chunk, shallow=False, need=None):
+        needed.append(int(need.sum()))
+        return real(p, k, chunk, shallow, need)
+
+    monkeypatch.setattr(crown_mod, "_crown_layer", counting)
+    kids = stepper._fresh(halves, False, stepper.cfg.cells, ref, inherit.pre)  # CROWN on all
+    with_prior = sum(needed)
+    needed.clear()
+    stepper._fresh(halves, False, stepper.cfg.cells, ref)
+    assert 0 < with_prior < sum(needed)
+    assert (kids.pre[0] >= inherit.pre[0]).all() and (kids.pre[1] <= inherit.pre[1]).all()
+    z = Box(halves.lo, halves.hi).sample(
+        200, generator=torch.Generator().manual_seed(1), corners=True
+    )
+    for k in range(halves.batch):
+        obs = env.observe(z[k].numpy())
+        with torch.no_grad():
+            y = stepper.pol.module(torch.as_tensor(obs, dtype=torch.float32)).to(DTYPE)
+        n = y.shape[1]
+        assert ((kids.out[4][k, :n] <= y) & (y <= kids.out[5][k, :n])).all(), f"half {k}"
+
+
 @pytest.mark.parametrize("name", ["cartpole", "acrobot"])
 def test_the_dynamics_give_each_cell_the_same_successor_in_any_batch(name, monkeypatch):
     """The dynamics run on all of a step's cells in one batch in this process
