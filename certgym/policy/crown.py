@@ -340,7 +340,7 @@ def crown(
     outer: LinearBounds | None = None,
     prior: tuple[Tensor, Tensor] | None = None,
     keep: bool = False,
-):
+) -> LinearBounds | tuple[LinearBounds, tuple[Tensor, Tensor]]:
     """Bounds of `C @ net(x)` as LinearBounds (B, c) in the box variables.
 
     Args:

@@ -386,10 +386,10 @@ class ActOp(Op):
     def lines(self, l: Tensor, u: Tensor):
         """CROWN's relaxation lines on [l, u]: the relaxation table's; a ReLU's in closed form
         (`lines_with`, about 6 times faster than the table's search over candidate slopes),
-        with the table's choice of slopes: below, 1 where l + u > 0, 0 where l + u < 0 and
-        the chord where l + u = 0 (the candidate line highest at the midpoint, the first of
-        equals; 0 on a narrow or stable interval), above the chord, each offset padded for its
-        rounding."""
+        with the table's choice of slopes: below, 1 where l + u > 0, 0 where l + u < 0 and,
+        where l + u = 0, the chord (0 on a narrow or stable interval): the candidate line
+        highest at the midpoint, the first of equals; above, the chord; each offset padded
+        for its rounding."""
         if not self._plain_relu():
             return self.relaxation.lines(l, u)
         s = l + u

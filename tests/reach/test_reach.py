@@ -31,14 +31,14 @@ SIZE = 10
 SINGLE = dict(mode="tight", max_cells=1, split_depth=0)  # today's single-box reach
 
 
-def tiny_policy(name, seed=0, sharpen=4.0):
-    """A small SB3 policy with random, sharpened weights, so its action changes inside the
-    boxes (and discrete actions are often undecided)."""
+def tiny_policy(name, seed=0, sharpen=4.0, preset="tiny"):
+    """A small SB3 policy (or another preset's) with random, sharpened weights, so its action
+    changes inside the boxes (and discrete actions are often undecided)."""
     env = make_env(name, image_size=SIZE)
     model = PPO(
         "MlpPolicy",
         env,
-        policy_kwargs=policy_kwargs("tiny", center=env),
+        policy_kwargs=policy_kwargs(preset, center=env),
         device="cpu",
         seed=seed,
         n_steps=64,
@@ -323,7 +323,7 @@ def test_cells_batched_by_likeness_keep_their_own_decisions_and_halves_start_fro
     (their widths are proportional, so every batch grids them alike: the same bounds up to
     the flat features' 1e-4). Halves then start from their parents' activation bounds
     (`Decision.pre`, inside them), and their outputs still hold the deployed actor."""
-    from certgym.bounds import DTYPE, Box
+    from certgym.bounds import DTYPE
     from certgym.reach.cells import Cells, bisect
 
     model, env, stepper, _ = _twelve_cells(name, 1)
@@ -345,13 +345,21 @@ def test_cells_batched_by_likeness_keep_their_own_decisions_and_halves_start_fro
     halves = bisect(cells, one.dim)
     kids = stepper.decide(halves, one.twice())
     assert (kids.pre[0] >= one.twice().pre[0]).all() and (kids.pre[1] <= one.twice().pre[1]).all()
-    z = Box(halves.lo, halves.hi).sample(200, generator=torch.Generator().manual_seed(0))
-    for k in range(halves.batch):
+    _assert_logits_hold(stepper, env, halves, kids)
+
+
+def _assert_logits_hold(stepper, env, cells, dec, n=200):
+    """The deployed float32 actor's logits at n sampled states of every cell (its corners
+    first) lie inside the decision's logit bounds."""
+    from certgym.bounds import DTYPE, Box
+
+    z = Box(cells.lo, cells.hi).sample(n, generator=torch.Generator().manual_seed(0), corners=True)
+    for k in range(cells.batch):
         obs = env.observe(z[k].numpy())
         with torch.no_grad():
             y = stepper.pol.module(torch.as_tensor(obs, dtype=torch.float32)).to(DTYPE)
-        n = y.shape[1]
-        assert ((kids.out[4][k, :n] <= y) & (y <= kids.out[5][k, :n])).all(), f"half {k}"
+        m = y.shape[1]
+        assert ((dec.out[4][k, :m] <= y) & (y <= dec.out[5][k, :m])).all(), f"cell {k}"
 
 
 def test_halves_of_a_relu_actor_skip_the_neurons_their_parents_show_stable(monkeypatch):
@@ -361,23 +369,13 @@ def test_halves_of_a_relu_actor_skip_the_neurons_their_parents_show_stable(monke
     half (the corners included), in batches of 4."""
     import importlib
 
-    from certgym.bounds import DTYPE, Box
+    from certgym.bounds import DTYPE
     from certgym.dynamics import get_system
     from certgym.reach.cells import Cells, bisect, partition_box
     from certgym.reach.step import Deployed, Stepper, hull_widths
 
     env = make_env("cartpole", image_size=SIZE)
-    model = PPO(
-        "MlpPolicy",
-        env,
-        policy_kwargs=policy_kwargs("paper6", center=env),
-        device="cpu",
-        seed=3,
-        n_steps=64,
-    )
-    with torch.no_grad():
-        for p in model.policy.mlp_extractor.policy_net.parameters():
-            p.mul_(2.0)
+    model = tiny_policy("cartpole", seed=3, sharpen=2.0, preset="paper6")
     stepper = Stepper(Deployed(model, None), env.scene, get_system("cartpole"), env, _cfg())
     stepper.cfg.batch_cells = 4
     box = np.array(BOXES["cartpole"])
@@ -408,15 +406,7 @@ def test_halves_of_a_relu_actor_skip_the_neurons_their_parents_show_stable(monke
     stepper._fresh(halves, False, stepper.cfg.cells, ref)
     assert 0 < with_prior < sum(needed)
     assert (kids.pre[0] >= inherit.pre[0]).all() and (kids.pre[1] <= inherit.pre[1]).all()
-    z = Box(halves.lo, halves.hi).sample(
-        200, generator=torch.Generator().manual_seed(1), corners=True
-    )
-    for k in range(halves.batch):
-        obs = env.observe(z[k].numpy())
-        with torch.no_grad():
-            y = stepper.pol.module(torch.as_tensor(obs, dtype=torch.float32)).to(DTYPE)
-        n = y.shape[1]
-        assert ((kids.out[4][k, :n] <= y) & (y <= kids.out[5][k, :n])).all(), f"half {k}"
+    _assert_logits_hold(stepper, env, halves, kids)
 
 
 @pytest.mark.parametrize("name", ["cartpole", "acrobot"])
