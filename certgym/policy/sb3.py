@@ -81,8 +81,15 @@ class CenteredExtractor(BaseFeaturesExtractor):
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
         # (obs - reference) * scale, the product in place: the same two roundings, without
-        # a second batch-sized array (at 25 px and 1000 states that is 4x faster)
-        return (observations.flatten(1) - self.reference).mul_(self.scale)
+        # a second batch-sized array (at 25 px and 1000 states that is 4x faster); and only
+        # from the first scale that is not 1 on (x * 1 == x exactly: at 25 px the pixels'
+        # scale is 1, so only the velocities are multiplied)
+        out = observations.flatten(1) - self.reference
+        scaled = (self.scale != 1.0).nonzero()
+        if len(scaled):
+            k = int(scaled[0, 0])
+            out[:, k:].mul_(self.scale[k:])
+        return out
 
 
 def centering(env, pixel_scale: float | None = None) -> dict:

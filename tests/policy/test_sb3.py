@@ -415,3 +415,21 @@ def test_unsupported_activations_are_refused_by_name(act):
     model = PPO("MlpPolicy", env, policy_kwargs=kw, device="cpu", n_steps=64)
     with pytest.raises(ValueError, match=f"Unsupported layer for CROWN: {act.__name__}"):
         Network(extract_actor(model), env.observation_space.shape)
+
+
+@pytest.mark.parametrize("scale_pixels", [1.0, 0.25])
+def test_centered_extractor_computes_obs_minus_reference_times_scale_bit_for_bit(scale_pixels):
+    """The extractor multiplies only from its first scale that is not 1 on; the floats are
+    (obs - reference) * scale's, bit for bit, on random, signed-zero, subnormal, huge and
+    infinite observations, whether the pixels' scale is 1 or not."""
+    g = torch.Generator().manual_seed(0)
+    n = 30
+    ref = torch.rand(n, generator=g)
+    scale = torch.full((n,), scale_pixels)
+    scale[-3:] = torch.tensor([0.1, 1.0, 3.0])  # the velocities' (one of them 1)
+    ext = CenteredExtractor(spaces.Box(-np.inf, np.inf, (n,), np.float32), ref, scale)
+    obs = torch.randn(64, n, generator=g) * 10.0 ** torch.randint(-40, 39, (64, n))
+    obs[0], obs[1, :4] = ref, torch.tensor([-0.0, 1e-45, float("inf"), -3e38])
+    want = (obs - ref) * scale
+    got = ext(obs)
+    assert torch.equal(got.view(torch.int32), want.view(torch.int32))
