@@ -406,7 +406,7 @@ class ActOp(Op):
         narrow = w <= 1e-9 * (1.0 + torch.maximum(l.abs(), u.abs()))
         mid = torch.where(narrow | (l >= 0) | (u <= 0), 0.0, chord)
         kl = torch.where(s > 0, 1.0, torch.where(s < 0, 0.0, mid))
-        return self.lines_with(l, u, (kl, None))
+        return self.lines_with(l, u, (kl, chord))  # (the chord `lines_with` would compute)
 
     def lines_with(self, l: Tensor, u: Tensor, slopes):
         """Lines with the given slopes (kl, ku) and exact offsets on [l, u] (alpha-CROWN); ku
