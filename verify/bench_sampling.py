@@ -131,13 +131,14 @@ def main(argv=None) -> None:
         f"Machine: {machine_info()}",
         "",
         "| torch threads | base commit " + args.base + " (best) | this checkout (best) | "
-        "speed-up | all runs, base | all runs, this |",
-        "|---|---|---|---|---|---|",
+        "speed-up | speed-up of the medians | all runs, base | all runs, this |",
+        "|---|---|---|---|---|---|---|",
     ]
     for threads, times in rows:
         tb, tt = min(times["base"]), min(times["this"])
+        mb, mt = np.median(times["base"]), np.median(times["this"])
         lines.append(
-            f"| {threads} | {tb:.3f} | {tt:.3f} | {tb / tt:.1f}x | "
+            f"| {threads} | {tb:.3f} | {tt:.3f} | {tb / tt:.1f}x | {mb / mt:.1f}x | "
             f"{', '.join(f'{t:.3f}' for t in times['base'])} | "
             f"{', '.join(f'{t:.3f}' for t in times['this'])} |"
         )
@@ -158,12 +159,15 @@ def main(argv=None) -> None:
         "(`System.step_batch`; Acrobot one state at a time), and renders and runs SB3's "
         "predict (its own steps on each chunk's array, without the copy its `obs_to_tensor` "
         "makes: `certgym.reach.deployed.Deployed.act`) in chunks of "
-        "`certgym.reach.check.SIM_CHUNK` states, whose arrays stay in the caches. With 2 "
-        "torch threads the chunks form one group per thread, each run through all steps on "
-        "its own thread (with its own copies of the env and the SB3 policy). The renderer "
-        "draws each entity only on the pixels around its non-zero texels (`Entity.support`; "
-        "CartPole's pole on 6 x 3 pixels instead of 10 x 7). Both runs keep freed memory as "
-        "the main command does (`certgym.utils.kept_heap`, where the code has it).",
+        "`certgym.reach.check.SIM_CHUNK` states, each chunk rendered into one array that the "
+        "policy reads while it is still in the caches. With 2 torch threads the chunks form "
+        "one group per core, each run through all steps on its own: the first on the calling "
+        "thread, the second in a forked process (two threads of one process hand Python's "
+        "lock to each other at every NumPy and torch call). The renderer draws each entity "
+        "only on the pixels around its non-zero texels (`Entity.support`; CartPole's pole on "
+        "6 x 3 pixels instead of 10 x 7), and reads the first moving entity's background from "
+        "the base image. Both runs keep freed memory as the main command does "
+        "(`certgym.utils.kept_heap`, where the code has it).",
         "",
         f"Reproduce: `python verify/bench_sampling.py --base {args.base}"
         + ("" if args.env == "cartpole" else f" --env {args.env}")

@@ -15,8 +15,14 @@ Reach boxes of wrapped angles are arcs; to compare, a sampled angle is shifted i
 from __future__ import annotations
 
 import copy
+import gc
 import math
+import pickle
+import signal
+import sys
 import threading
+import traceback
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 
@@ -76,9 +82,10 @@ def simulate(
 
     The states go in chunks of at most `SIM_CHUNK`, whose arrays stay in the caches. With
     several torch threads, consecutive chunks form one group per thread, and each group runs
-    its whole trajectories on its own thread (the first on the calling thread; one torch
-    thread each; its own copy of the environment and of the policy, since SB3's `predict`
-    keeps its distribution on the policy). Every state's image, action and next state are
+    its whole trajectories on its own core (the first on the calling thread, the others in
+    forked processes where `_forkable`, else on threads of this process; one torch thread
+    each; its own copy of the environment and of the policy, since SB3's `predict` keeps its
+    distribution on the policy). Every state's image, action and next state are
     what one call on the whole batch gives, since each is a function of that state alone (the
     nuisance is drawn for all steps first, in the order the steps would draw it), so the
     grouping changes no result."""
@@ -94,18 +101,24 @@ def simulate(
     # enough chunks for every thread, where each keeps SIM_SPLIT states or more
     n_chunks = max(-(-N // SIM_CHUNK), min(threads, N // SIM_SPLIT), 1)
     edges = np.linspace(0, N, n_chunks + 1).round().astype(int)
-    # each group's policy and env (an env that cannot be copied, or a policy that cannot be
-    # replicated, keeps every state on this thread)
+    # each group's policy and env: a forked group's are the fork's own copies of this one's;
+    # on threads, copies and replicas (an env that cannot be copied, or a policy that cannot
+    # be replicated, keeps every state on this thread)
+    n_groups = min(threads, n_chunks)
+    forked = n_groups > 1 and _forkable()
     pols, envs = [pol], [_live_env(wrapper)]
-    try:
-        for _ in range(1, min(threads, n_chunks)):
-            envs.append(_live_env(wrapper))
-            pols.append(pol.replica())
-    except Exception:  # noqa: BLE001 (one group is always possible)
-        del envs[1:], pols[1:]
-    if any(e is wrapper.unwrapped for e in envs):
-        del envs[1:], pols[1:]
-    n_groups = len(pols)
+    if forked:
+        pols, envs = pols * n_groups, envs * n_groups
+    else:
+        try:
+            for _ in range(1, n_groups):
+                envs.append(_live_env(wrapper))
+                pols.append(pol.replica())
+        except Exception:  # noqa: BLE001 (one group is always possible)
+            del envs[1:], pols[1:]
+        if any(e is wrapper.unwrapped for e in envs):
+            del envs[1:], pols[1:]
+        n_groups = len(pols)
     at = np.linspace(0, n_chunks, n_groups + 1).round().astype(int)
     groups = [edges[a : b + 1] for a, b in zip(at[:-1], at[1:], strict=True)]
 
@@ -117,18 +130,22 @@ def simulate(
         a, b = groups[k][0], groups[k][-1]
         mine, live = pols[k], envs[k]
         spans = [slice(c - a, d - a) for c, d in zip(groups[k][:-1], groups[k][1:], strict=True)]
-        # an array of its own per chunk: each starts aligned, as predict's own copy does
+        # one array for the chunks' images in turn (each chunk's the array's first rows, so it
+        # starts aligned, as predict's own copy does): a chunk's images are still in the caches
+        # when the policy reads them
         shape = wrapper.observation_space.shape
-        obs = [np.empty((s.stop - s.start, *shape), dtype=np.float32) for s in spans]
+        buf = np.empty((max(s.stop - s.start for s in spans), *shape), dtype=np.float32)
         xs = [x0[a:b]]
         for t in range(horizon):
             if stop.is_set():
                 return None
             x, w = xs[-1], None if nuis is None else nuis[t, a:b]
-            for s, o in zip(spans, obs, strict=True):
+            acts = []
+            for s in spans:
+                o = buf[: s.stop - s.start]
                 wrapper.observe(x[s], None if w is None else w[s], out=o)
-            actions = np.concatenate([mine.act(o) for o in obs])
-            xs.append(_step(system, live, x, actions))
+                acts.append(np.array(mine.act(o)))  # (a copy: o is rewritten next)
+            xs.append(_step(system, live, x, np.concatenate(acts)))
             tick()
         return np.stack(xs)
 
@@ -143,6 +160,8 @@ def simulate(
 
     if n_groups == 1:
         parts = [roll(0, tick)]
+    elif forked:
+        parts = _roll_forked(roll, n_groups, tick)
     else:
 
         def guarded(k: int):  # a pool group: its error stops the others too
@@ -164,6 +183,119 @@ def simulate(
     for _ in steps:  # the end of the loop, which a log's progress line reports
         pass
     return np.concatenate(parts, axis=1)
+
+
+def _forkable() -> bool:
+    """Whether the groups but the first run in forked processes: `SIM_FORK`, on Linux (where
+    fork is safe for NumPy and torch on the CPU), with CUDA not started (a forked child
+    cannot use it)."""
+    import multiprocessing as mp
+
+    return (
+        SIM_FORK
+        and sys.platform.startswith("linux")
+        and "fork" in mp.get_all_start_methods()
+        and not torch.cuda.is_initialized()
+    )
+
+
+def _roll_forked(roll, n_groups: int, tick) -> list:
+    """Groups 1 .. n_groups - 1 of `simulate` in forked processes, group 0 on this thread;
+    their trajectories in order.
+
+    Why processes: the renderer and SB3's predict are hundreds of NumPy and torch calls per
+    chunk, each of which lets go of Python's lock and takes it back; two threads hand the
+    lock to each other at every one of them. Measured on CartPole 25 px, 2000 trajectories,
+    T = 10, on a 2-core VM: one thread 0.15 to 0.18 s, two groups on threads 0.22 to 0.27 s
+    (slower than one), forked 0.145 to 0.20 s. A fork costs a few milliseconds, and each
+    page either process writes afterwards is copied once.
+
+    A child inherits the states, the nuisance draws, the env and the policy as they are at
+    the fork (its own copies: no replica is made), runs one torch thread, ignores Ctrl-C
+    (the calling process decides) and sends back its trajectories or its error, which is
+    raised here as soon as this thread's group reaches its next step (or once it is done).
+    A child that dies without a word (a crash in user code, or a resource that does not
+    survive a fork) has its group run again on this thread, with a warning. An error here,
+    Ctrl-C included, terminates the children."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    kids, got = [], {}  # (process, our end of its pipe) per group 1.., and what came back
+
+    def collect(k: int, wait: bool) -> None:
+        proc, conn = kids[k - 1]
+        if k in got or not (wait or conn.poll()):
+            return
+        try:
+            ok, value, trace = pickle.loads(conn.recv_bytes())
+        except (EOFError, OSError):  # (it died without sending anything)
+            proc.join(5.0)
+            warnings.warn(
+                f"simulate: the process of trajectory group {k} stopped without a result "
+                f"(exit code {proc.exitcode}); running that group in this process",
+                RuntimeWarning,
+                stacklevel=4,
+            )
+            with _torch_threads(1):
+                value, ok = roll(k, lambda: None), True
+        if not ok:
+            raise value from _ChildTraceback(trace)
+        got[k] = value
+
+    def watched():  # this group's tick also picks up the children's results, errors first
+        tick()
+        for k in range(1, n_groups):
+            collect(k, wait=False)
+
+    try:
+        with warnings.catch_warnings():
+            # (Python 3.12+ warns about any fork of a process with threads; torch's OpenMP
+            # pool is one, and the child runs no parallel region: one torch thread)
+            warnings.filterwarnings("ignore", r"This process .* is multi-threaded", Warning)
+            for k in range(1, n_groups):
+                ours, theirs = ctx.Pipe(duplex=False)
+                proc = ctx.Process(
+                    target=_sim_child, args=(roll, k, theirs), name=f"certgym-sim-{k}", daemon=True
+                )
+                proc.start()
+                theirs.close()
+                kids.append((proc, ours))
+        with _torch_threads(1):
+            parts = [roll(0, watched)]
+        for k in range(1, n_groups):
+            collect(k, wait=True)
+        return parts + [got[k] for k in range(1, n_groups)]
+    finally:
+        for proc, conn in kids:
+            if proc.is_alive():
+                proc.terminate()
+            proc.join()
+            conn.close()
+
+
+class _ChildTraceback(Exception):
+    """The traceback of an error raised in a forked child (as its cause in the parent)."""
+
+    def __str__(self) -> str:
+        return f"\n(in the sampled check's forked process)\n{self.args[0]}"
+
+
+def _sim_child(roll, k: int, conn) -> None:
+    """A forked child of `_roll_forked`: group k's trajectories, or its error, down the pipe."""
+    gc.disable()  # (a collection would touch every object, copying the parent's heap pages)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    torch.set_num_threads(1)
+    try:
+        msg = (True, roll(k, lambda: None), None)
+    except BaseException as err:  # noqa: BLE001 (raised in the parent, with this traceback)
+        msg = (False, err, traceback.format_exc())
+    try:
+        blob = pickle.dumps(msg, pickle.HIGHEST_PROTOCOL)
+    except Exception:  # noqa: BLE001 (an error that does not pickle: its type and message)
+        err = msg[1]
+        blob = pickle.dumps((False, RuntimeError(f"{type(err).__name__}: {err}"), msg[2]))
+    conn.send_bytes(blob)
+    conn.close()
 
 
 def _step(system, env, x: np.ndarray, actions: np.ndarray) -> np.ndarray:
@@ -197,6 +329,9 @@ def _torch_threads(n: int):
 # fewest states a chunk is cut to so that every torch thread gets one
 SIM_CHUNK = 1024
 SIM_SPLIT = 256
+# Whether the groups of a check on several threads run in forked processes where the
+# platform allows (`_forkable`); False: on threads of this process
+SIM_FORK = True
 
 
 def _in_frames(samples: np.ndarray, boxes: np.ndarray, wrapped) -> np.ndarray:

@@ -351,7 +351,14 @@ class Renderer:
             out, (out.shape[0], 3, n - H + 1, n - W + 1, H, W), st + st[2:]
         )
         at = (live, slice(None), top[:, 0], top[:, 1])
-        new = windows[at].astype(np.float64)  # (V, 3, H, W)
+        if i == self._layers[0]:  # every image is still the base: read it from the base
+            bs = self._base.strides
+            bw = np.lib.stride_tricks.as_strided(
+                self._base, (3, n - H + 1, n - W + 1, H, W), bs + bs[1:]
+            )
+            new = bw[:, top[:, 0], top[:, 1]].transpose(1, 0, 2, 3).astype(np.float64)
+        else:
+            new = windows[at].astype(np.float64)  # (V, 3, H, W)
         new *= 1.0 - samples[:, 3:4]
         new += samples[:, :3]
         windows[at] = new

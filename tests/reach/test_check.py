@@ -19,24 +19,36 @@ warnings.filterwarnings("ignore", category=UserWarning)
 
 
 @pytest.mark.parametrize(
-    "name, nuisance, threads",
+    "name, nuisance, threads, fork",
     [
-        ("cartpole", None, 1),
-        ("cartpole", None, 2),
-        ("acrobot", {"camera_dx": [-1.0, 1.0]}, 2),
-        ("pendulum", None, 2),
+        ("cartpole", None, 1, True),
+        ("cartpole", None, 2, True),
+        ("cartpole", None, 2, False),
+        ("acrobot", {"camera_dx": [-1.0, 1.0]}, 2, True),
+        ("pendulum", None, 2, True),
+        ("pendulum", None, 2, False),
     ],
 )
-def test_sampled_check_is_the_real_closed_loop_state_by_state(name, nuisance, threads, monkeypatch):
-    """`simulate`, in chunks of 7 states, with one or two torch threads, gives exactly what
-    the plain closed loop gives state by state: the wrapper's own image of that one state
-    (with the step's nuisance draw), SB3's `predict` on it, and Gymnasium's own `step` from
-    that state (continuous actions: to the float32 rounding of a batched forward pass)."""
+def test_sampled_check_is_the_real_closed_loop_state_by_state(
+    name, nuisance, threads, fork, monkeypatch
+):
+    """`simulate`, in chunks of 7 states, with one or two torch threads (its second group in
+    a forked process, or on a thread), gives exactly what the plain closed loop gives state
+    by state: the wrapper's own image of that one state (with the step's nuisance draw),
+    SB3's `predict` on it, and Gymnasium's own `step` from that state (continuous actions: to
+    the float32 rounding of a batched forward pass)."""
+    import multiprocessing as mp
+
     from certgym.dynamics import get_system
     from certgym.reach import check
     from certgym.reach.step import Deployed
 
     monkeypatch.setattr(check, "SIM_CHUNK", 7)
+    monkeypatch.setattr(check, "SIM_FORK", fork)
+    assert check._forkable() == fork  # (the fork case runs on Linux, as CI does)
+    started = []
+    spawn = mp.context.ForkProcess.start
+    monkeypatch.setattr(mp.context.ForkProcess, "start", lambda p: (started.append(1), spawn(p)))
     model = tiny_policy(name)
     env = make_env(name, image_size=SIZE, nuisance=nuisance)
     system = get_system(name)
@@ -69,6 +81,7 @@ def test_sampled_check_is_the_real_closed_loop_state_by_state(name, nuisance, th
             nxt.append(system.get_state(gym_env))
         want.append(np.array(nxt))
     want = np.stack(want)
+    assert len(started) == (threads == 2 and fork)  # (the second group's process)
     if system.action == "discrete":
         assert np.array_equal(got, want)
     else:  # SB3's float32 forward pass of a batch and of one state may round differently
@@ -77,11 +90,11 @@ def test_sampled_check_is_the_real_closed_loop_state_by_state(name, nuisance, th
 
 @pytest.mark.parametrize("failing", [12, 18])
 def test_a_failing_group_of_the_sampled_check_raises_its_error(failing, monkeypatch):
-    """On two threads the check runs two groups of trajectories (12 states on this thread,
-    18 on the pool's); when one group's step fails, `simulate` raises that error, the other
-    group stops at its next step (here both groups are in their first step when it fails,
-    the other is let through that step only once the failure has happened, and does no
-    second one), and torch's threads are given back."""
+    """On two threads of this process (`SIM_FORK` off) the check runs two groups of
+    trajectories (12 states on this thread, 18 on the pool's); when one group's step fails,
+    `simulate` raises that error, the other group stops at its next step (here both groups
+    are in their first step when it fails, the other is let through that step only once the
+    failure has happened, and does no second one), and torch's threads are given back."""
     import dataclasses
     import threading
     import time
@@ -91,6 +104,7 @@ def test_a_failing_group_of_the_sampled_check_raises_its_error(failing, monkeypa
     from certgym.reach.step import Deployed
 
     monkeypatch.setattr(check, "SIM_CHUNK", 7)
+    monkeypatch.setattr(check, "SIM_FORK", False)  # (the groups on threads)
     name = "cartpole"
     env = make_env(name, image_size=SIZE)
     system = get_system(name)
@@ -125,8 +139,8 @@ def test_a_failing_group_of_the_sampled_check_raises_its_error(failing, monkeypa
 
 
 def test_ctrl_c_while_the_sampled_check_waits_for_a_group_stops_it(monkeypatch):
-    """Ctrl-C on the calling thread after its own group is done, while it waits for the
-    pool's (slow) group, stops that group at its next step: `simulate` raises
+    """On threads (`SIM_FORK` off): Ctrl-C on the calling thread after its own group is done,
+    while it waits for the pool's (slow) group, stops that group at its next step: `simulate` raises
     KeyboardInterrupt without running the rest of its steps."""
     import dataclasses
     import os
@@ -139,6 +153,7 @@ def test_ctrl_c_while_the_sampled_check_waits_for_a_group_stops_it(monkeypatch):
     from certgym.reach.step import Deployed
 
     monkeypatch.setattr(check, "SIM_CHUNK", 7)
+    monkeypatch.setattr(check, "SIM_FORK", False)  # (the groups on threads)
     name = "cartpole"
     env = make_env(name, image_size=SIZE)
     system = get_system(name)
@@ -173,6 +188,125 @@ def test_ctrl_c_while_the_sampled_check_waits_for_a_group_stops_it(monkeypatch):
         torch.set_num_threads(before)
     assert fired == [5]  # the pool's group was still running...
     assert calls.count(18) <= 6  # ...and did at most the step after the one it was in
+
+
+@pytest.fixture
+def two_threads():
+    """Two torch threads for the test (simulate's group count), then the setting given back."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(before)
+
+
+def _two_groups(monkeypatch, step_batch):
+    """CartPole with `step_batch` as its batched step, 30 states in chunks of 7 on two torch
+    threads: 12 states in this process's group, 18 in the forked child's."""
+    import dataclasses
+
+    from certgym.dynamics import get_system
+    from certgym.reach import check
+
+    monkeypatch.setattr(check, "SIM_CHUNK", 7)
+    monkeypatch.setattr(check, "SIM_FORK", True)
+    system = get_system("cartpole")
+    box = np.array(BOXES["cartpole"])
+    x0 = box[:, 0] + np.random.default_rng(0).random((30, 4)) * (box[:, 1] - box[:, 0])
+    broken = dataclasses.replace(
+        system, step_batch=lambda env, x, a: step_batch(system.step_batch, env, x, a)
+    )
+    return broken, x0
+
+
+@pytest.mark.parametrize("failing", [12, 18])
+def test_a_failing_forked_group_raises_its_error_here(failing, monkeypatch, two_threads):
+    """With the second group in a forked process: an error in either group's step is raised
+    by `simulate` (one from the child with the child's traceback as its cause, as soon as
+    this process's group takes its next step; this group, whose own steps are slowed, does
+    not run all 20), and no child is left running."""
+    import multiprocessing as mp
+    import time
+
+    from certgym.reach import check
+    from certgym.reach.step import Deployed
+
+    mine = []
+
+    def step_batch(step, env, x, actions):
+        if len(x) == failing:
+            raise ValueError(f"step failed on {failing} states")
+        if len(x) == 12:
+            mine.append(1)
+            time.sleep(0.05)  # (time for the child to fail and send its error)
+        return step(env, x, actions)
+
+    broken, x0 = _two_groups(monkeypatch, step_batch)
+    env = make_env("cartpole", image_size=SIZE)
+    with pytest.raises(ValueError, match=f"step failed on {failing} states") as err:
+        check.simulate(Deployed(tiny_policy("cartpole"), None), broken, env, x0, 20, None)
+    if failing == 18:
+        assert "in the sampled check's forked process" in str(err.value.__cause__)
+        assert "step failed on 18 states" in str(err.value.__cause__)
+        assert 1 <= len(mine) < 20
+    assert not mp.active_children()
+
+
+def test_ctrl_c_while_the_sampled_check_waits_for_its_forked_group_stops_it(
+    monkeypatch, two_threads
+):
+    """Ctrl-C once this process's group is done, while it waits for the (slow) forked one:
+    `simulate` raises KeyboardInterrupt at once and terminates the child."""
+    import multiprocessing as mp
+    import os
+    import signal
+    import threading
+    import time
+
+    from certgym.reach import check
+    from certgym.reach.step import Deployed
+
+    mine = []
+
+    def step_batch(step, env, x, actions):
+        if len(x) == 18:
+            time.sleep(60)  # the child's group, which would take minutes
+        else:
+            mine.append(1)
+        return step(env, x, actions)
+
+    def fire():
+        while len(mine) < 3:
+            time.sleep(0.005)
+        time.sleep(0.2)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    broken, x0 = _two_groups(monkeypatch, step_batch)
+    assert check._forkable()
+    env = make_env("cartpole", image_size=SIZE)
+    threading.Thread(target=fire, daemon=True).start()
+    t = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        check.simulate(Deployed(tiny_policy("cartpole"), None), broken, env, x0, 3, None)
+    assert time.monotonic() - t < 30 and len(mine) == 3
+    assert not mp.active_children()
+
+
+def test_a_forked_group_that_dies_is_run_again_here(monkeypatch, two_threads):
+    """A child that exits without a result (here at once, with exit code 3) has its group
+    run in this process, with a warning naming the exit code: the same trajectories."""
+    import os
+
+    from certgym.reach import check
+    from certgym.reach.step import Deployed
+
+    broken, x0 = _two_groups(monkeypatch, lambda step, env, x, a: step(env, x, a))
+    env = make_env("cartpole", image_size=SIZE)
+    pol = Deployed(tiny_policy("cartpole"), None)
+    want = check.simulate(pol, broken, env, x0, 4, None)
+    monkeypatch.setattr(check, "_sim_child", lambda roll, k, conn: os._exit(3))
+    with pytest.warns(RuntimeWarning, match="exit code 3"):
+        got = check.simulate(pol, broken, env, x0, 4, None)
+    assert np.array_equal(got, want)
 
 
 def test_the_sampled_checks_progress_line_counts_every_step(monkeypatch, capsys):
@@ -329,9 +463,10 @@ def test_the_deployed_policy_acts_as_predict_without_its_copy(name):
 
 def test_a_policy_that_cannot_be_deep_copied_is_replicated_or_run_on_one_thread(monkeypatch):
     """gSDE keeps tensors computed from the parameters, which `copy.deepcopy` refuses: the
-    replica is then rebuilt as SB3 loads a saved policy, and acts alike. A policy that cannot
-    be replicated at all keeps every state on the calling thread. Either way the sampled
-    check gives the same states as on one thread."""
+    replica is then rebuilt as SB3 loads a saved policy, and acts alike. With the groups on
+    threads (`SIM_FORK` off), a policy that cannot be replicated at all keeps every state on
+    the calling thread; forked, no replica is needed. Either way the sampled check gives the
+    same states as on one thread."""
     import copy
 
     from stable_baselines3 import PPO
@@ -355,24 +490,28 @@ def test_a_policy_that_cannot_be_deep_copied_is_replicated_or_run_on_one_thread(
     assert np.array_equal(twin.act(obs), model.predict(obs, deterministic=True)[0])
     system = get_system(name)
     monkeypatch.setattr(check, "SIM_CHUNK", 8)
+    monkeypatch.setattr(check, "SIM_FORK", False)
+    calls = []
+
+    def refuse(self):
+        calls.append(1)
+        raise RuntimeError("cannot replicate")
+
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(1)
         one = check.simulate(pol, system, env, x0, 3, None)
         torch.set_num_threads(2)
         two = check.simulate(pol, system, env, x0, 3, None)
-        calls = []
-
-        def refuse(self):
-            calls.append(1)
-            raise RuntimeError("cannot replicate")
-
         monkeypatch.setattr(Deployed, "replica", refuse)
         alone = check.simulate(pol, system, env, x0, 3, None)
+        monkeypatch.setattr(check, "SIM_FORK", True)
+        forked = check.simulate(pol, system, env, x0, 3, None)
     finally:
         torch.set_num_threads(before)
-    assert calls == [1]
+    assert calls == [1]  # (on threads only)
     assert np.array_equal(two, one) and np.array_equal(alone, one)
+    assert np.array_equal(forked, one)
 
 
 def test_a_property_on_a_wrapped_angle_reads_an_arc_past_pi_as_two_pieces():
