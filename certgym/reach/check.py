@@ -85,10 +85,11 @@ def simulate(
     its whole trajectories on its own core (the first on the calling thread, the others in
     forked processes where `_forkable`, else on threads of this process; one torch thread
     each; its own copy of the environment and of the policy, since SB3's `predict` keeps its
-    distribution on the policy). Every state's image, action and next state are
-    what one call on the whole batch gives, since each is a function of that state alone (the
-    nuisance is drawn for all steps first, in the order the steps would draw it), so the
-    grouping changes no result."""
+    distribution on the policy). An env that cannot be copied (the user's own) or a policy
+    with a predict of its own keeps every state on the calling thread. Every state's image,
+    action and next state are what one call on the whole batch gives, since each is a
+    function of that state alone (the nuisance is drawn for all steps first, in the order
+    the steps would draw it), so the grouping changes no result."""
     scene = wrapper.scene
     N = x0.shape[0]
     nuis = None
@@ -101,13 +102,16 @@ def simulate(
     # enough chunks for every thread, where each keeps SIM_SPLIT states or more
     n_chunks = max(-(-N // SIM_CHUNK), min(threads, N // SIM_SPLIT), 1)
     edges = np.linspace(0, N, n_chunks + 1).round().astype(int)
-    # each group's policy and env: a forked group's are the fork's own copies of this one's;
-    # on threads, copies and replicas (an env that cannot be copied, or a policy that cannot
-    # be replicated, keeps every state on this thread)
+    # each group's policy and env: copies and replicas on threads, the fork's own copies of
+    # this one's in a child; either way, an env that cannot be copied (the user's own, which
+    # may hold a connection) or a policy that cannot be replicated (a predict of its own,
+    # whose side effects would be split) keeps every state on this thread
     n_groups = min(threads, n_chunks)
     forked = n_groups > 1 and _forkable()
     pols, envs = [pol], [_live_env(wrapper)]
-    if forked:
+    if envs[0] is wrapper.unwrapped or not pol.shareable():
+        n_groups = 1
+    elif forked:
         pols, envs = pols * n_groups, envs * n_groups
     else:
         try:
@@ -115,8 +119,6 @@ def simulate(
                 envs.append(_live_env(wrapper))
                 pols.append(pol.replica())
         except Exception:  # noqa: BLE001 (one group is always possible)
-            del envs[1:], pols[1:]
-        if any(e is wrapper.unwrapped for e in envs):
             del envs[1:], pols[1:]
         n_groups = len(pols)
     at = np.linspace(0, n_chunks, n_groups + 1).round().astype(int)
@@ -188,7 +190,8 @@ def simulate(
 def _forkable() -> bool:
     """Whether the groups but the first run in forked processes: `SIM_FORK`, on Linux (where
     fork is safe for NumPy and torch on the CPU), with CUDA not started (a forked child
-    cannot use it)."""
+    cannot use it), and not in a daemonic process (a multiprocessing pool's worker, which
+    may not have children)."""
     import multiprocessing as mp
 
     return (
@@ -196,6 +199,7 @@ def _forkable() -> bool:
         and sys.platform.startswith("linux")
         and "fork" in mp.get_all_start_methods()
         and not torch.cuda.is_initialized()
+        and not mp.current_process().daemon
     )
 
 
@@ -218,34 +222,45 @@ def _roll_forked(roll, n_groups: int, tick) -> list:
     survive a fork) has its group run again on this thread, with a warning. An error here,
     Ctrl-C included, terminates the children."""
     import multiprocessing as mp
+    from multiprocessing.connection import wait
 
     ctx = mp.get_context("fork")
-    kids, got = [], {}  # (process, our end of its pipe) per group 1.., and what came back
+    kids, got = {}, {}  # group -> (process, our end of its pipe); group -> trajectories
 
-    def collect(k: int, wait: bool) -> None:
-        proc, conn = kids[k - 1]
-        if k in got or not (wait or conn.poll()):
-            return
+    def collect(k: int) -> None:
+        """Group k's message (there is one, or the pipe is closed): its trajectories, or its
+        error raised here, or (none: it died) its group run here."""
+        proc, conn = kids[k]
         try:
-            ok, value, trace = pickle.loads(conn.recv_bytes())
+            ok, value, trace, what = pickle.loads(conn.recv_bytes())
         except (EOFError, OSError):  # (it died without sending anything)
             proc.join(5.0)
             warnings.warn(
                 f"simulate: the process of trajectory group {k} stopped without a result "
                 f"(exit code {proc.exitcode}); running that group in this process",
                 RuntimeWarning,
-                stacklevel=4,
+                stacklevel=2,
             )
             with _torch_threads(1):
-                value, ok = roll(k, lambda: None), True
-        if not ok:
-            raise value from _ChildTraceback(trace)
-        got[k] = value
+                got[k] = roll(k, lambda: None)
+            return
+        if ok:
+            got[k] = pickle.loads(value)
+            return
+        try:
+            err = pickle.loads(value)
+        except Exception:  # noqa: BLE001 (an error that pickles but does not unpickle)
+            err = RuntimeError(what)
+        raise err from _ChildTraceback(trace)
+
+    def pending() -> list:
+        return [k for k in kids if k not in got]
 
     def watched():  # this group's tick also picks up the children's results, errors first
         tick()
-        for k in range(1, n_groups):
-            collect(k, wait=False)
+        for k in pending():
+            if kids[k][1].poll():
+                collect(k)
 
     try:
         with warnings.catch_warnings():
@@ -259,16 +274,22 @@ def _roll_forked(roll, n_groups: int, tick) -> list:
                 )
                 proc.start()
                 theirs.close()
-                kids.append((proc, ours))
+                kids[k] = (proc, ours)
         with _torch_threads(1):
             parts = [roll(0, watched)]
-        for k in range(1, n_groups):
-            collect(k, wait=True)
+        while pending():  # whichever child answers first (its error comes at once)
+            ready = wait([kids[k][1] for k in pending()])
+            for k in pending():
+                if kids[k][1] in ready:
+                    collect(k)
         return parts + [got[k] for k in range(1, n_groups)]
     finally:
-        for proc, conn in kids:
+        for proc, conn in kids.values():  # (a child that ignores SIGTERM is killed)
             if proc.is_alive():
                 proc.terminate()
+                proc.join(5.0)
+            if proc.is_alive():
+                proc.kill()
             proc.join()
             conn.close()
 
@@ -281,20 +302,22 @@ class _ChildTraceback(Exception):
 
 
 def _sim_child(roll, k: int, conn) -> None:
-    """A forked child of `_roll_forked`: group k's trajectories, or its error, down the pipe."""
+    """A forked child of `_roll_forked`: group k's trajectories, or its error, down the pipe,
+    as (ok, pickled value, traceback, the error's type and message): an error that does not
+    pickle, or whose pickle does not load, is still named in the parent."""
     gc.disable()  # (a collection would touch every object, copying the parent's heap pages)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # (the parent decides)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # (the parent's handler is not ours)
     torch.set_num_threads(1)
     try:
-        msg = (True, roll(k, lambda: None), None)
+        msg = (True, pickle.dumps(roll(k, lambda: None), pickle.HIGHEST_PROTOCOL), None, None)
     except BaseException as err:  # noqa: BLE001 (raised in the parent, with this traceback)
-        msg = (False, err, traceback.format_exc())
-    try:
-        blob = pickle.dumps(msg, pickle.HIGHEST_PROTOCOL)
-    except Exception:  # noqa: BLE001 (an error that does not pickle: its type and message)
-        err = msg[1]
-        blob = pickle.dumps((False, RuntimeError(f"{type(err).__name__}: {err}"), msg[2]))
-    conn.send_bytes(blob)
+        what, trace = f"{type(err).__name__}: {err}", traceback.format_exc()
+        try:
+            msg = (False, pickle.dumps(err, pickle.HIGHEST_PROTOCOL), trace, what)
+        except Exception:  # noqa: BLE001 (an error that does not pickle)
+            msg = (False, pickle.dumps(RuntimeError(what)), trace, what)
+    conn.send_bytes(pickle.dumps(msg, pickle.HIGHEST_PROTOCOL))
     conn.close()
 
 

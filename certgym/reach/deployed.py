@@ -52,6 +52,12 @@ class Deployed:
             out = self.module(torch.as_tensor(obs, dtype=torch.float32))
         return out.argmax(-1).numpy() if self.kind == "discrete" else out.numpy()
 
+    def shareable(self) -> bool:
+        """Whether other threads or processes may act with copies of this policy (`replica`):
+        a torch module, or an SB3 model whose `predict` is SB3's own. One of its own is called
+        as it is, on one thread, since its side effects would be split among the copies."""
+        return self._model is None or _sb3_predict(self._model)
+
     def replica(self) -> Deployed:
         """The same policy, for another thread to `act` with at the same time: SB3's `predict`
         keeps its distribution on the policy, so an SB3 policy is copied (`model.predict` is
@@ -62,7 +68,7 @@ class Deployed:
         parameters and its state dict (the same weights, so the same deterministic actions)."""
         if self._model is None:
             return self
-        if not _sb3_predict(self._model):  # (simulate then keeps every state on one thread)
+        if not self.shareable():  # (simulate then keeps every state on one thread)
             raise TypeError(
                 f"Deployed.replica: {type(self._model).__name__} has a predict of its own, "
                 "which a copy of its policy would not call"

@@ -45,7 +45,8 @@ def test_sampled_check_is_the_real_closed_loop_state_by_state(
 
     monkeypatch.setattr(check, "SIM_CHUNK", 7)
     monkeypatch.setattr(check, "SIM_FORK", fork)
-    assert check._forkable() == fork  # (the fork case runs on Linux, as CI does)
+    if fork and not check._forkable():
+        pytest.skip("no fork here (not Linux, or CUDA started)")
     started = []
     spawn = mp.context.ForkProcess.start
     monkeypatch.setattr(mp.context.ForkProcess, "start", lambda p: (started.append(1), spawn(p)))
@@ -255,7 +256,8 @@ def test_ctrl_c_while_the_sampled_check_waits_for_its_forked_group_stops_it(
     monkeypatch, two_threads
 ):
     """Ctrl-C once this process's group is done, while it waits for the (slow) forked one:
-    `simulate` raises KeyboardInterrupt at once and terminates the child."""
+    `simulate` raises KeyboardInterrupt at once and terminates the child (which does not keep
+    a SIGTERM handler of this process's)."""
     import multiprocessing as mp
     import os
     import signal
@@ -283,10 +285,16 @@ def test_ctrl_c_while_the_sampled_check_waits_for_its_forked_group_stops_it(
     broken, x0 = _two_groups(monkeypatch, step_batch)
     assert check._forkable()
     env = make_env("cartpole", image_size=SIZE)
+    # a handler of this process's own for SIGTERM (a training script's graceful shutdown),
+    # which the child must not keep: it would not stop when terminated
+    before = signal.signal(signal.SIGTERM, lambda *a: None)
     threading.Thread(target=fire, daemon=True).start()
     t = time.monotonic()
-    with pytest.raises(KeyboardInterrupt):
-        check.simulate(Deployed(tiny_policy("cartpole"), None), broken, env, x0, 3, None)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            check.simulate(Deployed(tiny_policy("cartpole"), None), broken, env, x0, 3, None)
+    finally:
+        signal.signal(signal.SIGTERM, before)
     assert time.monotonic() - t < 30 and len(mine) == 3
     assert not mp.active_children()
 
@@ -307,6 +315,128 @@ def test_a_forked_group_that_dies_is_run_again_here(monkeypatch, two_threads):
     with pytest.warns(RuntimeWarning, match="exit code 3"):
         got = check.simulate(pol, broken, env, x0, 4, None)
     assert np.array_equal(got, want)
+
+
+class _Unloadable(Exception):
+    """An error that pickles but does not unpickle (its __init__ takes two arguments)."""
+
+    def __init__(self, a, b):
+        super().__init__(f"{a} and {b}")
+
+
+def test_a_forked_error_that_does_not_unpickle_is_still_named(monkeypatch, two_threads):
+    """The child's error is raised here even when its pickle does not load: as a RuntimeError
+    with its type and message, and the child's traceback as its cause."""
+    from certgym.reach import check
+    from certgym.reach.step import Deployed
+
+    def step_batch(step, env, x, actions):
+        if len(x) == 18:
+            raise _Unloadable("left", "right")
+        return step(env, x, actions)
+
+    broken, x0 = _two_groups(monkeypatch, step_batch)
+    env = make_env("cartpole", image_size=SIZE)
+    with pytest.raises(RuntimeError, match="_Unloadable: left and right") as err:
+        check.simulate(Deployed(tiny_policy("cartpole"), None), broken, env, x0, 3, None)
+    assert "raise _Unloadable" in str(err.value.__cause__)
+
+
+def test_with_three_groups_the_first_childs_error_comes_at_once(monkeypatch):
+    """Three groups, two children: while this process waits and child 1 is held in its step,
+    child 2's error is raised at once (not after child 1's group), and both are stopped."""
+    import multiprocessing as mp
+    import time
+
+    from certgym.reach import check
+    from certgym.reach.step import Deployed
+
+    def step_batch(step, env, x, actions):
+        if len(x) == 6:  # (child 1: states 12 to 17)
+            time.sleep(60)
+        if len(x) == 12 and x[0, 0] > 40:  # (child 2: states 18 to 29, the carts at x = 50)
+            raise ValueError("child 2 failed")
+        return step(env, x, actions)
+
+    broken, x0 = _two_groups(monkeypatch, step_batch)
+    x0[18:, 0] += 50.0
+    env = make_env("cartpole", image_size=SIZE)
+    before = torch.get_num_threads()
+    torch.set_num_threads(3)
+    t = time.monotonic()
+    try:
+        with pytest.raises(ValueError, match="child 2 failed"):
+            check.simulate(Deployed(tiny_policy("cartpole"), None), broken, env, x0, 3, None)
+    finally:
+        torch.set_num_threads(before)
+    assert time.monotonic() - t < 30
+    assert not mp.active_children()
+
+
+def test_forked_results_larger_than_a_pipe_buffer_and_what_stays_on_one_thread(
+    monkeypatch, two_threads
+):
+    """2000 trajectories (the child's 1000 are about 130 kB, twice a pipe's buffer) come back
+    whole: the same states as on one thread. An env that cannot be copied (the user's own,
+    which may hold a connection) or a model with a predict of its own keeps every state in
+    this process: no fork."""
+    import copy
+    import multiprocessing as mp
+
+    from certgym.dynamics import get_system
+    from certgym.reach import check
+    from certgym.reach.step import Deployed
+
+    monkeypatch.setattr(check, "SIM_FORK", True)
+    started = []
+    spawn = mp.context.ForkProcess.start
+    monkeypatch.setattr(mp.context.ForkProcess, "start", lambda p: (started.append(1), spawn(p)))
+    model = tiny_policy("cartpole")
+    env = make_env("cartpole", image_size=SIZE)
+    system = get_system("cartpole")
+    box = np.array(BOXES["cartpole"])
+    x0 = box[:, 0] + np.random.default_rng(0).random((2000, 4)) * (box[:, 1] - box[:, 0])
+    got = check.simulate(Deployed(model, None), system, env, x0, 3, None)
+    assert started == [1]
+    mine = copy.copy(model)
+    mine.predict = lambda o, **kw: model.predict(o, deterministic=True)
+    own = check.simulate(Deployed(mine, None), system, env, x0, 3, None)
+    monkeypatch.setattr(check, "_live_env", lambda wrapper: wrapper.unwrapped)
+    users = check.simulate(Deployed(model, None), system, env, x0, 3, None)
+    assert started == [1]
+    torch.set_num_threads(1)
+    one = check.simulate(Deployed(model, None), system, env, x0, 3, None)
+    assert np.array_equal(got, one) and np.array_equal(own, one) and np.array_equal(users, one)
+
+
+def test_a_daemonic_process_runs_the_check_on_threads(two_threads):
+    """In a daemonic process (a multiprocessing pool's worker), which may not have children,
+    the check runs its groups on threads: the same states as here."""
+    import multiprocessing as mp
+
+    from certgym.dynamics import get_system
+    from certgym.reach import check
+    from certgym.reach.step import Deployed
+
+    model = tiny_policy("cartpole")
+    env = make_env("cartpole", image_size=SIZE)
+    system = get_system("cartpole")
+    box = np.array(BOXES["cartpole"])
+    x0 = box[:, 0] + np.random.default_rng(0).random((600, 4)) * (box[:, 1] - box[:, 0])
+    want = check.simulate(Deployed(model, None), system, env, x0, 3, None)
+    ctx = mp.get_context("fork")
+    ours, theirs = ctx.Pipe(duplex=False)
+
+    def run():
+        assert not check._forkable()
+        theirs.send(check.simulate(Deployed(model, None), system, env, x0, 3, None))
+
+    proc = ctx.Process(target=run, daemon=True)
+    proc.start()
+    theirs.close()
+    got = ours.recv() if ours.poll(120) else None
+    proc.join(10)
+    assert proc.exitcode == 0 and np.array_equal(got, want)
 
 
 def test_the_sampled_checks_progress_line_counts_every_step(monkeypatch, capsys):
