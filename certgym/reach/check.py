@@ -109,7 +109,7 @@ def simulate(
     n_groups = min(threads, n_chunks)
     forked = n_groups > 1 and _forkable()
     pols, envs = [pol], [_live_env(wrapper)]
-    if envs[0] is wrapper.unwrapped or not pol.shareable():
+    if envs[0] is wrapper.unwrapped or not getattr(pol, "shareable", lambda: False)():
         n_groups = 1
     elif forked:
         pols, envs = pols * n_groups, envs * n_groups
