@@ -244,6 +244,20 @@ def test_a_forked_group_that_dies_is_run_again_here(monkeypatch, two_threads):
     assert np.array_equal(got, want)
 
 
+def _cartpole(n: int):
+    """A tiny CartPole policy, its env, its System and n states from the test box."""
+    from certgym.dynamics import get_system
+
+    box = np.array(BOXES["cartpole"])
+    x0 = box[:, 0] + np.random.default_rng(0).random((n, 4)) * (box[:, 1] - box[:, 0])
+    return (
+        tiny_policy("cartpole"),
+        make_env("cartpole", image_size=SIZE),
+        get_system("cartpole"),
+        x0,
+    )
+
+
 class _Unloadable(Exception):
     """An error that pickles but does not unpickle (its __init__ takes two arguments)."""
 
@@ -310,7 +324,6 @@ def test_forked_results_larger_than_a_pipe_buffer_and_what_stays_on_one_thread(
     import copy
     import multiprocessing as mp
 
-    from certgym.dynamics import get_system
     from certgym.reach import check
     from certgym.reach.step import Deployed
 
@@ -318,11 +331,7 @@ def test_forked_results_larger_than_a_pipe_buffer_and_what_stays_on_one_thread(
     started = []
     spawn = mp.context.ForkProcess.start
     monkeypatch.setattr(mp.context.ForkProcess, "start", lambda p: (started.append(1), spawn(p)))
-    model = tiny_policy("cartpole")
-    env = make_env("cartpole", image_size=SIZE)
-    system = get_system("cartpole")
-    box = np.array(BOXES["cartpole"])
-    x0 = box[:, 0] + np.random.default_rng(0).random((2000, 4)) * (box[:, 1] - box[:, 0])
+    model, env, system, x0 = _cartpole(2000)
     got = check.simulate(Deployed(model, None), system, env, x0, 3, None)
     assert started == [1]
     mine = copy.copy(model)
@@ -341,15 +350,10 @@ def test_a_daemonic_process_runs_the_check_on_threads(two_threads):
     the check runs its groups on threads: the same states as here."""
     import multiprocessing as mp
 
-    from certgym.dynamics import get_system
     from certgym.reach import check
     from certgym.reach.step import Deployed
 
-    model = tiny_policy("cartpole")
-    env = make_env("cartpole", image_size=SIZE)
-    system = get_system("cartpole")
-    box = np.array(BOXES["cartpole"])
-    x0 = box[:, 0] + np.random.default_rng(0).random((600, 4)) * (box[:, 1] - box[:, 0])
+    model, env, system, x0 = _cartpole(600)
     want = check.simulate(Deployed(model, None), system, env, x0, 3, None)
     ctx = mp.get_context("fork")
     ours, theirs = ctx.Pipe(duplex=False)
