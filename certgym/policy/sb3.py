@@ -4,7 +4,8 @@ Holds
 - `CenteredExtractor`: a features extractor computing `(flatten(obs) - reference) * scale`,
   with `centering(env)` giving its `reference` (the empty scene, zero velocities) and `scale`
   (pixels times min(1, (25 / N)^2) for N-pixel images; velocities divided by their bound);
-  without it PPO does not learn from pixels (see the class for why);
+  without it PPO does not learn from pixels (see the class for why); `scratch` marks a batch
+  that it may centre in place;
 - `NET_ARCH`, the presets `paper6` (the paper's six-layer fully connected actor: five hidden
   ReLU layers of 64 and the action layer), `sb3` (SB3's default MlpPolicy, tanh 64-64) and
   `tiny` (one tanh layer of 16, for tests), and `policy_kwargs(preset, activation, center)`
@@ -50,6 +51,9 @@ from torch import nn
 
 from certgym.policy.layers import Affine, Clamp
 
+# The attribute `scratch` sets on an observation tensor
+_SCRATCH = "_certgym_scratch"
+
 
 class CenteredExtractor(BaseFeaturesExtractor):
     """Flatten the observation, subtract a constant reference observation (the empty scene,
@@ -84,12 +88,37 @@ class CenteredExtractor(BaseFeaturesExtractor):
         # a second batch-sized array (at 25 px and 1000 states that is 4x faster); and only
         # from the first scale that is not 1 on (x * 1 == x exactly: at 25 px the pixels'
         # scale is 1, so only the velocities are multiplied)
-        out = observations.flatten(1) - self.reference
+        out = observations.flatten(1)
+        mark = getattr(observations, _SCRATCH, None)
+        if mark is None or torch.is_grad_enabled():
+            out = out - self.reference
+        else:  # a batch its caller rewrites next (`scratch`): the same values, where it lies
+            if mark == "used":
+                raise RuntimeError(
+                    "CenteredExtractor: a scratch observation batch (certgym.policy.sb3.scratch) "
+                    "went through the extractor twice; it was centred in place the first time"
+                )
+            setattr(observations, _SCRATCH, "used")
+            out.sub_(self.reference)
         scaled = (self.scale != 1.0).nonzero()
         if len(scaled):
             k = int(scaled[0, 0])
             out[:, k:].mul_(self.scale[k:])
         return out
+
+
+def scratch(observations: torch.Tensor) -> torch.Tensor:
+    """Mark a batch of observations as memory its caller rewrites next, so that
+    `CenteredExtractor` (with gradients off) centres it where it lies instead of into a new
+    array of its size; returns the same tensor. The values are the same IEEE float32
+    subtractions. Why: in the sampled check (`certgym.reach.check.simulate`) that array is
+    7.5 MB per 1000 CartPole images at 25 px, and writing it cost a tenth of the check.
+
+    Only for a batch nothing reads afterwards: SB3's own rollouts pass arrays that training
+    keeps, and are never marked. A marked batch that reaches the extractor twice is refused
+    (the second time it would be centred again)."""
+    setattr(observations, _SCRATCH, "fresh")
+    return observations
 
 
 def centering(env, pixel_scale: float | None = None) -> dict:

@@ -25,11 +25,13 @@ import traceback
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
+from functools import partial
 
 import numpy as np
 import torch
 
 from certgym.reach.cells import arc_frame
+from certgym.reach.deployed import Deployed
 
 # Gymnasium's float64 step and the real-valued model the bounds hold for differ by rounding;
 # a sampled state counts as inside a box within this absolute tolerance.
@@ -133,10 +135,12 @@ def simulate(
         mine, live = pols[k], envs[k]
         spans = [slice(c - a, d - a) for c, d in zip(groups[k][:-1], groups[k][1:], strict=True)]
         # one array for the chunks' images in turn (each chunk's the array's first rows, so it
-        # starts aligned, as predict's own copy does): a chunk's images are still in the caches
-        # when the policy reads them
+        # starts 64-byte aligned, as torch's own arrays do): a chunk's images are still in the
+        # caches when the policy reads them, and the policy may centre them in place
+        # (`Deployed.act(..., scratch=True)`), since they are rewritten next
         shape = wrapper.observation_space.shape
-        buf = np.empty((max(s.stop - s.start for s in spans), *shape), dtype=np.float32)
+        buf = _aligned((max(s.stop - s.start for s in spans), *shape))
+        act = partial(mine.act, scratch=True) if isinstance(mine, Deployed) else mine.act
         xs = [x0[a:b]]
         for t in range(horizon):
             if stop.is_set():
@@ -146,7 +150,7 @@ def simulate(
             for s in spans:
                 o = buf[: s.stop - s.start]
                 wrapper.observe(x[s], None if w is None else w[s], out=o)
-                acts.append(np.array(mine.act(o)))  # (a copy: o is rewritten next)
+                acts.append(np.array(act(o)))  # (a copy: o is rewritten next)
             xs.append(_step(system, live, x, np.concatenate(acts)))
             tick()
         return np.stack(xs)
@@ -185,6 +189,14 @@ def simulate(
     for _ in steps:  # the end of the loop, which a log's progress line reports
         pass
     return np.concatenate(parts, axis=1)
+
+
+def _aligned(shape: tuple) -> np.ndarray:
+    """An uninitialised float32 array of this shape starting at a multiple of 64 bytes."""
+    n = int(np.prod(shape))
+    raw = np.empty(n + 16, dtype=np.float32)
+    at = (-raw.ctypes.data % 64) // 4
+    return raw[at : at + n].reshape(shape)
 
 
 def _forkable() -> bool:

@@ -42,11 +42,13 @@ class Deployed:
             )
         _check_float32(policy)
 
-    def act(self, obs: np.ndarray) -> np.ndarray:
+    def act(self, obs: np.ndarray, scratch: bool = False) -> np.ndarray:
+        """The actions for a batch of observations. `scratch=True`: the caller rewrites obs
+        next and reads nothing from it, so SB3's steps may overwrite it (`_predict`)."""
         if self._model is not None:
             policy = getattr(self._model, "policy", self._model)  # (a replica holds a policy)
             if _plain_predict(self._model, policy, obs):
-                return _predict(policy, obs)
+                return _predict(policy, obs, scratch)
             return self._model.predict(obs, deterministic=True)[0]
         with torch.no_grad():
             out = self.module(torch.as_tensor(obs, dtype=torch.float32))
@@ -127,18 +129,27 @@ def _plain_predict(model, policy, obs) -> bool:
     )
 
 
-def _predict(policy, obs: np.ndarray) -> np.ndarray:
+def _predict(policy, obs: np.ndarray, scratch: bool = False) -> np.ndarray:
     """`policy.predict(obs, deterministic=True)[0]` where `_plain_predict` holds: SB3's steps in
     its order, less the copy of the array that `obs_to_tensor` makes (`np.array(obs)`), which
     costs about a tenth of the sampled check (the batch's images are megabytes). The tensor
-    shares the array's memory; `_predict` only reads it. The same float32 inputs give the
-    same actions, bit for bit (tests/reach/test_check.py compares them with `predict`)."""
+    shares the array's memory; `_predict` only reads it, unless `scratch`: then a
+    `CenteredExtractor` centres it in place (`certgym.policy.sb3.scratch`), which saves
+    writing another array of its size. That needs obs 64-byte aligned, as torch's own
+    allocations are (the product then reads its input where the centred copy would have
+    started). The same float32 inputs give the same actions, bit for bit
+    (tests/reach/test_check.py compares them with `predict`)."""
     from gymnasium import spaces
+
+    from certgym.policy.sb3 import scratch as mark
 
     if any(m.training for m in policy.modules()):  # (predict's first step: a no-op, and
         policy.set_training_mode(False)  # not a cheap one, once every module is in eval mode)
+    t = torch.from_numpy(obs)
+    if scratch and obs.ctypes.data % 64 == 0:
+        mark(t)
     with torch.no_grad():
-        actions = policy._predict(torch.from_numpy(obs), deterministic=True)
+        actions = policy._predict(t, deterministic=True)
     actions = actions.cpu().numpy().reshape((-1, *policy.action_space.shape))
     if isinstance(policy.action_space, spaces.Box):
         if policy.squash_output:

@@ -20,7 +20,7 @@ from certgym.bounds import DTYPE, Box
 from certgym.envs import make_env
 from certgym.perception import flat_observation, observation_bounds
 from certgym.policy import Network, crown, extract_actor, policy_kwargs
-from certgym.policy.sb3 import CenteredExtractor
+from certgym.policy.sb3 import CenteredExtractor, scratch
 
 warnings.filterwarnings("ignore", category=UserWarning)
 
@@ -421,7 +421,8 @@ def test_unsupported_activations_are_refused_by_name(act):
 def test_centered_extractor_computes_obs_minus_reference_times_scale_bit_for_bit(scale_pixels):
     """The extractor multiplies only from its first scale that is not 1 on; the floats are
     (obs - reference) * scale's, bit for bit, on random, signed-zero, subnormal, huge and
-    infinite observations, whether the pixels' scale is 1 or not."""
+    infinite observations, whether the pixels' scale is 1 or not; and the same where a
+    `scratch` batch lies (gradients off; once only), which is otherwise left unchanged."""
     g = torch.Generator().manual_seed(0)
     n = 30
     ref = torch.rand(n, generator=g)
@@ -431,5 +432,20 @@ def test_centered_extractor_computes_obs_minus_reference_times_scale_bit_for_bit
     obs = torch.randn(64, n, generator=g) * 10.0 ** torch.randint(-40, 39, (64, n))
     obs[0], obs[1, :4] = ref, torch.tensor([-0.0, 1e-45, float("inf"), -3e38])
     want = (obs - ref) * scale
+    kept = obs.clone()
     got = ext(obs)
+    assert torch.equal(got.view(torch.int32), want.view(torch.int32))
+    assert torch.equal(obs.view(torch.int32), kept.view(torch.int32))  # (its input untouched)
+    # a batch marked as scratch, with gradients off: the same floats, where the batch lies
+    batch = scratch(kept.clone())
+    with torch.no_grad():
+        got = ext(batch)
+        assert got.data_ptr() == batch.data_ptr()
+        assert torch.equal(got.view(torch.int32), want.view(torch.int32))
+        with pytest.raises(RuntimeError, match="went through the extractor twice"):
+            ext(batch)
+    # with gradients on (training), a marked batch is left as it is
+    marked = scratch(kept.clone())
+    got = ext(marked)
+    assert torch.equal(marked.view(torch.int32), kept.view(torch.int32))
     assert torch.equal(got.view(torch.int32), want.view(torch.int32))

@@ -199,7 +199,8 @@ def test_the_deployed_policy_acts_as_predict_without_its_copy(name):
     to the action space: the actor is scaled up so that many are); an array it would have
     to copy (read-only, not contiguous, float64, not 16-byte aligned: torch's products can
     round differently there), or a model with a predict of its own (of its class or set on
-    it), goes through `predict` itself, and such a model has no replica for other threads."""
+    it), goes through `predict` itself, and such a model has no replica for other threads.
+    With `scratch=True`, a 64-byte aligned batch is centred in place, with the same actions."""
     import copy
 
     from certgym.reach import deployed
@@ -230,6 +231,16 @@ def test_the_deployed_policy_acts_as_predict_without_its_copy(name):
     for other in (frozen, strided, obs.astype(np.float64), shifted):
         assert not deployed._plain_predict(model, model.policy, other)
         assert np.array_equal(pol.act(other), want)
+    # scratch: a 64-byte aligned batch is centred where it lies (the actions alike); one 16
+    # bytes off goes through the extractor's own array
+    for off, moved in ((0, True), (4, False)):
+        raw = np.empty(obs.size + 32, dtype=np.float32)
+        at = (-raw.ctypes.data % 64) // 4 + off
+        mine = raw[at : at + obs.size].reshape(obs.shape)
+        mine[:] = obs
+        assert deployed._plain_predict(model, model.policy, mine)
+        assert np.array_equal(pol.act(mine, scratch=True), want)
+        assert np.array_equal(mine, obs) != moved
     # an algorithm whose own predict is not SB3's is called as it is
     mine = copy.copy(model)
     mine.__class__ = type("Mine", (type(model),), {"predict": lambda self, o, **kw: (-want, None)})
