@@ -232,12 +232,14 @@ def _roll_forked(roll, n_groups: int, tick) -> list:
     raised here as soon as this thread's group reaches its next step (or once it is done).
     A child that dies without a word (a crash in user code, or a resource that does not
     survive a fork) has its group run again on this thread, with a warning. An error here,
-    Ctrl-C included, terminates the children."""
+    Ctrl-C included, terminates the children; once every group is back, the children exit by
+    themselves and this call returns without waiting for their exit."""
     import multiprocessing as mp
     from multiprocessing.connection import wait
 
     ctx = mp.get_context("fork")
     kids, got = {}, {}  # group -> (process, our end of its pipe); group -> trajectories
+    answered = False  # every group's trajectories are here
 
     def collect(k: int) -> None:
         """Group k's message (there is one, or the pipe is closed): its trajectories, or its
@@ -294,16 +296,23 @@ def _roll_forked(roll, n_groups: int, tick) -> list:
             for k in pending():
                 if kids[k][1] in ready:
                     collect(k)
+        answered = True
         return parts + [got[k] for k in range(1, n_groups)]
     finally:
-        for proc, conn in kids.values():  # (a child that ignores SIGTERM is killed)
-            if proc.is_alive():
+        for proc, conn in kids.values():
+            conn.close()
+            # once every group is here, each child has sent its trajectories (or died) and
+            # exits by itself; its exit (the kernel tearing down its copy of this process's
+            # memory) takes 10 to 15 ms, which this call does not wait for: multiprocessing
+            # reaps it at the next process start, or `active_children()`
+            if answered:
+                continue
+            if proc.is_alive():  # (a child that ignores SIGTERM is killed)
                 proc.terminate()
                 proc.join(5.0)
             if proc.is_alive():
                 proc.kill()
             proc.join()
-            conn.close()
 
 
 class _ChildTraceback(Exception):

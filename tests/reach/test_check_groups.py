@@ -318,11 +318,13 @@ def test_forked_results_larger_than_a_pipe_buffer_and_what_stays_on_one_thread(
     monkeypatch, two_threads
 ):
     """2000 trajectories (the child's 1000 are about 130 kB, twice a pipe's buffer) come back
-    whole: the same states as on one thread. An env that cannot be copied (the user's own,
-    which may hold a connection) or a model with a predict of its own keeps every state in
-    this process: no fork."""
+    whole: the same states as on one thread, and `simulate` returns without waiting for the
+    child's exit, which comes by itself. An env that cannot be copied (the user's own, which
+    may hold a connection) or a model with a predict of its own keeps every state in this
+    process: no fork."""
     import copy
     import multiprocessing as mp
+    import time
 
     from certgym.reach import check
     from certgym.reach.step import Deployed
@@ -330,16 +332,28 @@ def test_forked_results_larger_than_a_pipe_buffer_and_what_stays_on_one_thread(
     monkeypatch.setattr(check, "SIM_FORK", True)
     started = []
     spawn = mp.context.ForkProcess.start
-    monkeypatch.setattr(mp.context.ForkProcess, "start", lambda p: (started.append(1), spawn(p)))
+    monkeypatch.setattr(mp.context.ForkProcess, "start", lambda p: (started.append(p), spawn(p)))
+    child = check._sim_child
+
+    def lingering(*args):  # a child whose exit comes 3 s after its trajectories
+        child(*args)
+        time.sleep(3.0)
+
+    monkeypatch.setattr(check, "_sim_child", lingering)
     model, env, system, x0 = _cartpole(2000)
     got = check.simulate(Deployed(model, None), system, env, x0, 3, None)
-    assert started == [1]
+    # simulate returned without waiting for the child's exit, which comes by itself
+    (proc,) = started
+    assert proc.is_alive()
+    proc.join(30)
+    assert proc.exitcode == 0 and not mp.active_children()
+    monkeypatch.setattr(check, "_sim_child", child)
     mine = copy.copy(model)
     mine.predict = lambda o, **kw: model.predict(o, deterministic=True)
     own = check.simulate(Deployed(mine, None), system, env, x0, 3, None)
     monkeypatch.setattr(check, "_live_env", lambda wrapper: wrapper.unwrapped)
     users = check.simulate(Deployed(model, None), system, env, x0, 3, None)
-    assert started == [1]
+    assert len(started) == 1
     torch.set_num_threads(1)
     one = check.simulate(Deployed(model, None), system, env, x0, 3, None)
     assert np.array_equal(got, one) and np.array_equal(own, one) and np.array_equal(users, one)
