@@ -10,6 +10,11 @@ wrapper's renderer, the SB3 policy and Gymnasium's step. This script times exact
 (`simulate`) with this checkout's code and with the base commit's (its tree extracted with `git
 archive` into a temporary folder), each in its own subprocess, alternating, best of `--repeat`.
 Both runs use the same samples, and the final states are compared (they must agree).
+
+`--app N` also runs the main command itself N times in each tree, alternating (each tree's
+own `python verify/verify.py env=...`, with its own shipped policy and settings), and reports
+the sampling stage's seconds that the command records (`timings_s.sampling` in reach.json):
+the stage as a user meets it, cold, in the app's process.
 """
 
 from __future__ import annotations
@@ -74,6 +79,23 @@ def run(tree: Path, policy: str, threads: int, case: str) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def run_app(tree: Path, env_name: str, out: Path) -> float:
+    """The main command in one tree; the sampling stage's seconds it records."""
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    env.pop("OMP_NUM_THREADS", None)  # (each tree's app sets its own threads, or torch's)
+    proc = subprocess.run(
+        [sys.executable, "verify/verify.py", f"env={env_name}", f"hydra.run.dir={out}"],
+        cwd=tree,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=1800,
+    )
+    if proc.returncode:
+        raise RuntimeError(proc.stderr[-3000:])
+    return float(json.loads((out / "reach.json").read_text())["timings_s"]["sampling"])
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--base", default="55cca63")
@@ -88,6 +110,14 @@ def main(argv=None) -> None:
     )
     parser.add_argument("--env", default="cartpole", choices=("cartpole", "pendulum", "acrobot"))
     parser.add_argument("--out", default="results")
+    parser.add_argument(
+        "--app",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also run the main command itself N times in each tree, alternating, and report "
+        "the sampling stage's seconds it records",
+    )
     args = parser.parse_args(argv)
     import numpy as np
     from omegaconf import OmegaConf
@@ -119,6 +149,10 @@ def main(argv=None) -> None:
                     finals[side] = np.asarray(r["final"])
             same = max(same, float(np.abs(finals["base"] - finals["this"]).max()))
             rows.append((threads, times))
+        app = {"base": [], "this": []}
+        for k in range(args.app):
+            for side, tree in (("base", base), ("this", ROOT)):
+                app[side].append(run_app(tree, args.env, Path(tmp) / f"app_{side}_{k}"))
     lines = [
         "# The sampled soundness check: seconds",
         "",
@@ -142,6 +176,23 @@ def main(argv=None) -> None:
             f"{', '.join(f'{t:.3f}' for t in times['base'])} | "
             f"{', '.join(f'{t:.3f}' for t in times['this'])} |"
         )
+    if args.app:
+        tb, tt = min(app["base"]), min(app["this"])
+        mb, mt = np.median(app["base"]), np.median(app["this"])
+        lines += [
+            "",
+            f"The main command itself (`python verify/verify.py env={args.env}` in each tree, "
+            f"alternating, {args.app} runs each; its own shipped policy and settings, "
+            "`threads=auto` here, the base's torch default: every core), the sampling "
+            "stage's seconds it records (`timings_s.sampling`):",
+            "",
+            "| base commit " + args.base + " (best) | this checkout (best) | speed-up | "
+            "speed-up of the medians | all runs, base | all runs, this |",
+            "|---|---|---|---|---|---|",
+            f"| {tb:.3f} | {tt:.3f} | {tb / tt:.1f}x | {mb / mt:.1f}x | "
+            f"{', '.join(f'{t:.3f}' for t in app['base'])} | "
+            f"{', '.join(f'{t:.3f}' for t in app['this'])} |",
+        ]
     lines += [
         "",
         (
@@ -160,17 +211,20 @@ def main(argv=None) -> None:
         "predict (its own steps on each chunk's array, without the copy its `obs_to_tensor` "
         "makes: `certgym.reach.deployed.Deployed.act`) in chunks of "
         "`certgym.reach.check.SIM_CHUNK` states, each chunk rendered into one array that the "
-        "policy reads while it is still in the caches. With 2 torch threads the chunks form "
+        "policy reads while it is still in the caches and centres where it lies "
+        "(`certgym.policy.sb3.scratch`). With 2 torch threads the chunks form "
         "one group per core, each run through all steps on its own: the first on the calling "
         "thread, the second in a forked process (two threads of one process hand Python's "
-        "lock to each other at every NumPy and torch call). The renderer draws each entity "
+        "lock to each other at every NumPy and torch call), whose exit the check does not "
+        "wait for once its trajectories are back. The renderer draws each entity "
         "only on the pixels around its non-zero texels (`Entity.support`; CartPole's pole on "
         "6 x 3 pixels instead of 10 x 7), and reads the first moving entity's background from "
         "the base image. Both runs keep freed memory as the main command does "
         "(`certgym.utils.kept_heap`, where the code has it).",
         "",
-        f"Reproduce: `python verify/bench_sampling.py --base {args.base}"
+        f"Reproduce: `python verify/bench_sampling.py --base {args.base} --repeat {args.repeat}"
         + ("" if args.env == "cartpole" else f" --env {args.env}")
+        + (f" --app {args.app}" if args.app else "")
         + "`.",
     ]
     out = Path(args.out)
