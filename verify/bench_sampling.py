@@ -193,10 +193,26 @@ def main(argv=None) -> None:
             f"{', '.join(f'{t:.3f}' for t in app['base'])} | "
             f"{', '.join(f'{t:.3f}' for t in app['this'])} |",
         ]
+    goal = "Goal: at least 5x for the main command's thread count. "
+    main_row = [t for t in rows if t[0] == (os.cpu_count() or 1)]
+    if main_row:  # (best and medians; and the main command's own figure, where run)
+        times = main_row[0][1]
+        ratios = [
+            min(times["base"]) / min(times["this"]),
+            np.median(times["base"]) / np.median(times["this"]),
+        ]
+        if args.app:
+            ratios.append(min(app["base"]) / min(app["this"]))
+        met = "met" if min(ratios) >= 5 else "not met"
+        goal += (
+            f"At {main_row[0][0]} threads in this run: {met} (lowest of the ratios above"
+            + (", the main command's best included" if args.app else "")
+            + f": {min(ratios):.1f}x). "
+        )
     lines += [
         "",
         (
-            "Goal: at least 5x. "
+            goal
             if args.env == "cartpole"
             else "(Issue 13's 5x goal is the "
             "main command's, CartPole's: results/sampling_speed.md.) "
