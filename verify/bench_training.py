@@ -231,7 +231,8 @@ def main(argv=None) -> None:
         f"Machine: {machine_info()}.",
         "",
         f"Whole run: {minutes:.1f} min; load average {load0:.1f} at the start, "
-        f"{os.getloadavg()[0]:.1f} at the end (above 2, other work shared the 2 cores: the",
+        f"{os.getloadavg()[0]:.1f} at the end (above 2, other work or this run's own",
+        "SubprocVecEnv processes shared the 2 cores: the",
         "wall-clock figures are then low and noisy, the CPU-time ratios in brackets less so).",
         "Every figure of a row comes from the same run.",
         "",
@@ -268,7 +269,8 @@ def main(argv=None) -> None:
             "Goal, one wrapped step <= 1 ms at 100 px: "
             f"{'met' if all(step_ok) else 'NOT met'} on this machine."
         )
-    lines += ["", "Reproduce: `python verify/bench_training.py`."]
+    again = "" if args.repeat == 1 else f" --repeat {args.repeat}"
+    lines += ["", f"Reproduce: `python verify/bench_training.py{again}`."]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")
