@@ -64,35 +64,32 @@ print(json.dumps({"seconds": dt, "final": out[-1].tolist()}))
 """
 
 
-def run(tree: Path, policy: str, threads: int, case: str) -> dict:
-    env = {"PYTHONPATH": str(tree), "PATH": "/usr/bin:/bin", "OMP_NUM_THREADS": str(threads)}
-    out = subprocess.run(
-        [sys.executable, "-c", WORKER, policy, str(threads), case],
-        cwd=tree,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=1800,
-    )
-    if out.returncode:
-        raise RuntimeError(out.stderr[-3000:])
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
-def run_app(tree: Path, env_name: str, out: Path) -> float:
-    """The main command in one tree; the sampling stage's seconds it records."""
-    env = {**os.environ, "PYTHONPATH": str(tree)}
-    env.pop("OMP_NUM_THREADS", None)  # (each tree's app sets its own threads, or torch's)
+def _python(tree: Path, args: list, env: dict) -> str:
+    """Python with these arguments in one code tree (first on its path); its stdout."""
     proc = subprocess.run(
-        [sys.executable, "verify/verify.py", f"env={env_name}", f"hydra.run.dir={out}"],
+        [sys.executable, *args],
         cwd=tree,
-        env=env,
+        env={**env, "PYTHONPATH": str(tree)},
         capture_output=True,
         text=True,
         timeout=1800,
     )
     if proc.returncode:
         raise RuntimeError(proc.stderr[-3000:])
+    return proc.stdout
+
+
+def run(tree: Path, policy: str, threads: int, case: str) -> dict:
+    env = {"PATH": "/usr/bin:/bin", "OMP_NUM_THREADS": str(threads)}
+    out = _python(tree, ["-c", WORKER, policy, str(threads), case], env)
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def run_app(tree: Path, env_name: str, out: Path) -> float:
+    """The main command in one tree; the sampling stage's seconds it records."""
+    env = dict(os.environ)
+    env.pop("OMP_NUM_THREADS", None)  # (each tree's app sets its own threads, or torch's)
+    _python(tree, ["verify/verify.py", f"env={env_name}", f"hydra.run.dir={out}"], env)
     return float(json.loads((out / "reach.json").read_text())["timings_s"]["sampling"])
 
 
