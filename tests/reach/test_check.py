@@ -236,11 +236,11 @@ def test_the_deployed_policy_acts_as_predict_without_its_copy(name):
     for off, moved in ((0, True), (4, False)):
         raw = np.empty(obs.size + 32, dtype=np.float32)
         at = (-raw.ctypes.data % 64) // 4 + off
-        mine = raw[at : at + obs.size].reshape(obs.shape)
-        mine[:] = obs
-        assert deployed._plain_predict(model, model.policy, mine)
-        assert np.array_equal(pol.act(mine, scratch=True), want)
-        assert np.array_equal(mine, obs) != moved
+        batch = raw[at : at + obs.size].reshape(obs.shape)
+        batch[:] = obs
+        assert deployed._plain_predict(model, model.policy, batch)
+        assert np.array_equal(pol.act(batch, scratch=True), want)
+        assert np.array_equal(batch, obs) != moved
     # an algorithm whose own predict is not SB3's is called as it is
     mine = copy.copy(model)
     mine.__class__ = type("Mine", (type(model),), {"predict": lambda self, o, **kw: (-want, None)})
