@@ -319,11 +319,12 @@ def test_forked_results_larger_than_a_pipe_buffer_and_what_stays_on_one_thread(
 ):
     """2000 trajectories (the child's 1000 are about 130 kB, twice a pipe's buffer) come back
     whole: the same states as on one thread, and `simulate` returns without waiting for the
-    child's exit, which comes by itself. An env that cannot be copied (the user's own, which
-    may hold a connection) or a model with a predict of its own keeps every state in this
-    process: no fork."""
+    child's exit, telling it to stop (one held up on its way out is terminated). An env that
+    cannot be copied (the user's own, which may hold a connection) or a model with a predict
+    of its own keeps every state in this process: no fork."""
     import copy
     import multiprocessing as mp
+    import signal
     import time
 
     from certgym.reach import check
@@ -335,18 +336,19 @@ def test_forked_results_larger_than_a_pipe_buffer_and_what_stays_on_one_thread(
     monkeypatch.setattr(mp.context.ForkProcess, "start", lambda p: (started.append(p), spawn(p)))
     child = check._sim_child
 
-    def lingering(*args):  # a child whose exit comes 3 s after its trajectories
-        child(*args)
-        time.sleep(3.0)
+    def lingering(*args):  # a child held up for 60 s after its trajectories (as by a thread
+        child(*args)  # of the user's code that its exit waits for)
+        time.sleep(60.0)
 
     monkeypatch.setattr(check, "_sim_child", lingering)
     model, env, system, x0 = _cartpole(2000)
+    t = time.monotonic()
     got = check.simulate(Deployed(model, None), system, env, x0, 3, None)
-    # simulate returned without waiting for the child's exit, which comes by itself
+    # simulate returned without waiting for the child, which it told to stop
     (proc,) = started
-    assert proc.is_alive()
     proc.join(30)
-    assert proc.exitcode == 0 and not mp.active_children()
+    assert time.monotonic() - t < 45 and proc.exitcode == -signal.SIGTERM
+    assert not mp.active_children()
     monkeypatch.setattr(check, "_sim_child", child)
     mine = copy.copy(model)
     mine.predict = lambda o, **kw: model.predict(o, deterministic=True)
