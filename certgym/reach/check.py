@@ -232,8 +232,8 @@ def _roll_forked(roll, n_groups: int, tick) -> list:
     raised here as soon as this thread's group reaches its next step (or once it is done).
     A child that dies without a word (a crash in user code, or a resource that does not
     survive a fork) has its group run again on this thread, with a warning. An error here,
-    Ctrl-C included, terminates the children; once every group is back, this call tells them
-    to stop and returns without waiting for their exit."""
+    Ctrl-C included, terminates the children; once every group is back, this call kills them
+    (they have nothing left to do) and returns without waiting for their exit."""
     import multiprocessing as mp
     from multiprocessing.connection import wait
 
@@ -301,14 +301,14 @@ def _roll_forked(roll, n_groups: int, tick) -> list:
     finally:
         for proc, conn in kids.values():
             conn.close()
-            # once every group is here, each child has sent its trajectories (or died): it is
-            # told to stop (one held up on its way out, by a thread of the user's code, would
-            # otherwise stay), and not waited for: its exit (the kernel tearing down its copy
-            # of this process's memory) takes 10 to 15 ms; multiprocessing reaps it at its
-            # next process start, or `active_children()`
+            # once every group is here, each child has sent its trajectories (or died) and has
+            # nothing left to do: it is killed (one held up on its way out, by a thread of the
+            # user's code, would otherwise stay) and not waited for: its exit (the kernel
+            # tearing down its copy of this process's memory) takes 10 to 15 ms;
+            # multiprocessing reaps it at its next process start, or `active_children()`
             if answered:
                 if proc.is_alive():
-                    proc.terminate()
+                    proc.kill()
                 continue
             if proc.is_alive():  # (a child that ignores SIGTERM is killed)
                 proc.terminate()

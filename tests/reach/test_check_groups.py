@@ -318,8 +318,8 @@ def test_forked_results_larger_than_a_pipe_buffer_and_what_stays_on_one_thread(
     monkeypatch, two_threads
 ):
     """2000 trajectories (the child's 1000 are about 130 kB, twice a pipe's buffer) come back
-    whole: the same states as on one thread, and `simulate` tells the child to stop (one held
-    up on its way out is terminated) and returns without waiting for its exit. An env that
+    whole: the same states as on one thread, and `simulate` kills the child, which has nothing
+    left to do (one held up on its way out would stay), without waiting for its exit. An env that
     cannot be copied (the user's own, which may hold a connection) or a model with a predict
     of its own keeps every state in this process: no fork."""
     import copy
@@ -336,31 +336,26 @@ def test_forked_results_larger_than_a_pipe_buffer_and_what_stays_on_one_thread(
     monkeypatch.setattr(mp.context.ForkProcess, "start", lambda p: (started.append(p), spawn(p)))
     child = check._sim_child
 
-    def lingering(*args, deaf=False):  # a child held up for 60 s after its trajectories (as
-        child(*args)  # by a thread of the user's code that its exit waits for)
-        if deaf:  # (one that ignores SIGTERM shows that simulate does not wait for the exit)
-            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    def lingering(*args):  # a child held up after its trajectories (as by a thread of the
+        child(*args)  # user's code that its exit waits for), deaf to SIGTERM
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         time.sleep(60.0)
 
+    joined = []
+    join = mp.context.ForkProcess.join
+    monkeypatch.setattr(
+        mp.context.ForkProcess, "join", lambda p, *a: (joined.append(p), join(p, *a))[1]
+    )
     monkeypatch.setattr(check, "_sim_child", lingering)
     model, env, system, x0 = _cartpole(2000)
     t = time.monotonic()
     got = check.simulate(Deployed(model, None), system, env, x0, 3, None)
-    # simulate told the child to stop
+    # simulate killed the child and did not wait for its exit
     (proc,) = started
+    assert not joined
     proc.join(30)
-    assert time.monotonic() - t < 45 and proc.exitcode == -signal.SIGTERM
+    assert time.monotonic() - t < 45 and proc.exitcode == -signal.SIGKILL
     assert not mp.active_children()
-    # and did not wait for it: one that ignores SIGTERM is still there when simulate returns
-    monkeypatch.setattr(check, "_sim_child", lambda *args: lingering(*args, deaf=True))
-    again = check.simulate(Deployed(model, None), system, env, x0, 3, None)
-    deaf = started[1]
-    try:
-        assert deaf.is_alive() and np.array_equal(again, got)
-    finally:
-        deaf.kill()
-        deaf.join()
-    started.pop()
     monkeypatch.setattr(check, "_sim_child", child)
     mine = copy.copy(model)
     mine.predict = lambda o, **kw: model.predict(o, deterministic=True)
