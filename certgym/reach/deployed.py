@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from certgym.policy import Affine, action_kind, extract_actor
+from certgym.policy.sb3 import scratch as mark_scratch
 
 
 class Deployed:
@@ -141,13 +142,11 @@ def _predict(policy, obs: np.ndarray, scratch: bool = False) -> np.ndarray:
     (tests/reach/test_check.py compares them with `predict`)."""
     from gymnasium import spaces
 
-    from certgym.policy.sb3 import scratch as mark
-
     if any(m.training for m in policy.modules()):  # (predict's first step: a no-op, and
         policy.set_training_mode(False)  # not a cheap one, once every module is in eval mode)
     t = torch.from_numpy(obs)
     if scratch and obs.ctypes.data % 64 == 0:
-        mark(t)
+        mark_scratch(t)
     with torch.no_grad():
         actions = policy._predict(t, deterministic=True)
     actions = actions.cpu().numpy().reshape((-1, *policy.action_space.shape))
